@@ -1,0 +1,1 @@
+"""Speed and quality benchmarks. Each writes a JSON of named figures (see _common)."""

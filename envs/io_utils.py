@@ -1,0 +1,89 @@
+"""Atomic file writes and the shipped-weights registry (weights/manifest.json).
+
+Every learned stage saves its checkpoint with :func:`save_weights` and loads it with
+:func:`load_weights`; a missing or unreadable file raises :class:`WeightsError` naming
+the file and the command that rebuilds it.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from contextlib import contextmanager
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
+MANIFEST = WEIGHTS_DIR / "manifest.json"
+
+
+class WeightsError(RuntimeError):
+    """A shipped checkpoint is missing or corrupt."""
+
+
+@contextmanager
+def atomic_path(path: Path | str):
+    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
+
+    On an exception the temporary file is removed and ``path`` is left untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_json_atomic(path: Path | str, data: Any) -> None:
+    """Write ``data`` as indented JSON through a temporary file and a rename."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
+
+
+def read_manifest() -> dict[str, Any]:
+    """The weights manifest: name -> entry (file, command, seed, time, scores, ...)."""
+    if not MANIFEST.exists():
+        return {}
+    return json.loads(MANIFEST.read_text())
+
+
+def update_manifest(name: str, entry: dict[str, Any]) -> None:
+    """Set the manifest entry of ``name`` (adds a UTC ``created`` time stamp)."""
+    manifest = read_manifest()
+    manifest[name] = {**entry, "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    write_json_atomic(MANIFEST, dict(sorted(manifest.items())))
+
+
+def save_weights(obj: Any, path: Path | str) -> None:
+    """``torch.save`` through a temporary file and a rename."""
+    import torch
+
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
+
+
+def load_weights(path: Path | str, rebuild_command: str, map_location: str = "cpu") -> Any:
+    """``torch.load`` a shipped checkpoint, or raise :class:`WeightsError`.
+
+    The error names the file and the command that rebuilds it.
+    """
+    import torch
+
+    path = Path(path)
+    if not path.exists():
+        raise WeightsError(f"weights file {path} is missing; rebuild it with: {rebuild_command}")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
+        first_line = (str(exc).strip().splitlines() or [""])[0][:200]
+        raise WeightsError(
+            f"weights file {path} is corrupt ({type(exc).__name__}: {first_line}); "
+            f"rebuild it with: {rebuild_command}"
+        ) from exc

@@ -1,0 +1,88 @@
+"""Train the PPO scanning agent on LumbarSweepEnv, then evaluate it.
+
+Read top to bottom: the configuration (one dataclass, every field a CLI flag), then
+the run. The machinery lives in ``agents/``.
+
+    python train.py                      # the default run (finishes on a 2-core CPU)
+    python train.py --total-timesteps 20000 --n-envs 2 --seed 1
+    python train.py --resume runs/ppo/checkpoints/last.zip
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+def opt(default, help: str):
+    """A config field with its CLI help text."""
+    return field(default=default, metadata={"help": help})
+
+
+@dataclass
+class TrainConfig:
+    """Every knob of a training run; each field is a ``--kebab-case`` flag."""
+
+    seed: int = opt(0, "seeds the policy, the env patients and the evaluation split")
+    total_timesteps: int = opt(4096, "PPO environment steps (one step = one sweep segment)")
+    n_envs: int = opt(2, "environments in subprocesses")
+    perception: str = opt("oracle", "training fidelity: 'oracle' (true masks, levels) or 'learned'")
+    eval_perception: str = opt("learned", "the evaluation always uses the learned chain")
+    eval_every: int = opt(1024, "timesteps between evaluations on held-out patients")
+    eval_patients: int = opt(4, "held-out patients per periodic evaluation")
+    learning_rate: float = opt(3e-4, "Adam learning rate")
+    n_steps: int = opt(128, "rollout length per env")
+    batch_size: int = opt(64, "PPO minibatch size")
+    n_epochs: int = opt(5, "PPO epochs per rollout")
+    gamma: float = opt(0.95, "discount factor")
+    out: Path = opt(Path("runs/ppo"), "run folder: checkpoints, TensorBoard logs, curve, table")
+    resume: Path | None = opt(None, "checkpoint (.zip) to resume from; the step count continues")
+    progress_bar: bool = opt(True, "show stable-baselines3's progress bar")
+
+
+def parse_config(argv: list[str] | None = None) -> TrainConfig:
+    """Build a :class:`TrainConfig` from the command line."""
+    parser = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
+    for f in dataclasses.fields(TrainConfig):
+        flag = "--" + f.name.replace("_", "-")
+        default = f.default
+        if f.type in ("bool", bool):  # annotations are strings (future import)
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
+                                help=f.metadata["help"])
+        elif f.name in ("out", "resume"):
+            parser.add_argument(flag, type=Path, default=default, help=f.metadata["help"])
+        else:
+            parser.add_argument(flag, type=type(default), default=default,
+                                help=f.metadata["help"])
+    args = parser.parse_args(argv)
+    cfg = TrainConfig(**vars(args))
+    for name in ("perception", "eval_perception"):
+        if getattr(cfg, name) not in ("oracle", "learned"):
+            parser.error(f"--{name.replace('_', '-')} must be 'oracle' or 'learned', "
+                         f"got {getattr(cfg, name)!r}")
+    for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs"):
+        if getattr(cfg, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(argv)
+    try:
+        from agents.training import run_training
+    except ImportError as exc:
+        print(f"train.py: the PPO training pipeline is not available in this checkout ({exc}).",
+              file=sys.stderr)
+        return 2
+    run_training(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
