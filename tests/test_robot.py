@@ -1,0 +1,306 @@
+"""RobotSim: model, height field, force-controlled sweeps, safety and bad input."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+
+from agents.scripted import PROTOCOLS, linear, make, operator_points, u_shape, zigzag
+from envs.heightmap import HeightMap, grid_surface_mesh, synthetic_back_height
+from envs.iiwa import JOINT_LIMITS_RAD, TORQUE_LIMITS_NM
+from envs.phantom import Phantom
+from envs.robot import RobotSim, Trajectory
+
+# Requirements of the robot issue.
+FORCE_N, FORCE_TOL_N, FORCE_CEIL_N = 5.0, 0.5, 10.0
+PATH_RMS_M, ORI_MAX_RAD = 0.002, np.deg2rad(3.0)
+
+
+def grid_mesh(height_fn, half_x=0.2, half_y=0.3, step=0.005) -> trimesh.Trimesh:
+    return grid_surface_mesh(height_fn, half_x, half_y, step)
+
+
+def patient_back(x, y):
+    return synthetic_back_height(x, y, "patient")
+
+
+def gel_top(x, y):
+    return synthetic_back_height(x, y, "phantom")
+
+
+def make_phantom(height_fn, kind="patient") -> Phantom:
+    return Phantom(np.zeros((4, 4, 4), np.uint8), 0.1, np.zeros(3),
+                   back_surface=grid_mesh(height_fn), kind=kind)
+
+
+@pytest.fixture(scope="module")
+def patient_sim():
+    return RobotSim(make_phantom(patient_back), T_probe_image=np.eye(4))
+
+
+@pytest.fixture(scope="module")
+def gel_sim():
+    return RobotSim(make_phantom(gel_top, "phantom"), T_probe_image=np.eye(4))
+
+
+def check_sweep_quality(sw):
+    assert sw.stopped_reason is None
+    assert abs(sw.force_mean_n - FORCE_N) < FORCE_TOL_N
+    assert sw.force_max_n < FORCE_CEIL_N
+    assert sw.in_contact.all()
+    assert sw.path_error_rms_m < PATH_RMS_M
+    assert sw.orientation_error_max_rad < ORI_MAX_RAD
+    assert sw.max_torque_ratio < 1.0
+    assert sw.min_joint_margin_rad > 0.0
+
+
+# ------------------------------------------------------------------------ model
+def test_model_matches_published_kinematics_and_limits(patient_sim):
+    m = patient_sim.model
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)  # zero posture: the arm points straight up
+    z = {name: d.xpos[m.body(name).id][2] for name in ("link2", "link4", "link6")}
+    z["flange"] = d.site_xpos[m.site("flange").id][2]
+    assert z["link2"] - patient_sim.T_world_base[2, 3] == pytest.approx(0.36, abs=1e-9)
+    assert z["link4"] - z["link2"] == pytest.approx(0.42, abs=1e-9)
+    assert z["link6"] - z["link4"] == pytest.approx(0.40, abs=1e-9)
+    assert z["flange"] - z["link6"] == pytest.approx(0.126, abs=1e-9)
+    np.testing.assert_allclose(m.jnt_range[:7, 1], JOINT_LIMITS_RAD)
+    np.testing.assert_allclose(m.actuator_ctrlrange[:, 1], TORQUE_LIMITS_NM)
+    assert np.rad2deg(JOINT_LIMITS_RAD).round().tolist() == [170, 120, 170, 120, 170, 120, 175]
+    assert 25.0 < m.body_subtreemass[m.body("link1").id] < 40.0
+    assert m.opt.timestep <= 1.0 / 500.0
+
+
+def test_hfield_matches_back_surface(patient_sim):
+    """The collision height field sits where the mesh is (ray cast through MuJoCo)."""
+    m, d = patient_sim.model, mujoco.MjData(patient_sim.model)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(0)
+    back = m.geom("back").id
+    for x, y in rng.uniform([-0.15, -0.25], [0.15, 0.25], (20, 2)):
+        gid = np.zeros(1, np.int32)
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0.0, 0.0, -1.0]),
+                             None, 1, -1, gid)
+        assert gid[0] == back
+        assert 1.0 - dist == pytest.approx(patient_back(x, y), abs=3e-4)
+        assert patient_sim.heightmap.height(np.array([x, y])) == pytest.approx(
+            patient_back(x, y), abs=3e-4)
+
+
+def test_heightmap_normals_and_off_body():
+    hm = HeightMap.from_mesh(grid_mesh(gel_top, half_x=0.1, half_y=0.1), margin_m=0.01)
+    np.testing.assert_allclose(hm.normal(np.array([[0.0, 0.0], [0.05, -0.05]])),
+                               [[0, 0, 1], [0, 0, 1]], atol=1e-9)
+    assert hm.contains(np.array([0.0, 0.0]))
+    assert not hm.contains(np.array([0.105, 0.0]))  # in the margin: the ray missed
+    assert not hm.contains(np.array([0.5, 0.0]))  # outside the grid
+    with pytest.raises(ValueError, match="spacing_m"):
+        HeightMap.from_mesh(grid_mesh(gel_top), spacing_m=0.0)
+
+
+def test_inverse_kinematics_round_trip(patient_sim):
+    T = np.eye(4)
+    T[:3, :3] = np.diag([1.0, -1.0, -1.0])  # probe pointing down, transverse
+    T[:3, 3] = [0.05, -0.1, 0.2]
+    q = patient_sim.inverse_kinematics(T)
+    assert q is not None and np.all(np.abs(q) < JOINT_LIMITS_RAD)
+    T_got = patient_sim.T_world_base @ patient_sim.forward_kinematics(q)[0] @ \
+        patient_sim.T_ee_probe
+    np.testing.assert_allclose(T_got, T, atol=2e-3)
+    T[:3, 3] = [0.0, 1.5, 0.2]
+    assert patient_sim.inverse_kinematics(T) is None
+
+
+@pytest.mark.slow  # imports torch through envs.ultrasound
+def test_default_image_transform_comes_from_the_probe():
+    us = pytest.importorskip("envs.ultrasound")
+    sim = RobotSim(make_phantom(gel_top), hfield_spacing_m=0.01)
+    np.testing.assert_allclose(sim.T_probe_image, us.CurvilinearProbe().T_probe_image)
+
+
+def test_lumbar_workspace_is_reachable(gel_sim):
+    """y +-0.15 m around L3, x +-0.08 m, skin 0.15-0.25 m high, probe down, both ways."""
+    for x in (-0.08, 0.0, 0.08):
+        for y in (-0.15, 0.0, 0.15):
+            for z in (0.15, 0.25):
+                for R in (np.diag([1.0, -1.0, -1.0]), np.array([[0, 1, 0], [1, 0, 0],
+                                                                [0, 0, -1.0]])):
+                    T = np.eye(4)
+                    T[:3, :3], T[:3, 3] = R, (x, y, z)
+                    assert gel_sim.inverse_kinematics(T) is not None, (x, y, z, R[1, 0])
+
+
+# ---------------------------------------------------------------------- sweeps
+def test_linear_sweep_holds_force_path_and_orientation(patient_sim):
+    traj = linear([0.0, 0.05, 0.0], [0.0, -0.05, 0.0])
+    sw = patient_sim.follow(traj, speed_m_s=0.01, frame_rate_hz=20.0)
+    check_sweep_quality(sw)
+    # About 10 s of motion (plus the ramps) at 20 frames/s.
+    assert 195 <= sw.n_frames <= 215
+    np.testing.assert_allclose(np.diff(sw.times_s), 0.05, atol=1e-9)
+    assert sw.T_world_image.shape == (sw.n_frames, 4, 4)
+    np.testing.assert_allclose(sw.T_world_image, sw.T_world_probe)  # identity T_probe_image
+    # The chain: T_world_probe = T_world_base @ T_base_ee @ T_ee_probe.
+    np.testing.assert_allclose(sw.T_world_probe, patient_sim.T_world_base @ sw.T_base_ee
+                               @ patient_sim.T_ee_probe, atol=1e-12)
+    # Probe axis into the skin, array across the body, moving cranio-caudally.
+    assert np.all(sw.T_world_probe[:, 2, 2] < -0.95)
+    assert np.all(sw.T_world_probe[:, 0, 0] > 0.95)
+    y = sw.T_world_probe[:, 1, 3]
+    assert y[0] == pytest.approx(0.05, abs=2e-3) and y[-1] == pytest.approx(-0.05, abs=2e-3)
+    # 5 N on a 1600 N/m skin: the tracked face sits about 3 mm below the undeformed skin.
+    depth = patient_sim.heightmap.height(sw.T_world_probe[:, :2, 3]) - sw.T_world_probe[:, 2, 3]
+    assert 0.002 < np.median(depth) < 0.005
+
+
+@pytest.mark.parametrize("protocol", [u_shape, zigzag])
+@pytest.mark.parametrize("surface", ["patient", "gel"])
+def test_protocols_over_patient_and_gel(protocol, surface, patient_sim, gel_sim):
+    sim = patient_sim if surface == "patient" else gel_sim
+    traj = protocol([-0.03, 0.03, 0.0], [0.03, -0.03, 0.0])
+    sw = sim.follow(traj, speed_m_s=0.02)
+    check_sweep_quality(sw)
+    assert set(np.unique(sw.segment)) == set(range(traj.n_segments))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("protocol", [linear, u_shape, zigzag])
+def test_full_length_protocols(protocol, patient_sim):
+    """The paper's spans: L1 level to the sacrum (Linear) or L1 to L5 TPs (U, Zig-Zag)."""
+    if protocol is linear:
+        traj = linear([0.0, 0.11, 0.0], [0.0, -0.11, 0.0])
+    else:
+        traj = protocol([-0.04, 0.08, 0.0], [0.05, -0.07, 0.0])
+    sw = patient_sim.follow(traj, speed_m_s=0.02)
+    check_sweep_quality(sw)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["patient", "phantom"])
+def test_protocols_over_procedural_anatomy(kind):
+    """The operator's points from the landmarks, then each protocol over the skin (or
+    gel top) of ``Phantom.from_spine``."""
+    anatomy = pytest.importorskip("envs.anatomy")
+    spine = anatomy.sample_spine(3, spacing_m=0.002)
+    phantom = Phantom.from_spine(spine, kind=kind, spacing_m=0.002)
+    sim = RobotSim(phantom, T_probe_image=np.eye(4))
+    for protocol in PROTOCOLS:
+        start, end = operator_points(spine, protocol, rng=3)
+        sw = sim.follow(make(protocol, start, end), speed_m_s=0.02)
+        check_sweep_quality(sw)
+
+
+def test_sagittal_segment_turns_the_probe(gel_sim):
+    traj = Trajectory(np.array([[0.0, 0.03, 0.0], [0.0, -0.03, 0.0], [0.04, -0.03, 0.0]]),
+                      ("transverse", "sagittal"))
+    sw = gel_sim.follow(traj, speed_m_s=0.02)
+    check_sweep_quality(sw)
+    last = sw.T_world_probe[-1, :3, :3]
+    assert last[1, 0] > 0.99  # probe x (the array) along world y: sagittal image plane
+
+
+def test_calibration_error_moves_the_physical_probe_not_the_tracked_one():
+    err = np.eye(4)
+    err[:3, 3] = [0.004, 0.0, 0.0]  # the probe is mounted 4 mm off along its array axis
+    sim = RobotSim(make_phantom(gel_top, "phantom"), T_probe_image=np.eye(4),
+                   calibration_error=err)
+    sw = sim.follow(linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0]), speed_m_s=0.02)
+    check_sweep_quality(sw)
+    tip = sim.data.xpos[sim.model.body("probe_tip").id]
+    tracked = sw.T_world_probe[-1]
+    offset = tracked[:3, :3].T @ (tip - tracked[:3, 3])
+    assert offset[0] == pytest.approx(0.004, abs=5e-4)
+
+
+def test_tracking_noise_has_the_requested_spread(gel_sim):
+    traj = linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0])
+    clean = gel_sim.follow(traj, speed_m_s=0.02)
+    noisy = gel_sim.follow(traj, speed_m_s=0.02, tracking_noise_m=0.001,
+                           tracking_noise_rad=0.01, rng=3)
+    dp = noisy.T_world_probe[:, :3, 3] - clean.T_world_probe[:, :3, 3]
+    assert np.std(dp) == pytest.approx(0.001, rel=0.25)
+    np.testing.assert_allclose(noisy.T_world_image, noisy.T_world_probe)
+    assert noisy.path_error_rms_m < PATH_RMS_M  # errors are of the true motion
+
+
+# ---------------------------------------------------------------------- safety
+def test_unexpected_obstacle_stops_at_the_force_limit(gel_sim):
+    """The planner's map misses a 2 cm step in the skin: the probe runs into it."""
+    sim = gel_sim
+    hm = sim.heightmap
+    ys = hm.y0_m + hm.spacing_m * np.arange(hm.shape[0])
+    wrong = hm.heights_m - 0.02 * (ys < -0.01)[:, None]
+    sim.heightmap = dataclasses.replace(hm, heights_m=wrong)
+    try:
+        sw = sim.follow(linear([0.0, 0.02, 0.0], [0.0, -0.05, 0.0]), speed_m_s=0.02)
+    finally:
+        sim.heightmap = hm
+    assert sw.stopped_reason == "force_limit"
+    assert sw.n_frames > 0 and sw.times_s[-1] < 3.0
+
+
+def test_skin_falling_away_reports_lost_contact(gel_sim):
+    """The planner believes the skin rises 5 cm over y = -0.01..-0.03 m; it does not."""
+    sim = gel_sim
+    hm = sim.heightmap
+    ys = hm.y0_m + hm.spacing_m * np.arange(hm.shape[0])
+    ramp = np.clip((-0.01 - ys) / 0.02, 0.0, 1.0)
+    sim.heightmap = dataclasses.replace(hm, heights_m=hm.heights_m + 0.05 * ramp[:, None])
+    try:
+        sw = sim.follow(linear([0.0, 0.02, 0.0], [0.0, -0.05, 0.0]), speed_m_s=0.02)
+    finally:
+        sim.heightmap = hm
+    assert sw.stopped_reason == "contact_lost"
+    assert not sw.in_contact[-1]
+
+
+# ------------------------------------------------------------------- bad input
+def test_nan_waypoint_is_rejected():
+    with pytest.raises(ValueError, match="waypoint 1 is not finite"):
+        Trajectory(np.array([[0.0, 0.0, 0.0], [np.nan, 0.1, 0.0]]), ("transverse",))
+    with pytest.raises(ValueError, match="orientation"):
+        Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, 0.1, 0.0]]), ("oblique",))
+
+
+def test_off_body_and_unreachable_waypoints_are_rejected(gel_sim):
+    with pytest.raises(ValueError, match="waypoint 1 .* off the back surface"):
+        gel_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.9, 0.0]))
+    # Two gel blocks with a 4 cm gap between them: both ends on a block, the path not.
+    blocks = [grid_mesh(gel_top, half_x=0.1, half_y=0.08).apply_translation([0, dy, 0])
+              for dy in (-0.1, 0.1)]
+    split = RobotSim(Phantom(np.zeros((2, 2, 2), np.uint8), 0.1, np.zeros(3),
+                             back_surface=trimesh.util.concatenate(blocks)),
+                     T_probe_image=np.eye(4))
+    with pytest.raises(ValueError, match="segment 0 leaves the body"):
+        split.follow(linear([0.0, 0.1, 0.0], [0.0, -0.1, 0.0]))
+    wide = RobotSim(Phantom(np.zeros((2, 2, 2), np.uint8), 0.1, np.zeros(3),
+                            back_surface=grid_mesh(gel_top, half_x=0.3, half_y=0.9,
+                                                   step=0.05)),
+                    T_probe_image=np.eye(4), hfield_spacing_m=0.01)
+    with pytest.raises(ValueError, match="out of the robot's reach"):
+        wide.follow(linear([0.0, 0.0, 0.0], [0.0, 0.85, 0.0]))
+
+
+def test_bad_arguments_are_rejected(gel_sim):
+    traj = linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0])
+    for kwargs, match in [({"speed_m_s": float("nan")}, "speed_m_s"),
+                          ({"speed_m_s": -0.01}, "speed_m_s"),
+                          ({"frame_rate_hz": 0.0}, "frame_rate_hz"),
+                          ({"force_limit_n": 4.0}, "force_limit_n"),
+                          ({"tracking_noise_m": -1.0}, "tracking noise")]:
+        with pytest.raises(ValueError, match=match):
+            gel_sim.follow(traj, **kwargs)
+    with pytest.raises(ValueError, match="Trajectory"):
+        gel_sim.follow(np.zeros((2, 3)))
+    ph = make_phantom(gel_top)
+    with pytest.raises(ValueError, match="control_hz"):
+        RobotSim(ph, T_probe_image=np.eye(4), control_hz=100.0)
+    with pytest.raises(ValueError, match="T_ee_probe"):
+        RobotSim(ph, T_probe_image=np.eye(4), T_ee_probe=np.ones((4, 4)))
+    with pytest.raises(ValueError, match="back_surface"):
+        RobotSim(dataclasses.replace(ph, back_surface=None), T_probe_image=np.eye(4))
