@@ -1,0 +1,206 @@
+"""Training pairs (ray-cast partial, complete surface) from synthetic spines, cached on disk.
+
+Seeds split (never mixed): training spines use seeds ``TRAIN_SEED0`` (1000) upwards,
+validation (best-checkpoint choice) ``VAL_SEEDS`` (900-949), held-out test ``TEST_SEEDS``
+(0-99). Spines come from ``envs.anatomy.sample_spine`` when it is importable and
+otherwise from :func:`completion.synthetic.toy_spine` (``source="auto"``).
+
+Each seed's pairs are cached as one ``.npz`` under ``$ROBOUS_CACHE/completion``
+(default ``~/.cache/robous/completion``), outside the repository. Clouds in the cache
+are normalised per pair (paper units, centred on the raw partial's centroid); the
+centre (metres) and scale (units per metre) are stored to go back to the world.
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from completion.metrics import Normalization
+from completion.partial import raycast_partials, resample, sample_complete
+from envs.io_utils import atomic_path
+
+LEVELS = ("L1", "L2", "L3", "L4", "L5")
+TRAIN_SEED0 = 1000
+VAL_SEEDS = tuple(range(900, 950))
+TEST_SEEDS = tuple(range(100))
+MIN_PARTIAL_POINTS = 64
+CACHE_VERSION = 1
+#: Marching-cubes spacing of ``sample_spine`` meshes for training and test pairs (metres):
+#: 1 mm builds a spine several times faster than the 0.5 mm default; 4096-point samples
+#: of the two meshes of one vertebra are 0.9 mm RMS Chamfer apart (mostly sampling).
+DATA_SPACING_M = 1e-3
+
+
+def cache_dir() -> Path:
+    """``$ROBOUS_CACHE/completion`` or ``~/.cache/robous/completion``."""
+    root = os.environ.get("ROBOUS_CACHE") or Path.home() / ".cache" / "robous"
+    return Path(root) / "completion"
+
+
+def spine_source() -> str:
+    """``"anatomy"`` when ``envs.anatomy.sample_spine`` exists, else ``"toy"``."""
+    try:
+        from envs.anatomy import sample_spine  # noqa: F401
+    except ImportError:
+        return "toy"
+    return "anatomy"
+
+
+def spine_for_seed(seed: int, source: str = "auto", spacing_m: float = DATA_SPACING_M):
+    """The :class:`envs.anatomy.Spine` of ``seed`` from ``source`` (auto / anatomy / toy).
+
+    ``spacing_m`` is the marching-cubes spacing of ``sample_spine`` (metres).
+    """
+    if source not in ("auto", "anatomy", "toy"):
+        raise ValueError(f"source must be 'auto', 'anatomy' or 'toy', got {source!r}")
+    if source == "auto":
+        source = spine_source()
+    if source == "anatomy":
+        from envs.anatomy import sample_spine
+
+        return sample_spine(int(seed), spacing_m=spacing_m)
+    from completion.synthetic import toy_spine
+
+    return toy_spine(int(seed))
+
+
+def make_pairs(meshes: dict, landmarks: dict, rng: np.random.Generator, views: int = 2,
+               n_in: int = 2048, n_truth: int = 4096, back_surface=None,
+               levels: tuple[str, ...] = LEVELS, **raycast_kw) -> dict[str, np.ndarray]:
+    """Pairs of one spine: ``views`` random ray-cast sweeps, every seen level of ``levels``.
+
+    Returns the arrays of :func:`pairs_from_partials`.
+    """
+    if views < 1:
+        raise ValueError(f"views must be >= 1, got {views}")
+    partials = [raycast_partials(meshes, levels, rng, back_surface=back_surface, **raycast_kw)
+                for _ in range(views)]
+    return pairs_from_partials(partials, meshes, landmarks, rng, n_in, n_truth)
+
+
+def pairs_from_partials(partials: list[dict[str, np.ndarray]], meshes: dict, landmarks: dict,
+                        rng: np.random.Generator, n_in: int = 2048,
+                        n_truth: int = 4096) -> dict[str, np.ndarray]:
+    """Pair each partial (world metres, per view and level) with its level's complete cloud.
+
+    Returns arrays: ``partial`` (P, n_in, 3) and ``complete`` (P, n_truth, 3) in units,
+    ``partial_raw_count`` (P,), ``level`` (P,) 0..4, ``center_m`` (P, 3),
+    ``scale_per_m`` (P,), ``arch`` (P, n_truth) bool (truth point on the arch).
+    Partials with fewer than ``MIN_PARTIAL_POINTS`` points are skipped.
+    """
+    from completion.metrics import arch_mask
+
+    levels = sorted({lv for view in partials for lv in view}, key=LEVELS.index)
+    truth = {lv: sample_complete(meshes[lv], n_truth, seed=int(rng.integers(2**31)))
+             for lv in levels}
+    arch = {}
+    for lv in levels:
+        b, la = landmarks.get(f"{lv}/body_center"), landmarks.get(f"{lv}/lamina_center")
+        arch[lv] = (arch_mask(truth[lv], b, la) if b is not None and la is not None
+                    else np.zeros(n_truth, bool))
+    out: dict[str, list] = {k: [] for k in ("partial", "complete", "partial_raw_count", "level",
+                                            "center_m", "scale_per_m", "arch")}
+    for view in partials:
+        for lv in levels:
+            p = view.get(lv)
+            if p is None or len(p) < MIN_PARTIAL_POINTS:
+                continue
+            norm = Normalization.from_partial(p)
+            out["partial"].append(norm.apply(resample(p, n_in, rng)).astype(np.float32))
+            out["complete"].append(norm.apply(truth[lv]).astype(np.float32))
+            out["partial_raw_count"].append(len(p))
+            out["level"].append(LEVELS.index(lv))
+            out["center_m"].append(norm.center_m)
+            out["scale_per_m"].append(norm.scale_per_m)
+            out["arch"].append(arch[lv])
+    if not out["level"]:
+        raise ValueError("no level was seen by the sweeps")
+    return {k: np.asarray(v) for k, v in out.items()}
+
+
+def load_or_make(seed: int, views: int = 2, source: str = "auto", n_in: int = 2048,
+                 n_truth: int = 4096) -> dict[str, np.ndarray]:
+    """The cached pairs of spine ``seed`` (made and cached on first use)."""
+    src = spine_source() if source == "auto" else source
+    tag = f"{src}{DATA_SPACING_M * 1e3:g}mm" if src == "anatomy" else src
+    path = cache_dir() / f"v{CACHE_VERSION}_{tag}_v{views}_{n_in}_{n_truth}" / f"{seed}.npz"
+    if path.exists():
+        try:
+            with np.load(path) as f:
+                return {k: f[k] for k in f.files}
+        except (OSError, ValueError, EOFError):
+            warnings.warn(f"cache file {path} is unreadable; remaking it", stacklevel=2)
+    spine = spine_for_seed(seed, src)
+    rng = np.random.default_rng([int(seed), 7])
+    data = make_pairs(spine.meshes, spine.landmarks, rng, views, n_in, n_truth)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **data)
+    return data
+
+
+class PairDataset(Dataset):
+    """Torch dataset of cached pairs over ``seeds`` (see :func:`load_or_make`).
+
+    Items: ``(partial (n_in, 3), complete (n_truth_sub, 3), level ())`` float32 / int64
+    tensors in units. ``truth_points`` draws a random subset of the truth per item
+    (fewer points make the training Chamfer cheaper); ``mirror`` flips world x at
+    random (the anatomy is left-right symmetric).
+    """
+
+    def __init__(self, seeds, views: int = 2, source: str = "auto", n_in: int = 2048,
+                 n_truth: int = 4096, truth_points: int | None = None, mirror: bool = False,
+                 progress: bool = False):
+        seeds = list(seeds)
+        if not seeds:
+            raise ValueError("seeds is empty")
+        it = seeds
+        if progress:
+            from tqdm import tqdm
+
+            it = tqdm(seeds, desc="pairs", unit="spine")
+        parts = [load_or_make(s, views, source, n_in, n_truth) for s in it]
+        self.data = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+        self.seed = np.concatenate([np.full(len(p["level"]), s) for s, p in zip(seeds, parts,
+                                                                               strict=True)])
+        self.truth_points = truth_points
+        self.mirror = mirror
+
+    @classmethod
+    def from_arrays(cls, data: dict[str, np.ndarray], truth_points: int | None = None,
+                    mirror: bool = False) -> PairDataset:
+        """A dataset over pairs already made (the dict of :func:`make_pairs`)."""
+        if "level" not in data or len(data["level"]) == 0:
+            raise ValueError("data holds no pairs")
+        self = cls.__new__(cls)
+        self.data = data
+        self.seed = np.full(len(data["level"]), -1)
+        self.truth_points = truth_points
+        self.mirror = mirror
+        return self
+
+    def __len__(self) -> int:
+        return len(self.data["level"])
+
+    def __getitem__(self, i: int):
+        partial = self.data["partial"][i]
+        complete = self.data["complete"][i]
+        if self.truth_points is not None and self.truth_points < len(complete):
+            # torch's generator: seeded by torch.manual_seed and saved with a run.
+            complete = complete[torch.randperm(len(complete))[: self.truth_points].numpy()]
+        if self.mirror and float(torch.rand(())) < 0.5:
+            flip = np.array([-1.0, 1.0, 1.0], dtype=np.float32)
+            partial, complete = partial * flip, complete * flip
+        return (torch.from_numpy(np.ascontiguousarray(partial, dtype=np.float32)),
+                torch.from_numpy(np.ascontiguousarray(complete, dtype=np.float32)),
+                torch.tensor(int(self.data["level"][i])))
+
+    def world(self, i: int, key: str = "complete") -> np.ndarray:
+        """Cloud ``key`` of pair ``i`` back in world metres."""
+        return self.data[key][i] / self.data["scale_per_m"][i] + self.data["center_m"][i]

@@ -1,0 +1,334 @@
+"""ShapeCompleter: a small VRCNet-style probabilistic point-cloud completion network.
+
+Structure (Pan et al. 2021, scaled down to train on a 2-core CPU):
+
+* a PointNet encoder of the partial (normalised units) -> feature ``f_p``; with the
+  one-hot level it parameterises the posterior ``q(z | partial)``;
+* in training only, a second encoder of the complete cloud gives the prior
+  ``p(z | complete)``; the loss holds ``KL(q || p)`` (p held fixed) and ``KL(p || N(0, I))``;
+* a coarse decoder ``(z, f) -> M_COARSE`` points (used on both paths);
+* a refinement stage that merges the coarse points with observed points (a 0/1 flag
+  channel tells them apart), mixes per-point and pooled features and splits each point
+  into ``UP`` offset copies -> ``N_OUT`` points, so observed detail is kept.
+
+All network clouds are in the paper's normalised units (centre on the partial's
+centroid, scale by ``1 / (left-right extent in mm + 30 mm)``);
+:meth:`ShapeCompleter.complete` and :meth:`ShapeCompleter.sample` take and return world
+metres and normalise inside.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.spatial import cKDTree
+from torch import nn
+
+from completion.metrics import Normalization
+from completion.partial import resample
+from envs.io_utils import WEIGHTS_DIR, load_weights
+
+LEVELS = ("L1", "L2", "L3", "L4", "L5")
+WEIGHTS_FILE = WEIGHTS_DIR / "completion.pt"
+REBUILD_COMMAND = "python -m completion.train"
+
+
+@dataclass(frozen=True)
+class CompleterConfig:
+    """Sizes of the network (point counts and widths)."""
+
+    n_in: int = 2048  #: partial points fed to the encoder
+    n_coarse: int = 512  #: coarse decoder points
+    n_merge_input: int = 512  #: observed points merged with the coarse ones
+    up: int = 4  #: offsets per merged point: n_out = up * (n_coarse + n_merge_input)
+    feat: int = 256  #: global feature width
+    enc_hidden: int = 128  #: hidden width of the encoders' second stage (most of the cost)
+    z_dim: int = 128  #: latent size
+    n_levels: int = len(LEVELS)
+    max_offset: float = 0.08  #: largest refinement offset (units, ~8 mm)
+
+    @property
+    def n_out(self) -> int:
+        return self.up * (self.n_coarse + self.n_merge_input)
+
+
+def _mlp1d(sizes: list[int], last_act: bool = True) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        layers.append(nn.Conv1d(a, b, 1))
+        if i < len(sizes) - 2 or last_act:
+            layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+class PointEncoder(nn.Module):
+    """PointNet: (B, N, 3) -> (B, feat) by shared MLPs, a max-pool and a second stage."""
+
+    def __init__(self, feat: int, hidden: int = 128):
+        super().__init__()
+        self.first = _mlp1d([3, 64, 128])
+        self.second = _mlp1d([256, hidden, feat], last_act=False)
+
+    def forward(self, pts: torch.Tensor) -> torch.Tensor:
+        x = self.first(pts.transpose(1, 2))
+        g = x.max(dim=2, keepdim=True).values.expand_as(x)
+        return self.second(torch.cat([x, g], dim=1)).max(dim=2).values
+
+
+class Gaussian(nn.Module):
+    """Feature -> (mu, logvar) of a diagonal Gaussian over z."""
+
+    def __init__(self, d_in: int, z_dim: int):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(d_in, 256), nn.ReLU(inplace=True),
+                                 nn.Linear(256, 2 * z_dim))
+
+    def forward(self, f: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mu, logvar = self.net(f).chunk(2, dim=1)
+        return mu, logvar.clamp(-10.0, 5.0)
+
+
+class ShapeCompleter(nn.Module):
+    """Probabilistic completion of one vertebra from a partial cloud (see module doc)."""
+
+    def __init__(self, config: CompleterConfig | None = None):
+        super().__init__()
+        c = self.config = config or CompleterConfig()
+        cond = c.feat + c.n_levels
+        self.enc_partial = PointEncoder(c.feat, c.enc_hidden)
+        self.enc_complete = PointEncoder(c.feat, c.enc_hidden)
+        self.posterior = Gaussian(cond, c.z_dim)
+        self.prior = Gaussian(cond, c.z_dim)
+        # Per-level base shape the coarse decoder deforms (set from data by init_base):
+        # the network starts from a mean vertebra instead of a blob.
+        self.base = nn.Parameter(torch.zeros(c.n_levels, c.n_coarse, 3))
+        self.decoder = nn.Sequential(
+            nn.Linear(c.z_dim + cond, 512), nn.ReLU(inplace=True),
+            nn.Linear(512, 512), nn.ReLU(inplace=True),
+            nn.Linear(512, 3 * c.n_coarse))
+        self.ref_local = _mlp1d([4, 64, 128])
+        self.ref_cond = nn.Linear(cond + c.z_dim, 64)
+        self.ref_mix = _mlp1d([128 + 128 + 64, 128, 64])
+        self.up_code = nn.Parameter(torch.randn(c.up, 8) * 0.5)
+        self.ref_out = _mlp1d([64 + 8, 64, 3], last_act=False)
+
+    # ------------------------------------------------------------------ network parts
+    def _cond(self, feat: torch.Tensor, level_idx: torch.Tensor) -> torch.Tensor:
+        onehot = nn.functional.one_hot(level_idx.long(), self.config.n_levels).to(feat.dtype)
+        return torch.cat([feat, onehot], dim=1)
+
+    def decode_coarse(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        """(B, n_coarse, 3): the level's base shape deformed by the decoder."""
+        c = self.config
+        level_idx = cond[:, -c.n_levels:].argmax(dim=1)
+        return self.base[level_idx] + self.decoder(torch.cat([z, cond], dim=1)).view(
+            -1, c.n_coarse, 3)
+
+    def decode(self, z: torch.Tensor, cond: torch.Tensor,
+               partial: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(coarse (B, n_coarse, 3), fine (B, n_out, 3)) from z, condition and the partial."""
+        c = self.config
+        coarse = self.decode_coarse(z, cond)
+        obs = partial[:, : c.n_merge_input]
+        merged = torch.cat([coarse, obs], dim=1)
+        flag = torch.cat([torch.zeros_like(coarse[..., :1]), torch.ones_like(obs[..., :1])], 1)
+        x = self.ref_local(torch.cat([merged, flag], dim=2).transpose(1, 2))
+        n = x.shape[2]
+        g = x.max(dim=2, keepdim=True).values.expand(-1, -1, n)
+        h = self.ref_cond(torch.cat([cond, z], dim=1))[:, :, None].expand(-1, -1, n)
+        x = self.ref_mix(torch.cat([x, g, h], dim=1))  # (B, 64, n)
+        b = x.shape[0]
+        code = self.up_code.t()[None, :, :, None].expand(b, -1, -1, n)  # (B, 8, up, n)
+        x = x[:, :, None, :].expand(-1, -1, c.up, -1)
+        off = self.ref_out(torch.cat([x, code], dim=1).reshape(b, 72, c.up * n))
+        off = c.max_offset * torch.tanh(off).transpose(1, 2)  # (B, up*n, 3)
+        fine = merged.repeat(1, c.up, 1) + off
+        return coarse, fine
+
+    def forward(self, partial: torch.Tensor, level_idx: torch.Tensor,
+                complete: torch.Tensor | None = None, sample: bool = False) -> dict:
+        """Run the network on normalised clouds.
+
+        Args:
+            partial: (B, n_in, 3) normalised units, FPS order (first points spread out).
+            level_idx: (B,) 0..4 for L1..L5.
+            complete: (B, M, 3) truth in the same units; adds the prior path and KL terms.
+            sample: draw z from q instead of taking its mean (inference).
+
+        Returns a dict with ``coarse``, ``fine`` and, with ``complete``, ``coarse_prior``,
+        ``kl_qp`` and ``kl_p`` (per-sample KL, (B,)).
+        """
+        cond = self._cond(self.enc_partial(partial), level_idx)
+        mu_q, lv_q = self.posterior(cond)
+        out: dict[str, torch.Tensor] = {}
+        if complete is not None:
+            cond_c = self._cond(self.enc_complete(complete), level_idx)
+            mu_p, lv_p = self.prior(cond_c)
+            z_p = mu_p + torch.randn_like(mu_p) * (0.5 * lv_p).exp()
+            out["coarse_prior"] = self.decode_coarse(z_p, cond_c)
+            out["kl_qp"] = _kl(mu_q, lv_q, mu_p.detach(), lv_p.detach())
+            out["kl_p"] = _kl(mu_p, lv_p, torch.zeros_like(mu_p), torch.zeros_like(lv_p))
+        use_sample = sample or (self.training and complete is not None)
+        z = mu_q + torch.randn_like(mu_q) * (0.5 * lv_q).exp() if use_sample else mu_q
+        out["coarse"], out["fine"] = self.decode(z, cond, partial)
+        return out
+
+    @torch.no_grad()
+    def init_base(self, clouds: dict[int, list[np.ndarray]]) -> None:
+        """Set each level's base shape to the mean of complete clouds (normalised units).
+
+        ``clouds``: level index -> complete clouds (M, 3) of training pairs.
+        """
+        from completion.baselines import MeanShapeTemplate
+
+        n = self.config.n_coarse
+        for level, items in clouds.items():
+            if not items:
+                continue
+            offset = np.mean([c.mean(0) for c in items], axis=0)
+            mean = MeanShapeTemplate.fit({"x": items}, n_points=n).templates["x"] + offset
+            self.base[int(level)] = torch.as_tensor(mean[:n], dtype=self.base.dtype)
+
+    # ------------------------------------------------------------------ world-metre API
+    def _prepare(self, points_m: np.ndarray, level: str):
+        if level not in LEVELS:
+            raise ValueError(f"level must be one of {LEVELS}, got {level!r}")
+        pts = np.asarray(points_m, dtype=np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise ValueError(f"points must be an (N, 3) array of world metres, got {pts.shape}")
+        if len(pts) == 0:
+            raise ValueError(f"the partial cloud of {level} is empty: nothing to complete")
+        if not np.all(np.isfinite(pts)):
+            raise ValueError(f"the partial cloud of {level} contains NaN or infinite values")
+        norm = Normalization.from_partial(pts)
+        inp = resample(pts, self.config.n_in, warn=True)
+        return norm, norm.apply(inp).astype(np.float32), LEVELS.index(level)
+
+    def _batch(self, clouds: list[np.ndarray], levels: list[str]):
+        prepared = [self._prepare(p, lv) for p, lv in zip(clouds, levels, strict=True)]
+        dev = next(self.parameters()).device
+        x = torch.from_numpy(np.stack([p[1] for p in prepared])).to(dev)
+        idx = torch.tensor([p[2] for p in prepared], device=dev)
+        return [p[0] for p in prepared], x, idx
+
+    @torch.no_grad()
+    def complete_many(self, clouds: list[np.ndarray], levels: list[str]) -> list[np.ndarray]:
+        """Complete several vertebrae in one batch: lists of (N_i, 3) world metres."""
+        if len(clouds) != len(levels) or not clouds:
+            raise ValueError(f"need as many levels as clouds (>= 1), got {len(clouds)} clouds "
+                             f"and {len(levels)} levels")
+        was_training = self.training
+        self.eval()
+        norms, x, idx = self._batch(list(clouds), list(levels))
+        fine = self(x, idx)["fine"].cpu().numpy().astype(np.float64)
+        self.train(was_training)
+        return [n.invert(f) for n, f in zip(norms, fine, strict=True)]
+
+    def complete(self, points: np.ndarray, level: str) -> np.ndarray:
+        """(n_out, 3) completed surface, world metres, from a partial (N, 3) world metres.
+
+        Uses the posterior mean. A partial with fewer than ``config.n_in`` points is
+        resampled with a warning; an empty one raises ValueError.
+        """
+        return self.complete_many([points], [level])[0]
+
+    @torch.no_grad()
+    def sample(self, points: np.ndarray, k: int, level: str = "L3") -> np.ndarray:
+        """(k, n_out, 3) completions in world metres drawn from q(z | partial).
+
+        Point i of every draw comes from the same decoder slot, so
+        ``samples.std(axis=0)`` is a per-point spread (metres) usable as uncertainty.
+        """
+        if not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"k must be a positive integer, got {k!r}")
+        was_training = self.training
+        self.eval()
+        (norm,), x, idx = self._batch([points], [level])
+        out = self(x.expand(k, -1, -1), idx.expand(k), sample=True)["fine"]
+        self.train(was_training)
+        return norm.invert(out.cpu().numpy().astype(np.float64))
+
+    # ------------------------------------------------------------------ weights
+    def checkpoint(self, half: bool = False, **extra) -> dict:
+        """A ``torch.load(weights_only=True)``-safe dict of weights, config and ``extra``.
+
+        ``half`` stores the weights as float16 (half the file; they are loaded back as
+        float32, a relative change of about 1e-3 per weight).
+        """
+        sd = self.state_dict()
+        if half:
+            sd = {k: v.half() if v.is_floating_point() else v for k, v in sd.items()}
+        return {"state_dict": sd, "config": asdict(self.config), **extra}
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict) -> ShapeCompleter:
+        if not isinstance(ckpt, dict) or "state_dict" not in ckpt or "config" not in ckpt:
+            raise ValueError("checkpoint must be a dict with 'state_dict' and 'config'")
+        model = cls(CompleterConfig(**ckpt["config"]))
+        model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                               for k, v in ckpt["state_dict"].items()})
+        return model.eval()
+
+    @classmethod
+    def pretrained(cls, path: Path | str | None = None) -> ShapeCompleter:
+        """The shipped network (weights/completion.pt), in eval mode on the CPU."""
+        ckpt = load_weights(path or WEIGHTS_FILE, REBUILD_COMMAND)
+        try:
+            return cls.from_checkpoint(ckpt)
+        except (ValueError, RuntimeError, TypeError, KeyError) as exc:
+            from envs.io_utils import WeightsError
+
+            raise WeightsError(f"weights file {path or WEIGHTS_FILE} does not fit the network "
+                               f"({exc}); rebuild it with: {REBUILD_COMMAND}") from exc
+
+    def n_parameters(self, inference_only: bool = True) -> int:
+        """Parameter count; ``inference_only`` leaves out the training-only prior path."""
+        skip = ("enc_complete.", "prior.") if inference_only else ()
+        return sum(p.numel() for n, p in self.named_parameters() if not n.startswith(skip))
+
+
+def _kl(mu1, lv1, mu2, lv2) -> torch.Tensor:
+    """KL(N(mu1, e^lv1) || N(mu2, e^lv2)) summed over z, (B,)."""
+    return 0.5 * (lv2 - lv1 + (lv1.exp() + (mu1 - mu2) ** 2) / lv2.exp() - 1.0).sum(dim=1)
+
+
+def chamfer_loss(pred: torch.Tensor, truth: torch.Tensor, squared: bool = False,
+                 chunk: int = 1024) -> torch.Tensor:
+    """Per-sample Chamfer distance (B,) between (B, N, 3) and (B, M, 3).
+
+    ``squared=False`` is VRCNet's L1-style ``cd_p``: (mean d1 + mean d2) / 2 of plain
+    distances; ``squared=True`` is mean d1^2 + mean d2^2. Nearest neighbours are found
+    without gradient in chunks (memory O(chunk * M)); the distances to them carry it.
+    """
+    with torch.no_grad():
+        nn_pt, nn_tp = _nearest_both(pred, truth, chunk)
+    d1 = ((pred - _gather(truth, nn_pt)) ** 2).sum(-1)
+    d2 = ((truth - _gather(pred, nn_tp)) ** 2).sum(-1)
+    if squared:
+        return d1.mean(1) + d2.mean(1)
+    return 0.5 * ((d1 + 1e-12).sqrt().mean(1) + (d2 + 1e-12).sqrt().mean(1))
+
+
+def _nearest_both(a: torch.Tensor, b: torch.Tensor, chunk: int):
+    """Nearest-neighbour indices a -> b (B, N) and b -> a (B, M).
+
+    On the CPU, k-d trees (scipy) are an order of magnitude faster than dense distance
+    matrices; on an accelerator the chunked matrices are used.
+    """
+    if a.device.type == "cpu":
+        an, bn = a.detach().numpy(), b.detach().numpy()
+        ab = np.stack([cKDTree(bn[k]).query(an[k])[1] for k in range(len(an))])
+        ba = np.stack([cKDTree(an[k]).query(bn[k])[1] for k in range(len(an))])
+        return torch.from_numpy(ab).long(), torch.from_numpy(ba).long()
+    ab = torch.cat([torch.cdist(a[:, i:i + chunk], b).argmin(2)
+                    for i in range(0, a.shape[1], chunk)], dim=1)
+    ba = torch.cat([torch.cdist(b[:, i:i + chunk], a).argmin(2)
+                    for i in range(0, b.shape[1], chunk)], dim=1)
+    return ab, ba
+
+
+def _gather(pts: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    return torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))

@@ -1,0 +1,155 @@
+"""Vertebra levels of surface points (PointNet) and per-level crops for completion.
+
+``LevelClassifier.pretrained().predict(points) -> labels``: (N, 3) world metres to (N,)
+int labels, 1..5 for L1..L5 and 0 for anything else (T12, sacrum, noise).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from envs.io_utils import WEIGHTS_DIR, WeightsError, load_weights, save_weights
+from envs.labels import LUMBAR
+from perception.pointnet import PointNetSeg
+
+WEIGHTS_NAME = "level_pointnet"
+WEIGHTS_FILE = WEIGHTS_DIR / f"{WEIGHTS_NAME}.pt"
+REBUILD_COMMAND = "python -m perception.train_levels"
+OTHER = 0
+N_CLASSES = 1 + len(LUMBAR)  #: 0 other, 1..5 L1..L5
+CLASS_NAMES = ("other", *LUMBAR)
+#: Metres per network unit: a lumbar sweep spans about +-1 unit around its centroid.
+POINT_SCALE_M = 0.1
+
+
+def _as_points(points: np.ndarray) -> np.ndarray:
+    pts = np.asarray(points, dtype=np.float64)
+    if pts.ndim != 2 or pts.shape[1] != 3:
+        raise ValueError(f"points must be (N, 3) world metres, got shape {pts.shape}")
+    if not np.all(np.isfinite(pts)):
+        raise ValueError("points contain NaN or inf")
+    return pts
+
+
+def normalize_points(points: np.ndarray) -> np.ndarray:
+    """(N, 3) world metres -> (N, 3) float32 network input: centred on the centroid,
+    in units of :data:`POINT_SCALE_M`. A fixed scale keeps vertebra size as a cue."""
+    pts = _as_points(points)
+    return ((pts - pts.mean(axis=0)) / POINT_SCALE_M).astype(np.float32)
+
+
+class LevelClassifier:
+    """PointNet labelling of spine surface points into L1..L5 (1..5) and other (0).
+
+    Args:
+        model: the network (a fresh :class:`~perception.pointnet.PointNetSeg` when None).
+        device: torch device (CUDA when present, else CPU, when None).
+    """
+
+    def __init__(self, model: PointNetSeg | None = None,
+                 device: str | torch.device | None = None) -> None:
+        if device is None:
+            device = "cuda" if torch.cuda.is_available() else "cpu"
+        self.device = torch.device(device)
+        self.model = (model or PointNetSeg(n_classes=N_CLASSES)).to(self.device).eval()
+
+    @classmethod
+    def pretrained(cls, path: Path | str | None = None, **kwargs: Any) -> LevelClassifier:
+        """The shipped classifier (``weights/level_pointnet.pt``).
+
+        Raises :class:`envs.io_utils.WeightsError` naming the file and the command that
+        rebuilds it when the file is missing or corrupt.
+        """
+        path = Path(path) if path is not None else WEIGHTS_FILE
+        ckpt = load_weights(path, REBUILD_COMMAND)
+        try:
+            model = PointNetSeg(**ckpt["config"])
+            model.load_state_dict(ckpt["state_dict"])
+        except Exception as exc:  # noqa: BLE001 - any mismatch means the file is unusable
+            raise WeightsError(f"weights file {path} is corrupt ({type(exc).__name__}: {exc}); "
+                               f"rebuild it with: {REBUILD_COMMAND}") from exc
+        return cls(model, **kwargs)
+
+    def save(self, path: Path | str, **extra: Any) -> None:
+        """Write the checkpoint (config, weights, ``extra``) atomically."""
+        state = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
+        save_weights({"config": self.model.config, "state_dict": state, **extra}, path)
+
+    @torch.inference_mode()
+    def predict_proba(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world metres -> (N, 6) float32 class probabilities (other, L1..L5)."""
+        pts = _as_points(points)
+        if len(pts) == 0:
+            return np.zeros((0, N_CLASSES), dtype=np.float32)
+        self.model.eval()
+        x = torch.from_numpy(normalize_points(pts))[None].to(self.device)
+        return torch.softmax(self.model(x)[0], dim=-1).cpu().numpy()
+
+    def predict(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world metres -> (N,) int64 labels: 1..5 = L1..L5, 0 = other."""
+        proba = self.predict_proba(points)
+        return proba.argmax(axis=1).astype(np.int64)
+
+
+@dataclass(frozen=True)
+class LevelCrop:
+    """Points of one level's box, neighbours' parts included.
+
+    Attributes:
+        level: 1..5 for L1..L5.
+        indices: (M,) int64 indices into the input points of everything in the box.
+        box_min_m, box_max_m: (3,) world corners (metres) of the box.
+        n_level: how many of the indexed points carry the level's own label.
+    """
+
+    level: int
+    indices: np.ndarray
+    box_min_m: np.ndarray
+    box_max_m: np.ndarray
+    n_level: int
+
+
+def level_crops(points: np.ndarray, labels: np.ndarray, margin_m: float = 5e-3,
+                quantile: float = 0.01, min_points: int = 16) -> dict[int, LevelCrop]:
+    """Per-level crops with neighbour context, for shape completion.
+
+    The box of each level is the ``quantile``..``1 - quantile`` range of its points on
+    each world axis (so a few mislabelled points far away do not inflate it), grown
+    by ``margin_m``; every point inside, whatever its label, belongs to the crop. That
+    keeps the parts of the neighbours the completion network uses as context (the
+    paper).
+
+    Args:
+        points: (N, 3) world metres.
+        labels: (N,) ints, 1..5 for L1..L5 (others ignored).
+        margin_m: box growth in metres on every side.
+        quantile: robust box bound in [0, 0.5).
+        min_points: levels with fewer points are left out.
+
+    Returns:
+        level (1..5) -> :class:`LevelCrop`, only for levels present.
+    """
+    pts = _as_points(points)
+    labels = np.asarray(labels)
+    if labels.shape != (len(pts),):
+        raise ValueError(f"labels must be ({len(pts)},), got shape {labels.shape}")
+    if not np.isfinite(margin_m) or margin_m < 0:
+        raise ValueError(f"margin_m must be >= 0, got {margin_m}")
+    if not 0 <= quantile < 0.5:
+        raise ValueError(f"quantile must be in [0, 0.5), got {quantile}")
+    crops: dict[int, LevelCrop] = {}
+    for level in range(1, N_CLASSES):
+        own = pts[labels == level]
+        if len(own) < max(1, min_points):
+            continue
+        lo = np.quantile(own, quantile, axis=0) - margin_m
+        hi = np.quantile(own, 1 - quantile, axis=0) + margin_m
+        inside = np.nonzero(np.all((pts >= lo) & (pts <= hi), axis=1))[0]
+        crops[level] = LevelCrop(level, inside.astype(np.int64), lo, hi,
+                                 int(np.sum(labels[inside] == level)))
+    return crops

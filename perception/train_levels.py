@@ -1,0 +1,232 @@
+"""Train the vertebra-level PointNet; write weights/level_pointnet.pt.
+
+    python -m perception.train_levels [--source chain] [--steps 4000] ...
+
+Clouds come from ``perception.data``: ``chain`` runs scripted sweeps through the
+simulator, the true bone masks, compounding and surface extraction (the points the
+env's pipeline produces); ``chain_unet`` uses the shipped U-Net's masks instead;
+``raycast`` uses clean ultrasound-aware ray casts of the meshes; ``mixed`` draws
+from ``chain`` and ``raycast``; ``toy_raycast`` ray-casts toy spines (smoke runs
+only). Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
+held-out seeds start at 100000; the manifest gets held-out per-point accuracy and the
+confusion matrix on ``chain`` clouds (or the chosen source). Seeded and resumable.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from envs.io_utils import update_manifest, write_json_atomic
+from perception import data
+from perception.levels import (
+    CLASS_NAMES,
+    N_CLASSES,
+    WEIGHTS_FILE,
+    WEIGHTS_NAME,
+    LevelClassifier,
+    normalize_points,
+)
+from perception.pointnet import PointNetSeg
+from perception.training import (
+    cache_dir,
+    cached_arrays,
+    command_line,
+    load_state,
+    parse_dataclass_args,
+    save_state,
+)
+
+HELD_OUT_SEED0 = 100_000
+MODULE = "perception.train_levels"
+SOURCES = ("chain", "chain_unet", "raycast", "mixed", "toy_raycast")
+
+
+@dataclass
+class Args:
+    steps: int = 4000
+    batch: int = 8
+    lr: float = 1e-3
+    n_points: int = 4096
+    train_patients: int = 40
+    val_patients: int = 6
+    sweeps_per_pattern: int = 2
+    source: str = "chain"
+    eval_source: str = ""  # default: the training source ("chain" for "mixed")
+    seed: int = 0
+    threads: int = 0
+    max_minutes: float = float("inf")
+    ckpt_every: int = 200
+    out: Path = WEIGHTS_FILE
+    no_manifest: bool = False
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    a = parse_dataclass_args(Args, argv, __doc__.splitlines()[0])
+    if a.source not in SOURCES:
+        raise ValueError(f"--source must be one of {SOURCES}, got {a.source!r}")
+    if not a.eval_source:
+        a.eval_source = "chain" if a.source == "mixed" else a.source
+    if a.eval_source not in SOURCES or a.eval_source == "mixed":
+        raise ValueError(f"--eval-source must be one of {SOURCES[:3]}, got {a.eval_source!r}")
+    if min(a.steps, a.batch, a.n_points, a.train_patients, a.val_patients,
+           a.sweeps_per_pattern) < 1:
+        raise ValueError("--steps, --batch, --n-points, --train-patients, --val-patients and "
+                         "--sweeps-per-pattern must be >= 1")
+    return a
+
+
+def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng([seed, 3])
+    clouds, classes = [], []
+    if source in ("raycast", "toy_raycast"):
+        if source == "raycast":
+            from envs.anatomy import sample_spine
+
+            spine = sample_spine(seed)
+        else:
+            from completion.synthetic import toy_spine
+
+            spine = toy_spine(seed)
+        for _ in range(len(data.SWEEP_PATTERNS) * a.sweeps_per_pattern):
+            p, c = data.raycast_sample(spine, rng, a.n_points)
+            clouds.append(p)
+            classes.append(c)
+    else:
+        segmenter = None
+        if source == "chain_unet":
+            from perception.segmentation import BoneSegmenter
+
+            segmenter = BoneSegmenter.pretrained()
+        phantom = data.make_phantom(seed)
+        for pattern in data.SWEEP_PATTERNS:
+            for _ in range(a.sweeps_per_pattern):
+                p, c = data.chain_sample(phantom, pattern, rng, a.n_points, segmenter)
+                clouds.append(p)
+                classes.append(c)
+    sizes = np.array([len(p) for p in clouds])
+    return {"points": np.concatenate(clouds).astype(np.float32),
+            "classes": np.concatenate(classes).astype(np.int8), "sizes": sizes}
+
+
+def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The labelled clouds of one patient seed (cached outside the repo)."""
+    f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{a.sweeps_per_pattern}_"
+                                            f"{a.n_points}.npz",
+                      lambda: _make_clouds(seed, source, a))
+    bounds = np.concatenate([[0], np.cumsum(f["sizes"])])
+    return [(f["points"][s:e].astype(np.float64), f["classes"][s:e].astype(np.int64))
+            for s, e in zip(bounds[:-1], bounds[1:], strict=True) if e - s >= 64]
+
+
+def load_set(seeds: range, sources: tuple[str, ...], a: Args, desc: str):
+    out = []
+    for s in tqdm(seeds, desc=desc, unit="patient"):
+        for src in sources:
+            out += patient_clouds(s, src, a)
+    return out
+
+
+def batch_tensors(clouds, idx, n: int, rng: np.random.Generator, augment: bool):
+    xs, ys = [], []
+    for i in idx:
+        pts, cls = clouds[i]
+        if augment:
+            pts, keep = data.augment_cloud(pts, rng)
+            cls = cls[keep]
+        pick = rng.choice(len(pts), n, replace=len(pts) < n)
+        xs.append(normalize_points(pts[pick]))
+        ys.append(cls[pick])
+    return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
+
+
+def evaluate(clf: LevelClassifier, clouds) -> dict:
+    """Per-point accuracy and the confusion matrix (rows true, columns predicted)."""
+    conf = np.zeros((N_CLASSES, N_CLASSES), dtype=np.int64)
+    per_cloud = []
+    for pts, cls in clouds:
+        pred = clf.predict(pts)
+        np.add.at(conf, (cls, pred), 1)
+        per_cloud.append(float(np.mean(pred == cls)))
+    total = conf.sum()
+    recall = conf.diagonal() / np.maximum(conf.sum(axis=1), 1)
+    return {"accuracy": float(conf.trace() / max(total, 1)),
+            "accuracy_per_cloud_min": float(min(per_cloud)) if per_cloud else float("nan"),
+            "recall": dict(zip(CLASS_NAMES, recall.round(4).tolist(), strict=True)),
+            "confusion_matrix": {"classes": list(CLASS_NAMES), "rows_true_cols_pred":
+                                 conf.tolist()},
+            "clouds": len(clouds), "points": int(total)}
+
+
+def main(argv: list[str] | None = None) -> dict:
+    a = parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    sources = ("chain", "raycast") if a.source == "mixed" else (a.source,)
+    train = load_set(range(a.train_patients), sources, a, "train clouds")
+    val = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), (a.eval_source,), a,
+                   "held-out clouds")
+    if not train or not val:
+        raise RuntimeError("no usable clouds (the sweeps saw too little bone)")
+
+    model = PointNetSeg(n_classes=N_CLASSES)
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
+    sched = lambda step: a.lr * 0.5 * (1 + np.cos(np.pi * min(step, a.steps) / a.steps))
+    key = {k: str(v) for k, v in asdict(a).items()
+           if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
+                    "source", "seed")}
+    state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
+    step, extra = load_state(state_path, model, opt, rng, key)
+    train_time = float(extra.get("train_time_s", 0.0))
+    t_start = time.perf_counter()
+    losses: list[float] = []
+    bar = tqdm(total=a.steps, initial=step, desc="train PointNet", unit="step", mininterval=2.0)
+    model.train()
+    while step < a.steps:
+        if (time.perf_counter() - t_start) / 60 > a.max_minutes:
+            break
+        x, y = batch_tensors(train, rng.integers(0, len(train), a.batch), a.n_points, rng, True)
+        for g in opt.param_groups:
+            g["lr"] = sched(step)
+        loss = F.cross_entropy(model(x).reshape(-1, N_CLASSES), y.reshape(-1))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        losses.append(float(loss.detach()))
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        if step % a.ckpt_every == 0 or step == a.steps:
+            save_state(state_path, model, opt, step, rng, key,
+                       {"train_time_s": train_time + time.perf_counter() - t_start})
+    bar.close()
+    train_time += time.perf_counter() - t_start
+    clf = LevelClassifier(model.eval(), device="cpu")
+    scores = evaluate(clf, val)
+    report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,
+              "eval_source": a.eval_source, "train_seeds": [0, a.train_patients - 1],
+              "held_out_seeds": [HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients - 1],
+              "train_clouds": len(train), "steps_done": step, "steps": a.steps,
+              "train_time_s": round(train_time, 1), "torch_threads": torch.get_num_threads(),
+              "loss_first_20": float(np.mean(losses[:20])) if losses else None,
+              "loss_last_20": float(np.mean(losses[-20:])) if losses else None,
+              "held_out": scores, "config": model.config}
+    clf.save(a.out, scores={k: v for k, v in scores.items() if k != "confusion_matrix"})
+    if not a.no_manifest:
+        update_manifest(WEIGHTS_NAME, report)
+    write_json_atomic(cache_dir("levels") / f"report_{a.source}_{a.seed}.json", report)
+    print({k: report[k] for k in ("steps_done", "loss_first_20", "loss_last_20")},
+          {k: scores[k] for k in ("accuracy", "recall")})
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,228 @@
+"""Train the bone-segmentation U-Net on simulated frames; write weights/bone_unet.pt.
+
+    python -m perception.train_segmentation [--steps 6000] [--train-patients 40] ...
+
+Frames come from ``perception.data.segmentation_frames`` (freehand-like poses over
+synthetic patients and gel phantoms, true masks from the simulator), cached outside the
+repo; training seeds are 0..N-1 and held-out seeds start at 100000, so the scores in
+the manifest are on patients never seen in training. Seeded and resumable: rerunning
+the same command continues from the last checkpoint in the cache folder.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from envs.io_utils import update_manifest, write_json_atomic
+from perception import data
+from perception.segmentation import (
+    WEIGHTS_FILE,
+    WEIGHTS_NAME,
+    BoneSegmenter,
+    dice_bce_loss,
+    dice_score,
+    mean_surface_distance,
+)
+from perception.training import (
+    cache_dir,
+    cached_arrays,
+    command_line,
+    load_state,
+    parse_dataclass_args,
+    save_state,
+)
+from perception.unet import UNet
+
+HELD_OUT_SEED0 = 100_000
+MODULE = "perception.train_segmentation"
+
+
+@dataclass
+class Args:
+    steps: int = 6000
+    batch: int = 16
+    crop: int = 128  # training window (px), 0 for whole frames; inference runs on whole frames
+    lr: float = 2e-3
+    base: int = 8
+    train_patients: int = 40
+    val_patients: int = 6
+    frames_per_patient: int = 150
+    source: str = "sim"  # "sim" (the simulator) or "synthetic" (procedural toy frames)
+    seed: int = 0
+    threads: int = 0
+    max_minutes: float = float("inf")
+    ckpt_every: int = 200
+    out: Path = WEIGHTS_FILE
+    figure: Path = WEIGHTS_FILE.with_name(f"{WEIGHTS_NAME}_heldout.png")
+    no_manifest: bool = False
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    a = parse_dataclass_args(Args, argv, __doc__.splitlines()[0])
+    if a.source not in ("sim", "synthetic"):
+        raise ValueError(f"--source must be 'sim' or 'synthetic', got {a.source!r}")
+    if a.crop < 0 or a.crop % 16:
+        raise ValueError(f"--crop must be 0 or a positive multiple of 16, got {a.crop}")
+    if a.steps < 1 or a.batch < 1 or a.train_patients < 1 or a.val_patients < 1:
+        raise ValueError("--steps, --batch, --train-patients and --val-patients must be >= 1")
+    return a
+
+
+def patient_frames(seed: int, a: Args) -> tuple[np.ndarray, np.ndarray]:
+    """(images, masks) of one patient seed, from the cache when already made."""
+    def make() -> dict[str, np.ndarray]:
+        if a.source == "sim":
+            im, m = data.segmentation_frames(seed, a.frames_per_patient)
+        else:
+            im, m = data.synthetic_frames(np.random.default_rng([seed, 2]), a.frames_per_patient)
+        return {"images": im, "masks": np.packbits(m, axis=-1), "width": np.array(m.shape[-1])}
+
+    f = cached_arrays(cache_dir("segmentation") / f"{a.source}_{seed}_{a.frames_per_patient}.npz",
+                      make)
+    masks = np.unpackbits(f["masks"], axis=-1, count=int(f["width"])).astype(bool)
+    return f["images"], masks
+
+
+def load_set(seeds: range, a: Args, desc: str) -> tuple[np.ndarray, np.ndarray]:
+    ims, ms = [], []
+    for s in tqdm(seeds, desc=desc, unit="patient"):
+        im, m = patient_frames(s, a)
+        ims.append(im)
+        ms.append(m)
+    return np.concatenate(ims), np.concatenate(ms)
+
+
+def pixel_spacing_m(a: Args) -> tuple[float, float]:
+    """(row, column) pixel size in metres of the simulator's probe image."""
+    if a.source == "synthetic":
+        return (5e-4, 5e-4)
+    from envs.ultrasound import CurvilinearProbe
+
+    T = np.asarray(CurvilinearProbe().T_probe_image)
+    return (float(np.linalg.norm(T[:3, 1])), float(np.linalg.norm(T[:3, 0])))
+
+
+def evaluate(seg: BoneSegmenter, images: np.ndarray, masks: np.ndarray,
+             spacing: tuple[float, float]) -> dict[str, float]:
+    """Dice (pooled over frames, and mean per frame with bone) and mean surface distance."""
+    pred = seg.predict(images)
+    with_bone = masks.reshape(len(masks), -1).any(axis=1)
+    per = [dice_score(p, t) for p, t in zip(pred[with_bone], masks[with_bone], strict=True)]
+    msd = [mean_surface_distance(p, t, spacing) for p, t in
+           zip(pred[with_bone], masks[with_bone], strict=True)]
+    msd_f = np.asarray(msd)
+    return {"dice_pooled": dice_score(pred, masks),
+            "dice_mean_per_frame": float(np.mean(per)) if per else float("nan"),
+            "msd_mm_median": float(np.median(msd_f) * 1e3) if len(msd_f) else float("nan"),
+            "msd_mm_mean_finite": float(np.mean(msd_f[np.isfinite(msd_f)]) * 1e3)
+            if np.isfinite(msd_f).any() else float("nan"),
+            "frames_missed_entirely": int(np.sum(~np.isfinite(msd_f))),
+            "frames": int(len(images)), "frames_with_bone": int(with_bone.sum())}
+
+
+def save_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.ndarray) -> None:
+    """A PNG grid: one column per frame; rows frame, prediction, truth."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs.io_utils import atomic_path
+
+    n = len(images)
+    fig, axes = plt.subplots(3, n, figsize=(2.2 * n, 6.6), squeeze=False)
+    for j in range(n):
+        for i, (img, title) in enumerate(((images[j], "frame"), (pred[j], "U-Net"),
+                                          (truth[j], "truth"))):
+            axes[i, j].imshow(img, cmap="gray", interpolation="nearest")
+            axes[i, j].set_axis_off()
+            if j == 0:
+                axes[i, j].set_title(title, loc="left", fontsize=9)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=80)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    a = parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    torch.manual_seed(a.seed)
+    rng = np.random.default_rng(a.seed)
+    train_x, train_y = load_set(range(a.train_patients), a, "train frames")
+    val_x, val_y = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
+                            "held-out frames")
+    multiple = 2**4
+    h, w = train_x.shape[1:]
+    if h % multiple or w % multiple:
+        ph, pw = (-h) % multiple, (-w) % multiple
+        train_x = np.pad(train_x, ((0, 0), (0, ph), (0, pw)))
+        train_y = np.pad(train_y, ((0, 0), (0, ph), (0, pw)))
+
+    model = UNet(base=a.base)
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
+    sched = lambda step: a.lr * 0.5 * (1 + np.cos(np.pi * min(step, a.steps) / a.steps))
+    key = {k: str(v) for k, v in asdict(a).items()
+           if k in ("batch", "crop", "lr", "base", "train_patients", "frames_per_patient", "source",
+                    "seed", "steps")}
+    state_path = cache_dir("segmentation") / f"state_{a.source}_{a.seed}.pt"
+    step, extra = load_state(state_path, model, opt, rng, key)
+    train_time = float(extra.get("train_time_s", 0.0))
+    t_start = time.perf_counter()
+    bar = tqdm(total=a.steps, initial=step, desc="train U-Net", unit="step", mininterval=2.0)
+    losses: list[float] = []
+    model.train()
+    while step < a.steps:
+        if (time.perf_counter() - t_start) / 60 > a.max_minutes:
+            break
+        idx = rng.integers(0, len(train_x), a.batch)
+        x, y = data.augment_frames(train_x[idx], train_y[idx], rng)
+        if a.crop:
+            x, y = data.random_crops(x, y, a.crop, rng)
+        x = torch.from_numpy(x).float().div_(255)[:, None]
+        y = torch.from_numpy(y).float()[:, None]
+        for g in opt.param_groups:
+            g["lr"] = sched(step)
+        loss = dice_bce_loss(model(x), y)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        losses.append(float(loss.detach()))
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        if step % a.ckpt_every == 0 or step == a.steps:
+            save_state(state_path, model, opt, step, rng, key,
+                       {"train_time_s": train_time + time.perf_counter() - t_start})
+    bar.close()
+    train_time += time.perf_counter() - t_start
+    seg = BoneSegmenter(model.eval(), device="cpu")
+    scores = evaluate(seg, val_x, val_y, pixel_spacing_m(a))
+    pick = np.linspace(0, len(val_x) - 1, 8).astype(int)
+    save_figure(a.figure, val_x[pick], seg.predict(val_x[pick]), val_y[pick])
+    report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,
+              "train_seeds": [0, a.train_patients - 1],
+              "held_out_seeds": [HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients - 1],
+              "frames_train": int(len(train_x)), "steps_done": step, "steps": a.steps,
+              "train_time_s": round(train_time, 1), "torch_threads": torch.get_num_threads(),
+              "loss_first_20": float(np.mean(losses[:20])) if losses else None,
+              "loss_last_20": float(np.mean(losses[-20:])) if losses else None,
+              "held_out": scores, "figure": str(a.figure.name),
+              "config": model.config}
+    seg.save(a.out, scores=scores)
+    if not a.no_manifest:
+        update_manifest(WEIGHTS_NAME, report)
+    write_json_atomic(cache_dir("segmentation") / f"report_{a.source}_{a.seed}.json", report)
+    print({k: report[k] for k in ("steps_done", "loss_first_20", "loss_last_20", "held_out")})
+    return report
+
+
+if __name__ == "__main__":
+    main()

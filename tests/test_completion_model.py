@@ -1,0 +1,219 @@
+"""ShapeCompleter: shapes, world-metre API, bad input, sampling, learning, weights."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from completion import metrics as M
+from completion.model import CompleterConfig, ShapeCompleter, chamfer_loss
+from completion.train import loss_terms
+from envs.io_utils import WeightsError, save_weights
+
+SMALL = CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2, feat=64, z_dim=16)
+
+
+@pytest.fixture
+def model():
+    torch.manual_seed(0)
+    return ShapeCompleter(SMALL).eval()
+
+
+def _partial(n=400, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3)) * [0.03, 0.015, 0.005]
+    return p + [0.0, 0.04, 0.15]
+
+
+def test_forward_shapes(model):
+    x = torch.randn(3, SMALL.n_in, 3) * 0.2
+    lv = torch.tensor([0, 2, 4])
+    out = model(x, lv, complete=torch.randn(3, 100, 3) * 0.2)
+    assert out["coarse"].shape == (3, SMALL.n_coarse, 3)
+    assert out["fine"].shape == (3, SMALL.n_out, 3)
+    assert out["coarse_prior"].shape == (3, SMALL.n_coarse, 3)
+    assert out["kl_qp"].shape == (3,) and torch.all(out["kl_qp"] >= 0)
+
+
+def test_complete_world_metres(model):
+    p = _partial()
+    out = model.complete(p, "L3")
+    assert out.shape == (SMALL.n_out, 3)
+    norm = M.Normalization.from_partial(p)
+    # Offsets and decoder outputs are bounded in units, so the output stays near the input.
+    assert np.abs(out - norm.center_m).max() < 3 / norm.scale_per_m
+    # Refined observed points keep their detail: half the merged set starts on the input.
+    many = model.complete_many([p, p + [0.0, -0.04, 0.0]], ["L2", "L3"])
+    assert np.allclose(many[1].mean(0) - many[0].mean(0), [0.0, -0.04, 0.0], atol=0.01)
+
+
+def test_bad_input(model):
+    with pytest.warns(UserWarning, match="fewer"):
+        out = model.complete(_partial(n=50), "L1")
+    assert out.shape == (SMALL.n_out, 3)
+    with pytest.raises(ValueError, match="empty"):
+        model.complete(np.zeros((0, 3)), "L1")
+    with pytest.raises(ValueError, match="L7"):
+        model.complete(_partial(), "L7")
+    with pytest.raises(ValueError, match="NaN"):
+        model.complete(np.full((300, 3), np.nan), "L1")
+    with pytest.raises(ValueError, match="k must"):
+        model.sample(_partial(), 0)
+
+
+def test_sample_spread(model):
+    s = model.sample(_partial(), 4, "L4")
+    assert s.shape == (4, SMALL.n_out, 3)
+    spread = s.std(axis=0)
+    assert np.all(np.isfinite(spread)) and spread.max() > 0
+
+
+def test_chamfer_loss_matches_metric():
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(1, 300, 3)), rng.normal(size=(1, 200, 3))
+    ta, tb = torch.from_numpy(a).float(), torch.from_numpy(b).float()
+    got = float(chamfer_loss(ta, tb, squared=True)[0]) * 1e4
+    assert got == pytest.approx(M.chamfer(a[0], b[0]), rel=1e-4)
+    assert float(chamfer_loss(ta, ta)[0]) < 1e-5
+
+
+@pytest.fixture
+def one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.mark.slow
+def test_training_lowers_loss(one_thread):
+    torch.manual_seed(0)
+    model = ShapeCompleter(SMALL).train()
+    rng = np.random.default_rng(0)
+    sphere = rng.normal(size=(4, 300, 3))
+    sphere *= 0.3 / np.linalg.norm(sphere, axis=2, keepdims=True)
+    truth = torch.from_numpy(sphere).float()
+    partial = truth[:, : SMALL.n_in].clone()
+    partial[..., 2] = partial[..., 2].abs()  # only the upper half is seen
+    level = torch.tensor([0, 1, 2, 3])
+    opt = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(30):
+        terms = loss_terms(model, partial, truth, level, kl_weight=1e-3)
+        opt.zero_grad()
+        terms["loss"].backward()
+        opt.step()
+        losses.append(float(terms["cd_fine"].detach()))
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
+
+
+def test_weights_round_trip(tmp_path, model):
+    path = tmp_path / "completion.pt"
+    save_weights(model.checkpoint(meta={"note": "test"}), path)
+    loaded = ShapeCompleter.pretrained(path)
+    p = _partial()
+    assert np.allclose(loaded.complete(p, "L2"), model.complete(p, "L2"), atol=1e-6)
+    assert loaded.n_parameters() < loaded.n_parameters(inference_only=False)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(WeightsError, match="rebuild"):
+        ShapeCompleter.pretrained(bad)
+    with pytest.raises(WeightsError, match="missing"):
+        ShapeCompleter.pretrained(tmp_path / "none.pt")
+
+
+def test_template_baseline_beats_misplaced_template():
+    from completion.baselines import MeanShapeTemplate, partial_as_prediction
+    from completion.partial import raycast_partials, sample_complete
+    from completion.synthetic import toy_spine
+
+    spines = [toy_spine(s) for s in (1000, 1001, 1002)]
+    tpl = MeanShapeTemplate.fit({"L3": [sample_complete(s.meshes["L3"], 1024, seed=0)
+                                        for s in spines]})
+    assert tpl.templates["L3"].shape == (1024, 3)
+    test = toy_spine(5)
+    truth = sample_complete(test.meshes["L3"], 1024, seed=1)
+    partial = raycast_partials(test.meshes, ["L3"], np.random.default_rng(0))["L3"]
+    fitted = tpl.fit_to(partial, "L3")
+    # The fitted template covers the whole vertebra: far better recall than the partial.
+    assert M.chamfer_mm(fitted, truth) < M.chamfer_mm(partial_as_prediction(partial), truth)
+    assert M.chamfer_mm(fitted, truth) < 5.0
+    with pytest.raises(ValueError, match="L1"):
+        tpl.fit_to(partial, "L1")
+
+
+def test_finetune_and_evaluate_rows(tmp_path, monkeypatch, one_thread):
+    from completion.dataset import PairDataset, make_pairs
+    from completion.evaluate import evaluate_dataset, markdown_table, summarize
+    from completion.refine import finetune_patient
+    from completion.synthetic import toy_spine
+
+    spine = toy_spine(7)
+    pairs = make_pairs(spine.meshes, spine.landmarks, np.random.default_rng(0), views=1,
+                       n_in=SMALL.n_in, n_truth=512, levels=("L2", "L3"))
+    assert pairs["partial"].shape[1:] == (SMALL.n_in, 3) and set(pairs["level"]) == {1, 2}
+    torch.manual_seed(0)
+    model = ShapeCompleter(SMALL).eval()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    refined = finetune_patient(model, None, epochs=2, pairs=pairs, lr=1e-3, batch=2)
+    assert all(torch.equal(before[k], v) for k, v in model.state_dict().items())
+    assert any(not torch.equal(before[k], v) for k, v in refined.state_dict().items())
+    rows = evaluate_dataset(refined, PairDataset.from_arrays(pairs), None, emd_points=128)
+    assert {r["method"] for r in rows} == {"network", "partial"}
+    assert all(np.isfinite(r["cd"]) and 0 <= r["f1"] <= 1 for r in rows)
+    assert "arch_cd" in rows[0]
+    table = markdown_table(summarize(rows), methods=("network", "partial"))
+    assert "| L2 |" in table and "| mean |" in table
+    with pytest.raises(ValueError):
+        finetune_patient(model, "/nonexistent.nii.gz", epochs=1)
+
+
+def test_pair_cache_outside_repo(tmp_path, monkeypatch):
+    from completion import dataset as D
+
+    monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path))
+    assert D.cache_dir() == tmp_path / "completion"
+    a = D.load_or_make(1000, views=1, source="toy", n_in=256, n_truth=512)
+    files = list((tmp_path / "completion").rglob("1000.npz"))
+    assert len(files) == 1
+    b = D.load_or_make(1000, views=1, source="toy", n_in=256, n_truth=512)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    ds = D.PairDataset([1000], views=1, source="toy", n_in=256, n_truth=512, truth_points=100)
+    partial, complete, level = ds[0]
+    assert partial.shape == (256, 3) and complete.shape == (100, 3) and 0 <= int(level) < 5
+    # Back in world metres, the partial sits on the spine near the L3 origin.
+    assert np.abs(ds.world(0, "partial")).max() < 0.3
+    with pytest.raises(ValueError):
+        D.spine_for_seed(1, source="ct")
+
+
+def test_init_base_sets_mean_shape():
+    torch.manual_seed(0)
+    model = ShapeCompleter(SMALL)
+    rng = np.random.default_rng(0)
+    shape = rng.normal(size=(200, 3)) * [0.3, 0.2, 0.1] + [0.0, 0.0, -0.2]
+    model.init_base({2: [shape, shape + 0.01]})
+    base = model.base[2].detach().numpy()
+    assert base.shape == (SMALL.n_coarse, 3)
+    assert np.allclose(base.mean(0), shape.mean(0) + 0.005, atol=0.05)
+    assert torch.all(model.base[0] == 0)
+
+
+@pytest.mark.slow
+def test_train_cli_writes_best_and_resumes(tmp_path, monkeypatch, one_thread):
+    from completion import train
+
+    monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
+    common = ["--source", "toy", "--train-spines", "1", "--val-spines", "1", "--views", "1",
+              "--batch", "4", "--threads", "1", "--run-dir", str(tmp_path / "run"),
+              "--out", str(tmp_path / "completion.pt"), "--no-manifest"]
+    meta = train.main(["--epochs", "1", *common])
+    assert meta["epochs_run"] == 1 and meta["params_inference"] > 0
+    assert (tmp_path / "run" / "last.pt").exists() and (tmp_path / "run" / "tb").is_dir()
+    meta2 = train.main(["--epochs", "2", *common])  # resumes from last.pt
+    assert meta2["epochs_run"] == 2
+    model = ShapeCompleter.pretrained(tmp_path / "completion.pt")
+    assert model.complete(_partial(n=3000), "L3").shape == (model.config.n_out, 3)
+    with pytest.raises(ValueError, match="epochs"):
+        train.parse(["--epochs", "0"])

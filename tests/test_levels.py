@@ -1,0 +1,191 @@
+"""PointNet levels, per-level crops, and the labelled-cloud data chain."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from envs import labels as lab
+from envs.io_utils import WeightsError
+from envs.phantom import Phantom
+from perception import data
+from perception.levels import (
+    REBUILD_COMMAND,
+    WEIGHTS_FILE,
+    LevelClassifier,
+    level_crops,
+    normalize_points,
+)
+from perception.pointnet import PointNetSeg
+
+SP = 1e-3  # phantom voxel (m)
+Y_CENTRES = {"L1": 0.05, "L2": 0.025, "L3": 0.0, "L4": -0.025, "L5": -0.05}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def block_phantom() -> Phantom:
+    """Skin at z = 0.17 m over muscle; one bone block per level along y, sacrum below."""
+    nx, ny, nz = 100, 180, 190
+    origin = np.array([-0.05, -0.09, 0.0])
+    labels = np.zeros((nx, ny, nz), np.uint8)
+    z = origin[2] + SP * np.arange(nz)
+    y = origin[1] + SP * np.arange(ny)
+    x = origin[0] + SP * np.arange(nx)
+    labels[:, :, z < 0.17] = lab.MUSCLE
+    labels[:, :, (z >= 0.165) & (z < 0.17)] = lab.FAT
+    labels[:, :, (z >= 0.168) & (z < 0.17)] = lab.SKIN
+    for name, yc in Y_CENTRES.items():
+        sy = np.abs(y - yc) < 0.009
+        sx = np.abs(x) < 0.02 + 0.002 * int(name[1])
+        top = 0.135 + 0.003 * np.cos(40 * x)  # a bumpy posterior surface
+        block = (sx[:, None, None] & sy[None, :, None]
+                 & (z[None, None, :] < top[:, None, None]) & (z[None, None, :] > 0.11))
+        labels[block] = lab.LEVEL_LABELS[name]
+    sacrum = (np.abs(x)[:, None, None] < 0.03) & (y < -0.07)[None, :, None] & \
+        ((z > 0.1) & (z < 0.13))[None, None, :]
+    labels[sacrum] = lab.SACRUM
+    return Phantom(labels, SP, origin, kind="phantom")
+
+
+def test_pointnet_is_per_point_and_order_equivariant():
+    net = PointNetSeg(n_classes=6).eval()
+    x = torch.randn(2, 300, 3)
+    perm = torch.randperm(300)
+    with torch.no_grad():
+        a = net(x)
+        b = net(x[:, perm])
+    assert a.shape == (2, 300, 6)
+    torch.testing.assert_close(a[:, perm], b, atol=1e-5, rtol=1e-5)
+    assert sum(p.numel() for p in net.parameters()) * 4 < 4e6
+
+
+def test_classifier_predict_and_bad_input():
+    clf = LevelClassifier(device="cpu")
+    pts = np.random.default_rng(0).normal(0, 0.03, (500, 3)) + [0, 0, 0.12]
+    lab_ = clf.predict(pts)
+    assert lab_.shape == (500,) and lab_.dtype == np.int64
+    assert lab_.min() >= 0 and lab_.max() <= 5
+    assert clf.predict(np.zeros((0, 3))).shape == (0,)
+    with pytest.raises(ValueError, match="NaN"):
+        clf.predict(np.full((4, 3), np.nan))
+    with pytest.raises(ValueError, match=r"\(N, 3\)"):
+        clf.predict(pts[:, :2])
+    # Translation does not change the input the network sees.
+    np.testing.assert_allclose(normalize_points(pts), normalize_points(pts + [0.3, -0.1, 0.02]),
+                               atol=1e-5)
+
+
+def test_weights_roundtrip_and_errors(tmp_path):
+    clf = LevelClassifier(device="cpu")
+    path = tmp_path / "lv.pt"
+    clf.save(path)
+    pts = np.random.default_rng(1).normal(0, 0.03, (256, 3))
+    back = LevelClassifier.pretrained(path, device="cpu")
+    np.testing.assert_allclose(back.predict_proba(pts), clf.predict_proba(pts), atol=1e-6)
+    with pytest.raises(WeightsError, match="missing.pt") as err:
+        LevelClassifier.pretrained(tmp_path / "missing.pt")
+    assert REBUILD_COMMAND in str(err.value)
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(WeightsError, match=REBUILD_COMMAND):
+        LevelClassifier.pretrained(bad)
+    if WEIGHTS_FILE.exists():
+        assert LevelClassifier.pretrained(device="cpu").predict(pts).shape == (256,)
+    else:
+        with pytest.raises(WeightsError, match=REBUILD_COMMAND):
+            LevelClassifier.pretrained()
+
+
+def test_level_crops_keep_neighbour_context():
+    rng = np.random.default_rng(0)
+    pts, labels = [], []
+    for k, yc in enumerate(Y_CENTRES.values(), start=1):
+        p = rng.uniform([-0.02, yc - 0.0125, 0.12], [0.02, yc + 0.0125, 0.14], (400, 3))
+        pts.append(p)
+        labels.append(np.full(400, k))
+    pts, labels = np.concatenate(pts), np.concatenate(labels)
+    crops = level_crops(pts, labels, margin_m=0.005, quantile=0.0)
+    assert sorted(crops) == [1, 2, 3, 4, 5]
+    c3 = crops[3]
+    assert c3.n_level == 400
+    own = set(np.nonzero(labels == 3)[0].tolist())
+    idx = set(c3.indices.tolist())
+    assert own <= idx
+    neighbours = labels[c3.indices]
+    assert set(np.unique(neighbours).tolist()) == {2, 3, 4}  # parts of both neighbours
+    inside = np.all((pts[c3.indices] >= c3.box_min_m) & (pts[c3.indices] <= c3.box_max_m), 1)
+    assert inside.all()
+    assert c3.box_max_m[1] - c3.box_min_m[1] == pytest.approx(0.025 + 0.01, abs=1e-3)
+    # A level with too few points is left out; bad input is named.
+    labels2 = labels.copy()
+    labels2[labels2 == 5] = 0
+    assert 5 not in level_crops(pts, labels2)
+    with pytest.raises(ValueError, match="labels"):
+        level_crops(pts, labels[:-1])
+    with pytest.raises(ValueError, match="margin_m"):
+        level_crops(pts, labels, margin_m=-1.0)
+
+
+def test_point_classes_from_phantom_labels():
+    ph = block_phantom()
+    x0 = 0.0
+    on_l2 = [x0, Y_CENTRES["L2"], 0.1365]  # just above the block's top surface
+    on_s = [0.0, -0.08, 0.1305]
+    far = [0.0, 0.0, 0.16]
+    cls = data.point_classes(ph, np.array([on_l2, on_s, far]))
+    assert cls.tolist() == [2, 0, 0]
+
+
+def test_sweep_and_freehand_poses_sit_on_the_skin():
+    ph = block_phantom()
+    rng = np.random.default_rng(0)
+    for pattern in data.SWEEP_PATTERNS:
+        T = data.sweep_poses(ph, pattern, rng)
+        R = T[:, :3, :3]
+        np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape),
+                                   atol=1e-9)
+        assert np.all(np.linalg.det(R) > 0)
+        assert np.all(T[:, 2, 2] < -0.9)  # beam points down into the back
+        assert np.all(np.abs(T[:, 2, 3] - 0.168) < 0.004)  # face on the skin, pressed in
+        assert np.all(np.abs(T[:, 0, 0]) > 0.9)  # array transverse
+    xs = data.sweep_poses(ph, "zigzag", rng)[:, 0, 3]
+    assert xs.min() < -0.02 and xs.max() > 0.02
+    F = data.freehand_poses(ph, rng, 200)
+    assert F.shape == (200, 4, 4)
+    tilt = np.arccos(-F[:, 2, 2])
+    assert tilt.max() <= 0.35 + 1e-9 and tilt.std() > 0.05
+    with pytest.raises(ValueError, match="pattern"):
+        data.sweep_poses(ph, "spiral", rng)
+
+
+def test_augment_cloud_is_a_rigid_pose_change_plus_jitter():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(0, 0.03, (1000, 3))
+    out, keep = data.augment_cloud(pts, rng, jitter_m=0.0, drop_frac=0.0)
+    assert len(keep) == 1000
+    d_in = np.linalg.norm(pts[keep][:10, None] - pts[keep][None, :10], axis=-1)
+    d_out = np.linalg.norm(out[:10, None] - out[None, :10], axis=-1)
+    np.testing.assert_allclose(d_in, d_out, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_full_chain_on_a_block_phantom():
+    """Simulated sweep -> true masks -> compounding -> points: labelled, on the bone."""
+    pytest.importorskip("envs.ultrasound")
+    ph = block_phantom()
+    pts, cls = data.chain_sample(ph, "linear", np.random.default_rng(0), n_points=1024)
+    assert len(pts) == 1024
+    assert set(np.unique(cls).tolist()) >= {1, 2, 3, 4, 5}
+    assert np.mean(cls > 0) > 0.8  # most points lie on a lumbar block
+    # Points sit on the blocks' top surfaces (within the voxel and mask thickness).
+    top = 0.135 + 0.003 * np.cos(40 * pts[:, 0])
+    on_top = cls > 0
+    assert np.median(np.abs(pts[on_top, 2] - top[on_top])) < 2e-3
