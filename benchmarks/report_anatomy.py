@@ -1,0 +1,114 @@
+"""Population morphometry of the procedural spines: ``python -m benchmarks.report_anatomy``.
+
+For seeds 0..N-1: measures every lumbar level on the meshes (envs.morphometry),
+checks the geometry (watertight, one component, no two bones intersecting, positive
+disc gaps) and the patient phantom's skin-to-lamina depth at L3; prints a Markdown
+table against FACTS.md and writes ``<out>/report_anatomy.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import manifold3d as m3
+import numpy as np
+
+from benchmarks._common import DEFAULT_OUT, write_report
+from envs.anatomy import sample_spine
+from envs.labels import LUMBAR
+from envs.morphometry import MEASURES, REFERENCE, disc_gaps_mm, measure_spine
+from envs.phantom import Phantom
+
+
+def _manifold(mesh):
+    return m3.Manifold(m3.Mesh(vert_properties=np.asarray(mesh.vertices, np.float32),
+                               tri_verts=np.asarray(mesh.faces, np.uint32)))
+
+
+def geometry_problems(spine) -> list[str]:
+    """Watertight / one component / no overlap / disc gap problems of one spine."""
+    bad = []
+    for n, m in spine.meshes.items():
+        if not m.is_watertight:
+            bad.append(f"{n} not watertight")
+        if m.body_count != 1:
+            bad.append(f"{n} not one component")
+    names = spine.levels
+    mans = {n: _manifold(spine.meshes[n]) for n in names}
+    for a, b in zip(names[:-1], names[1:], strict=True):
+        if (mans[a] ^ mans[b]).volume() > 0 or mans[a].min_gap(mans[b], 1e-3) < 0.5e-3:
+            bad.append(f"{a}/{b} intersect or touch")
+    for k, g in disc_gaps_mm(spine).items():
+        if not (np.isfinite(g) and g > 0):
+            bad.append(f"disc {k} gap {g}")
+    return bad
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=100)
+    p.add_argument("--spacing-mm", type=float, default=0.5, help="spine meshing lattice")
+    p.add_argument("--phantom-spacing-mm", type=float, default=1.0)
+    p.add_argument("--out", type=Path, default=DEFAULT_OUT)
+    a = p.parse_args()
+    vals = {lev: {m: [] for m in MEASURES} for lev in LUMBAR}
+    problems: dict[int, list[str]] = {}
+    depth = []
+    lordosis = []
+    t0 = time.perf_counter()
+    for seed in range(a.seeds):
+        spine = sample_spine(seed, spacing_m=a.spacing_mm * 1e-3)
+        for lev, d in measure_spine(spine).items():
+            for m in MEASURES:
+                vals[lev][m].append(d[m])
+        bad = geometry_problems(spine)
+        ph = Phantom.from_spine(spine, kind="patient", spacing_m=a.phantom_spacing_mm * 1e-3)
+        depth.append(ph.skin_to_lamina_m("L3") * 1e3)
+        if not 32.0 <= depth[-1] <= 60.0:
+            bad.append(f"skin-to-lamina {depth[-1]:.1f} mm")
+        lordosis.append(spine.params["lordosis_deg"])
+        if bad:
+            problems[seed] = bad
+    table = {}
+    n_out_mean = n_out_range = 0
+    lines = ["| level | measure | FACTS mean (mm) | population mean +- SD | min - max | "
+             "mean error | samples outside mean +- 3 SD |", "|---|---|---|---|---|---|---|"]
+    for i, lev in enumerate(LUMBAR):
+        for m in MEASURES:
+            x = np.asarray(vals[lev][m], dtype=float)
+            ref, sd = REFERENCE[m][0][i], REFERENCE[m][1]
+            err = (np.nanmean(x) - ref) / ref
+            out = int(np.sum(~np.isfinite(x) | (np.abs(x - ref) > 3 * sd)))
+            n_out_mean += abs(err) > 0.15
+            n_out_range += out
+            table[f"{lev}/{m}"] = {"ref_mm": ref, "mean_mm": float(np.nanmean(x)),
+                                   "sd_mm": float(np.nanstd(x)), "min_mm": float(np.nanmin(x)),
+                                   "max_mm": float(np.nanmax(x)), "mean_error": float(err),
+                                   "outside_3sd": out}
+            lines.append(f"| {lev} | {m} | {ref:.1f} | {np.nanmean(x):.1f} +- "
+                         f"{np.nanstd(x):.1f} | {np.nanmin(x):.1f} - {np.nanmax(x):.1f} | "
+                         f"{100 * err:+.1f} % | {out} |")
+    figures = {
+        "seeds": a.seeds, "spacing_mm": a.spacing_mm, "morphometry": table,
+        "means_off_by_more_than_15pct": int(n_out_mean),
+        "samples_outside_3sd": int(n_out_range),
+        "spines_with_geometry_problems": len(problems), "problems": problems,
+        "skin_to_lamina_L3_mm": {"mean": float(np.mean(depth)), "min": float(np.min(depth)),
+                                 "max": float(np.max(depth))},
+        "lordosis_deg": {"mean": float(np.mean(lordosis)), "sd": float(np.std(lordosis)),
+                         "min": float(np.min(lordosis)), "max": float(np.max(lordosis))},
+        "seconds": time.perf_counter() - t0,
+    }
+    path = write_report("report_anatomy", figures, a.out)
+    print("\n".join(lines))
+    print(f"\nmeans off by > 15 %: {n_out_mean}; samples outside mean +- 3 SD: {n_out_range}; "
+          f"spines with geometry problems: {len(problems)} {problems if problems else ''}")
+    print(f"skin-to-lamina at L3: {figures['skin_to_lamina_L3_mm']}; lordosis L1-S1 (deg): "
+          f"{figures['lordosis_deg']}")
+    print(f"wrote {path} in {figures['seconds']:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
