@@ -13,9 +13,7 @@ centre (metres) and scale (units per metre) are stored to go back to the world.
 
 from __future__ import annotations
 
-import os
 import warnings
-from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,7 +21,7 @@ from torch.utils.data import Dataset
 
 from completion.metrics import Normalization
 from completion.partial import raycast_partials, resample, sample_complete
-from envs.io_utils import atomic_path
+from envs.io_utils import atomic_path, cache_dir
 
 LEVELS = ("L1", "L2", "L3", "L4", "L5")
 TRAIN_SEED0 = 1000
@@ -35,12 +33,6 @@ CACHE_VERSION = 1
 #: 1 mm builds a spine several times faster than the 0.5 mm default; 4096-point samples
 #: of the two meshes of one vertebra are 0.9 mm RMS Chamfer apart (mostly sampling).
 DATA_SPACING_M = 1e-3
-
-
-def cache_dir() -> Path:
-    """``$ROBOUS_CACHE/completion`` or ``~/.cache/robous/completion``."""
-    root = os.environ.get("ROBOUS_CACHE") or Path.home() / ".cache" / "robous"
-    return Path(root) / "completion"
 
 
 def spine_source() -> str:
@@ -129,7 +121,8 @@ def load_or_make(seed: int, views: int = 2, source: str = "auto", n_in: int = 20
     """The cached pairs of spine ``seed`` (made and cached on first use)."""
     src = spine_source() if source == "auto" else source
     tag = f"{src}{DATA_SPACING_M * 1e3:g}mm" if src == "anatomy" else src
-    path = cache_dir() / f"v{CACHE_VERSION}_{tag}_v{views}_{n_in}_{n_truth}" / f"{seed}.npz"
+    folder = cache_dir("completion") / f"v{CACHE_VERSION}_{tag}_v{views}_{n_in}_{n_truth}"
+    path = folder / f"{seed}.npz"
     if path.exists():
         try:
             with np.load(path) as f:

@@ -21,9 +21,9 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from completion.dataset import TRAIN_SEED0, VAL_SEEDS, PairDataset, cache_dir, spine_source
+from completion.dataset import TRAIN_SEED0, VAL_SEEDS, PairDataset, spine_source
 from completion.model import WEIGHTS_FILE, CompleterConfig, ShapeCompleter, chamfer_loss
-from envs.io_utils import WEIGHTS_DIR, save_weights, update_manifest
+from envs.io_utils import WEIGHTS_DIR, cache_dir, save_weights, update_manifest
 
 
 @dataclass
@@ -40,7 +40,7 @@ class TrainArgs:
     threads: int = 2
     max_minutes: float = 0.0
     source: str = "auto"
-    run_dir: Path = cache_dir().parent / "runs" / "completion"
+    run_dir: Path = cache_dir("runs") / "completion"
     out: Path = WEIGHTS_FILE
     fresh: bool = False
     manifest: bool = True

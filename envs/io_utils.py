@@ -19,6 +19,20 @@ WEIGHTS_DIR = Path(__file__).resolve().parent.parent / "weights"
 MANIFEST = WEIGHTS_DIR / "manifest.json"
 
 
+#: Version of what the generators (anatomy, phantom, ultrasound) produce. Bump it when
+#: their output changes, so cached training data of an older version is never reused.
+DATA_VERSION = 1
+
+
+def cache_dir(sub: str) -> Path:
+    """``$ROBOUS_CACHE/data-v<DATA_VERSION>/<sub>`` (default root ``~/.cache/robous``).
+
+    Generated training data and resumable training state live here, outside the repo.
+    """
+    root = Path(os.environ.get("ROBOUS_CACHE") or Path.home() / ".cache" / "robous")
+    return root / f"data-v{DATA_VERSION}" / sub
+
+
 class WeightsError(RuntimeError):
     """A shipped checkpoint is missing or corrupt."""
 

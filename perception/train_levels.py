@@ -23,7 +23,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from envs.io_utils import update_manifest, write_json_atomic
+from envs.io_utils import cache_dir, update_manifest, write_json_atomic
 from perception import data
 from perception.levels import (
     CLASS_NAMES,
@@ -35,7 +35,6 @@ from perception.levels import (
 )
 from perception.pointnet import PointNetSeg
 from perception.training import (
-    cache_dir,
     cached_arrays,
     command_line,
     load_state,

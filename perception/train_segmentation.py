@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs.io_utils import update_manifest, write_json_atomic
+from envs.io_utils import cache_dir, update_manifest, write_json_atomic
 from perception import data
 from perception.segmentation import (
     WEIGHTS_FILE,
@@ -30,7 +30,6 @@ from perception.segmentation import (
     mean_surface_distance,
 )
 from perception.training import (
-    cache_dir,
     cached_arrays,
     command_line,
     load_state,

@@ -3,7 +3,6 @@ resumable training state, and the manifest entry."""
 
 from __future__ import annotations
 
-import os
 import shlex
 import sys
 from collections.abc import Callable
@@ -14,14 +13,6 @@ import numpy as np
 import torch
 
 from envs.io_utils import atomic_path, save_weights
-
-
-def cache_dir(sub: str) -> Path:
-    """``$ROBOUS_CACHE/<sub>`` (default ``~/.cache/robous/<sub>``), outside the repo."""
-    root = Path(os.environ.get("ROBOUS_CACHE", Path.home() / ".cache" / "robous"))
-    path = root / sub
-    path.mkdir(parents=True, exist_ok=True)
-    return path
 
 
 def cached_arrays(path: Path, make: Callable[[], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:

@@ -173,9 +173,11 @@ def test_pair_cache_outside_repo(tmp_path, monkeypatch):
     from completion import dataset as D
 
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path))
-    assert D.cache_dir() == tmp_path / "completion"
+    from envs.io_utils import cache_dir
+
+    assert cache_dir("completion").is_relative_to(tmp_path)
     a = D.load_or_make(1000, views=1, source="toy", n_in=256, n_truth=512)
-    files = list((tmp_path / "completion").rglob("1000.npz"))
+    files = list(cache_dir("completion").rglob("1000.npz"))
     assert len(files) == 1
     b = D.load_or_make(1000, views=1, source="toy", n_in=256, n_truth=512)
     assert all(np.array_equal(a[k], b[k]) for k in a)
