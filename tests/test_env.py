@@ -1,0 +1,382 @@
+"""LumbarSweepEnv: Gymnasium and stable-baselines3 checks, determinism, scripted scans,
+bad input, rendering, vectorised envs and a short PPO run.
+
+The trained weights do not ship yet, so every env gets freshly initialised (seeded)
+networks injected; patients are built at the coarsest spacing the builders allow.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+
+import gymnasium
+import numpy as np
+import pytest
+import torch
+
+import envs
+from envs.io_utils import WeightsError
+from envs.patients import SyntheticPatients
+from envs.robot import Trajectory
+from envs.spine_sweep import VECTOR_FIELDS, LumbarSweepEnv, trajectory_to_actions
+
+#: Settings that keep one env step short: small segments and clouds, few frames.
+FAST = dict(max_steps=6, max_step_m=0.03, speed_m_s=0.04, frame_spacing_m=4e-3,
+            n_surface_points=512, uncertainty_samples=2, map_shape=(36, 36), emd_points=64,
+            render_size=64)
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _source() -> SyntheticPatients:
+    return SyntheticPatients([0], spacing_m=2e-3, mesh_spacing_m=2e-3)
+
+
+def _components(perception: str) -> dict:
+    from completion.model import CompleterConfig, ShapeCompleter
+    from perception.levels import LevelClassifier
+    from perception.pointnet import PointNetSeg
+    from perception.segmentation import BoneSegmenter
+    from perception.unet import UNet
+
+    torch.manual_seed(0)
+    out = {"completer": ShapeCompleter(CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64,
+                                                       up=2, feat=64, z_dim=16)).eval()}
+    if perception == "learned":
+        out["segmenter"] = BoneSegmenter(UNet(base=4), device="cpu")
+        out["level_classifier"] = LevelClassifier(PointNetSeg(n_classes=6), device="cpu")
+    return out
+
+
+def make_kwargs(perception: str = "oracle", **extra) -> dict:
+    return {"patients": _source(), "perception": perception, **FAST, **_components(perception),
+            **extra}
+
+
+@pytest.fixture(scope="module")
+def oracle_env():
+    env = LumbarSweepEnv(**make_kwargs("oracle"))
+    yield env
+    env.close()
+
+
+def _no_warnings(record) -> list[str]:
+    return [f"{w.category.__name__}: {w.message}" for w in record]
+
+
+# ---------------------------------------------------------------------- registration
+def test_import_registers_and_stays_light():
+    assert envs.ENV_ID in gymnasium.registry
+    code = ("import sys, envs, gymnasium; assert 'RoboUS/LumbarSweep-v0' in gymnasium.registry; "
+            "print('torch' in sys.modules, 'mujoco' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["False", "False"]
+
+
+# ---------------------------------------------------------------------- API checks
+@pytest.mark.parametrize("perception", ["oracle", pytest.param("learned", marks=pytest.mark.slow)])
+def test_gymnasium_check_env_without_warnings(perception):
+    from gymnasium.utils.env_checker import check_env
+
+    env = gymnasium.make(envs.ENV_ID, **make_kwargs(perception))
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped)
+    env.close()
+    assert _no_warnings(record) == []
+
+
+def test_sb3_check_env_without_warnings(oracle_env):
+    from stable_baselines3.common.env_checker import check_env
+
+    with warnings.catch_warnings(record=True) as record:
+        warnings.simplefilter("always")
+        check_env(oracle_env, warn=True)
+    assert _no_warnings(record) == []
+
+
+def _rollout(env, seed: int, actions: np.ndarray):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    rewards = []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(a)
+        out.append(obs)
+        rewards.append(r)
+        if term or trunc:
+            break
+    return out, rewards, info
+
+
+@pytest.mark.parametrize("perception", ["oracle", "learned"])
+def test_same_seed_and_actions_give_same_observations(perception):
+    actions = np.array([[0.0, -1.0, -1.0, -1.0], [0.6, 0.2, 1.0, -1.0], [-0.5, -0.8, -1.0, -1.0]],
+                       dtype=np.float32)
+    env_a = LumbarSweepEnv(**make_kwargs(perception))
+    env_b = LumbarSweepEnv(**make_kwargs(perception))
+    obs_a, rew_a, info_a = _rollout(env_a, 7, actions)
+    obs_b, rew_b, info_b = _rollout(env_b, 7, actions)
+    assert rew_a == rew_b
+    for oa, ob in zip(obs_a, obs_b, strict=True):
+        np.testing.assert_array_equal(oa["maps"], ob["maps"])
+        np.testing.assert_array_equal(oa["vector"], ob["vector"])
+    assert info_a["levels"] == info_b["levels"]
+    assert info_a["frames"] > 0 and np.any(obs_a[-1]["maps"][0] == 255)
+    env_a.close()
+    env_b.close()
+
+
+# ---------------------------------------------------------------------- scripted scans
+def test_trajectory_maps_exactly_to_actions():
+    traj = Trajectory(np.array([[-0.03, 0.08, 0.0], [-0.03, -0.07, 0.0], [0.04, -0.07, 0.0]]),
+                      ("transverse", "sagittal"))
+    acts = trajectory_to_actions(traj, max_step_m=0.04)
+    assert acts.dtype == np.float32 and np.all(np.abs(acts) <= 1)
+    assert acts[-1, 3] > 0 and np.all(acts[:-1, 3] < 0)
+    pos = traj.points_m[0, :2] + np.cumsum(acts[:-1, :2].astype(np.float64) * 0.04, axis=0)
+    np.testing.assert_allclose(pos[-1], traj.points_m[-1, :2], atol=1e-6)
+    assert np.all(np.abs(acts[:-1, :2]) <= 1.0)
+    assert len(acts) - 1 == 4 + 2  # 150 mm in 4 pieces, 70 mm in 2
+    assert np.all(acts[:4, 2] < 0) and np.all(acts[4:6, 2] > 0)
+
+
+def test_scripted_linear_scan_reports_every_level(oracle_env):
+    oracle_env.reset(seed=1, options={"protocol": "linear"})
+    start = oracle_env.start_xy.copy()
+    actions = oracle_env.scripted_actions()
+    oracle_env.max_steps = len(actions) + 1
+    try:
+        total, info = 0.0, None
+        for a in actions:
+            _, r, term, trunc, info = oracle_env.step(a)
+            total += r
+            if term or trunc:
+                break
+    finally:
+        oracle_env.max_steps = FAST["max_steps"]
+    assert info["end_reason"] == "stop"
+    np.testing.assert_allclose(info["probe_xy_m"], oracle_env.end_xy, atol=1e-6)
+    assert info["path_m"] == pytest.approx(float(np.linalg.norm(oracle_env.end_xy - start)),
+                                           rel=1e-6)
+    seen = [lv for lv, m in info["levels"].items() if m["seen"]]
+    assert len(seen) >= 3, info["levels"]
+    for lv in seen:
+        m = info["levels"][lv]
+        assert np.isfinite([m["cd"], m["emd"], m["f1"], m["cd_mm"]]).all() and m["n_points"] > 0
+    assert 0 < info["quality"] <= 1
+    assert total == pytest.approx(info["quality"] - oracle_env.path_cost_per_m * info["path_m"])
+    assert info["episode_force_max_n"] <= oracle_env.force_limit_n
+
+
+# ---------------------------------------------------------------------- bad input
+def test_bad_actions(oracle_env):
+    oracle_env.reset(seed=0)
+    with pytest.raises(ValueError, match="finite"):
+        oracle_env.step(np.array([np.nan, 0, 0, -1], dtype=np.float32))
+    with pytest.raises(ValueError, match="shape"):
+        oracle_env.step(np.zeros(3, dtype=np.float32))
+
+
+def test_out_of_range_actions_are_clipped(oracle_env):
+    oracle_env.reset(seed=3)
+    big = oracle_env.step(np.array([0.0, -7.0, -3.0, -2.0]))
+    oracle_env.reset(seed=3)
+    unit = oracle_env.step(np.array([0.0, -1.0, -1.0, -1.0]))
+    np.testing.assert_array_equal(big[0]["vector"], unit[0]["vector"])
+    assert big[1] == unit[1]
+
+
+def test_leaving_the_region_terminates(oracle_env):
+    oracle_env.reset(seed=0)
+    done, info = False, None
+    for _ in range(FAST["max_steps"]):
+        _, _, term, trunc, info = oracle_env.step(np.array([-1.0, 0.0, -1.0, -1.0]))
+        if term or trunc:
+            done = term
+            break
+    assert done and info["end_reason"] == "left_region"
+    lo, _ = oracle_env.patient.region_m
+    assert info["probe_xy_m"][0] == pytest.approx(lo[0])
+    with pytest.raises(RuntimeError, match="reset"):
+        oracle_env.step(np.zeros(4, dtype=np.float32))
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="perception"):
+        LumbarSweepEnv(perception="perfect", **_components("oracle"))
+    with pytest.raises(ValueError, match="max_step_m"):
+        LumbarSweepEnv(perception="oracle", max_step_m=float("nan"), **_components("oracle"))
+    with pytest.raises(ValueError, match="map_shape"):
+        LumbarSweepEnv(perception="oracle", map_shape=(8, 8), **_components("oracle"))
+    with pytest.raises(ValueError, match="protocol"):
+        env = LumbarSweepEnv(**make_kwargs("oracle"))
+        env.reset(seed=0, options={"protocol": "spiral"})
+
+
+def test_missing_weights_error_names_the_remedy(monkeypatch, tmp_path):
+    monkeypatch.setattr("completion.model.WEIGHTS_FILE", tmp_path / "completion.pt")
+    with pytest.raises(WeightsError, match="completer=") as exc:
+        LumbarSweepEnv(perception="oracle")
+    assert "completion.pt" in str(exc.value) and "python -m completion.train" in str(exc.value)
+
+
+# ---------------------------------------------------------------------- robustness, render
+@pytest.mark.slow
+@pytest.mark.parametrize("perception", ["oracle", "learned"])
+def test_random_actions_stay_finite_and_in_force_limits(perception):
+    env = LumbarSweepEnv(**make_kwargs(perception))
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    for _ in range(12):
+        obs, r, term, trunc, info = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and np.isfinite(r)
+        assert info["episode_force_max_n"] <= env.force_limit_n
+        if term or trunc:
+            env.reset()
+    env.close()
+
+
+def test_render_shows_bmode_and_scene():
+    env = LumbarSweepEnv(**make_kwargs("oracle", render_mode="rgb_array"))
+    env.reset(seed=0)
+    before = env.render()
+    env.step(np.array([0.0, -1.0, -1.0, -1.0], dtype=np.float32))
+    after = env.render()
+    env.close()
+    assert before.shape == after.shape == (64, 128, 3) and after.dtype == np.uint8
+    assert before[:, :64].max() == 0 and after[:, :64].max() > 0  # a B-mode appeared
+    assert after[:, 64:].std() > 1  # the 3D view draws something
+
+
+@pytest.mark.slow
+def test_record_video_writes_a_file(tmp_path):
+    pytest.importorskip("moviepy")
+    from gymnasium.wrappers import RecordVideo
+
+    env = RecordVideo(gymnasium.make(envs.ENV_ID, **make_kwargs("oracle", render_mode="rgb_array")),
+                      video_folder=str(tmp_path / "videos"), episode_trigger=lambda ep: True,
+                      disable_logger=True)
+    env.reset(seed=0)
+    for a in ([0.0, -1.0, -1.0, -1.0], [0.0, 0.0, 0.0, 1.0]):
+        env.step(np.array(a, dtype=np.float32))
+    env.close()
+    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 0
+
+
+def test_observation_layout(oracle_env):
+    obs, info = oracle_env.reset(seed=0)
+    assert obs["vector"].shape == (len(VECTOR_FIELDS),)
+    assert obs["maps"].shape == (4, 36, 36) and obs["maps"].max() == 0
+    assert info["frames"] == 0 and not any(m["seen"] for m in info["levels"].values())
+
+
+# ---------------------------------------------------------------------- vector env, PPO
+@pytest.mark.slow
+def test_async_make_vec_runs():
+    vec = gymnasium.make_vec(envs.ENV_ID, num_envs=2, vectorization_mode="async",
+                             **make_kwargs("oracle"))
+    try:
+        obs, _ = vec.reset(seed=0)
+        assert obs["maps"].shape == (2, 4, 36, 36)
+        for _ in range(2):
+            obs, r, term, trunc, _ = vec.step(np.tile([0.0, -1.0, -1.0, -1.0], (2, 1))
+                                              .astype(np.float32))
+        assert np.isfinite(r).all() and obs["vector"].shape == (2, len(VECTOR_FIELDS))
+    finally:
+        vec.close()
+
+
+@pytest.mark.slow
+def test_ppo_learns_for_256_steps():
+    from stable_baselines3 import PPO
+
+    env = LumbarSweepEnv(**make_kwargs("oracle", uncertainty_samples=0, max_step_m=0.015,
+                                       frame_spacing_m=5e-3, n_surface_points=256))
+    model = PPO("MultiInputPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0,
+                device="cpu", verbose=0)
+    before = [p.detach().clone() for p in model.policy.parameters()]
+    model.learn(total_timesteps=256)
+    assert model.num_timesteps >= 256
+    assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(),
+                                                     strict=True))
+    env.close()
+
+
+# ---------------------------------------------------------------------- maps, sources
+def test_scan_maps_cells_and_encoding():
+    from envs.env_maps import ScanMaps
+
+    maps = ScanMaps(np.array([[-0.05, -0.1], [0.05, 0.1]]), (40, 20), z_ref_m=0.2)
+    row, col, inside = maps.cells(np.array([[-0.049, 0.099], [0.049, -0.099], [0.2, 0.0]]))
+    assert inside.tolist() == [True, True, False]
+    assert (row[0], col[0]) == (0, 0) and (row[1], col[1]) == (39, 19)  # row 0 is cranial
+    centres = maps.cell_centres()
+    r, c, _ = maps.cells(centres.reshape(-1, 2))
+    assert np.array_equal(r.reshape(40, 20), np.repeat(np.arange(40)[:, None], 20, 1))
+    # Topmost point per cell wins; deeper means a larger code; 0 where nothing is.
+    maps.set_surface(np.array([[0.0, 0.0, 0.17], [0.0, 0.0, 0.14], [0.02, 0.05, 0.08]]))
+    r, c, _ = maps.cells(np.array([[0.0, 0.0], [0.02, 0.05]]))
+    shallow, deep = int(maps.maps[1, r[0], c[0]]), int(maps.maps[1, r[1], c[1]])
+    assert shallow == round(1 + 254 * 0.03 / 0.12) and deep == 255
+    assert np.count_nonzero(maps.maps[1]) == 2
+    maps.set_completion(np.array([[0.0, 0.0, 0.15]]), np.array([0.01]))
+    assert maps.maps[3, r[0], c[0]] == 255 and maps.maps[2, r[0], c[0]] > 0
+    with pytest.raises(ValueError, match="spread_m"):
+        maps.set_completion(np.zeros((2, 3)), np.zeros(3))
+    with pytest.raises(ValueError, match="region_m"):
+        ScanMaps(np.array([[0.0, 0.0], [0.0, 1.0]]), (40, 20), 0.2)
+
+
+def test_trajectory_to_actions_bad_input():
+    with pytest.raises(ValueError, match="Trajectory"):
+        trajectory_to_actions(np.zeros((2, 3)))
+    traj = Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, 0.01, 0.0]]), ("transverse",))
+    with pytest.raises(ValueError, match="max_step_m"):
+        trajectory_to_actions(traj, max_step_m=0.0)
+
+
+def test_patient_sources_validate():
+    from envs.patients import NiftiPatients, make_source
+
+    with pytest.raises(ValueError, match="seeds"):
+        SyntheticPatients([])
+    with pytest.raises(ValueError, match="spacing_m"):
+        SyntheticPatients([0], spacing_m=0.01)
+    with pytest.raises(ValueError, match="does not exist"):
+        NiftiPatients(["/nonexistent/spine.nii.gz"])
+    with pytest.raises(ValueError, match="patients must be"):
+        make_source(42)
+    with pytest.raises(ValueError, match="unknown patient"):
+        _source().get("seed-99")
+
+
+@pytest.mark.slow
+def test_nifti_and_gel_phantom_patients(tmp_path):
+    from envs.anatomy import sample_spine
+    from envs.patients import GelPhantom, NiftiPatients, clear_cache
+    from envs.phantom import Phantom
+
+    spine = sample_spine(2, spacing_m=2e-3)
+    Phantom.from_spine(spine, spacing_m=2e-3).to_nifti(tmp_path / "spine.nii.gz",
+                                                       bones_only=True)
+    for source in (NiftiPatients([tmp_path / "spine.nii.gz"], spacing_m=2e-3),
+                   GelPhantom(seed=2, spacing_m=2e-3, mesh_spacing_m=2e-3)):
+        env = LumbarSweepEnv(**{**make_kwargs("oracle"), "patients": source})
+        obs, info = env.reset(seed=0)
+        assert env.observation_space.contains(obs)
+        lo, hi = env.patient.region_m
+        assert np.all(lo < 0) and np.all(hi > 0)  # around the L3 body centre
+        _, _, _, _, info = env.step(np.array([0.0, -1.0, -1.0, -1.0], dtype=np.float32))
+        assert info["frames_step"] > 0
+        env.close()
+    assert env.patient.phantom.kind == "phantom"
+    clear_cache()
