@@ -29,7 +29,7 @@ from torch import nn
 
 from completion.metrics import Normalization
 from completion.partial import resample
-from envs.io_utils import WEIGHTS_DIR, load_weights
+from envs.io_utils import WEIGHTS_DIR, load_network
 
 LEVELS = ("L1", "L2", "L3", "L4", "L5")
 WEIGHTS_FILE = WEIGHTS_DIR / "completion.pt"
@@ -275,14 +275,8 @@ class ShapeCompleter(nn.Module):
     @classmethod
     def pretrained(cls, path: Path | str | None = None) -> ShapeCompleter:
         """The shipped network (weights/completion.pt), in eval mode on the CPU."""
-        ckpt = load_weights(path or WEIGHTS_FILE, REBUILD_COMMAND)
-        try:
-            return cls.from_checkpoint(ckpt)
-        except (ValueError, RuntimeError, TypeError, KeyError) as exc:
-            from envs.io_utils import WeightsError
-
-            raise WeightsError(f"weights file {path or WEIGHTS_FILE} does not fit the network "
-                               f"({exc}); rebuild it with: {REBUILD_COMMAND}") from exc
+        model, _ = load_network(path or WEIGHTS_FILE, cls.from_checkpoint, REBUILD_COMMAND)
+        return model
 
     def n_parameters(self, inference_only: bool = True) -> int:
         """Parameter count; ``inference_only`` leaves out the training-only prior path."""

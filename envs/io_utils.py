@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable
 from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
@@ -99,8 +100,32 @@ def load_weights(path: Path | str, rebuild_command: str, map_location: str = "cp
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any unpickling failure means a corrupt file
-        first_line = (str(exc).strip().splitlines() or [""])[0][:200]
-        raise WeightsError(
-            f"weights file {path} is corrupt ({type(exc).__name__}: {first_line}); "
-            f"rebuild it with: {rebuild_command}"
-        ) from exc
+        raise _corrupt(path, exc, rebuild_command) from exc
+
+
+def load_network(path: Path | str, build: Callable[[dict], Any], rebuild_command: str) -> tuple:
+    """Load a shipped checkpoint and build its network with ``build(checkpoint)``.
+
+    Returns ``(network, checkpoint)``. A missing or unreadable file, or one whose
+    contents do not fit the network, raises :class:`WeightsError` naming the file and
+    the command that rebuilds it.
+    """
+    ckpt = load_weights(path, rebuild_command)
+    try:
+        return build(ckpt), ckpt
+    except Exception as exc:  # noqa: BLE001 - any mismatch means the file is unusable
+        raise _corrupt(path, exc, rebuild_command) from exc
+
+
+def module_from_checkpoint(cls: Callable[..., Any], ckpt: dict) -> Any:
+    """``cls(**ckpt["config"])`` with ``ckpt["state_dict"]`` loaded (float32 weights)."""
+    model = cls(**ckpt["config"])
+    model.load_state_dict({k: v.float() if v.is_floating_point() else v
+                           for k, v in ckpt["state_dict"].items()})
+    return model
+
+
+def _corrupt(path: Path | str, exc: BaseException, rebuild_command: str) -> WeightsError:
+    first_line = (str(exc).strip().splitlines() or [""])[0][:200]
+    return WeightsError(f"weights file {path} is corrupt or does not fit the network "
+                        f"({type(exc).__name__}: {first_line}); rebuild it with: {rebuild_command}")

@@ -7,13 +7,14 @@ int labels, 1..5 for L1..L5 and 0 for anything else (T12, sacrum, noise).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from envs.io_utils import WEIGHTS_DIR, WeightsError, load_weights, save_weights
+from envs.io_utils import WEIGHTS_DIR, load_network, module_from_checkpoint, save_weights
 from envs.labels import LUMBAR
 from perception.pointnet import PointNetSeg
 
@@ -66,13 +67,8 @@ class LevelClassifier:
         rebuilds it when the file is missing or corrupt.
         """
         path = Path(path) if path is not None else WEIGHTS_FILE
-        ckpt = load_weights(path, REBUILD_COMMAND)
-        try:
-            model = PointNetSeg(**ckpt["config"])
-            model.load_state_dict(ckpt["state_dict"])
-        except Exception as exc:  # noqa: BLE001 - any mismatch means the file is unusable
-            raise WeightsError(f"weights file {path} is corrupt ({type(exc).__name__}: {exc}); "
-                               f"rebuild it with: {REBUILD_COMMAND}") from exc
+        model, _ = load_network(path, partial(module_from_checkpoint, PointNetSeg),
+                                REBUILD_COMMAND)
         return cls(model, **kwargs)
 
     def save(self, path: Path | str, **extra: Any) -> None:

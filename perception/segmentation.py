@@ -6,6 +6,7 @@ depth, columns = lateral) to (N, H, W) bool bone masks.
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from scipy import ndimage
 
-from envs.io_utils import WEIGHTS_DIR, WeightsError, load_weights, save_weights
+from envs.io_utils import WEIGHTS_DIR, load_network, module_from_checkpoint, save_weights
 from perception.unet import UNet
 
 WEIGHTS_NAME = "bone_unet"
@@ -72,14 +73,8 @@ class BoneSegmenter:
         rebuilds it when the file is missing or corrupt.
         """
         path = Path(path) if path is not None else WEIGHTS_FILE
-        ckpt = load_weights(path, REBUILD_COMMAND)
-        try:
-            model = UNet(**ckpt["config"])
-            model.load_state_dict(ckpt["state_dict"])
-            threshold = float(ckpt.get("threshold", 0.5))
-        except Exception as exc:  # noqa: BLE001 - any mismatch means the file is unusable
-            raise WeightsError(f"weights file {path} is corrupt ({type(exc).__name__}: {exc}); "
-                               f"rebuild it with: {REBUILD_COMMAND}") from exc
+        model, ckpt = load_network(path, partial(module_from_checkpoint, UNet), REBUILD_COMMAND)
+        threshold = float(ckpt.get("threshold", 0.5))
         kwargs.setdefault("threshold", threshold)
         return cls(model, **kwargs)
 
