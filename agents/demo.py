@@ -1,0 +1,443 @@
+"""The whole demo: scan (Linear), complete, replay with overlay, navigate to targets.
+
+``python -m agents.demo --out DIR [--completion network|truth|untrained]
+[--perception learned|oracle] [--spawn] [--patients SEED,SEED]``
+
+On the default gel phantom (:class:`envs.patients.GelPhantom`) the robot sweeps the
+paper's Linear protocol from the operator's two points; the frames are segmented,
+compounded, turned into surface points, split into levels and each level is
+completed. The robot then repeats the trajectory while the completed vertebrae are
+drawn on the live B-mode (one colour per level) and shown in 3D (partial red,
+completion blue, truth green); finally it brings the probe to ten clinical targets
+whose positions come from the completed shapes (atlas landmarks) and reports how far
+each true target is from the image centre line.
+
+Written to ``DIR``: ``replay.mp4`` (B-mode with overlay beside the 3D view) and
+``video_frame.png`` (one of its frames), ``overlay_*.png``, ``view3d.png``,
+``qualitative.png`` (the paper's figure style),
+``scan.rrd`` (rerun), ``navigation.json`` / ``navigation.md`` (the table) and
+``summary.json`` (every figure measured).
+
+``--completion network`` (default) uses ``ShapeCompleter.pretrained()``; when its
+weights are missing the demo stops and says so. ``--completion truth`` puts the true
+surfaces in place of the completion: a check of the pipeline's geometry only, labelled
+as such in every output. ``--patients`` runs scan, completion and navigation on
+held-out synthetic patients (soft tissue) instead and writes their table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from envs.io_utils import atomic_path, write_json_atomic
+
+COMPLETIONS = ("network", "truth", "untrained")
+PERCEPTIONS = ("learned", "oracle")
+#: Atlas spine whose landmarks are carried onto the completed shapes (not a patient).
+ATLAS_SEED = 7
+PANEL_PX = 360
+
+
+@dataclass
+class Scan:
+    """The first pass: frames, partial clouds and completed shapes (world metres)."""
+
+    record: object  # agents.replay.ScanRecord
+    n_frames: int
+    n_surface_points: int
+    seconds: dict
+
+
+def _patient(seed: int | None, kind: str):
+    from envs.patients import GelPhantom, SyntheticPatients
+
+    src = GelPhantom(seed=0) if kind == "phantom" else SyntheticPatients([seed], kind="patient")
+    return src.get(src.keys()[0])
+
+
+def load_completer(which: str):
+    """The completion network: shipped weights, or a fresh untrained one."""
+    from completion.model import ShapeCompleter
+
+    if which == "untrained":
+        return ShapeCompleter().eval()
+    return ShapeCompleter.pretrained()
+
+
+def scan_and_complete(patient, completion: str = "network", perception: str = "learned",
+                      speed_m_s: float = 0.02, frame_rate_hz: float = 20.0,
+                      completer=None, seed: int = 0) -> Scan:
+    """Sweep the Linear protocol over ``patient`` and complete every level seen.
+
+    Args:
+        patient: an :class:`envs.patients.Patient`.
+        completion: ``"network"`` / ``"untrained"`` (run ``completer``), or ``"truth"``
+            (the true surfaces stand in: a pipeline check, never a result).
+        perception: ``"learned"`` (U-Net + PointNet) or ``"oracle"`` (true masks and
+            levels).
+        completer: object with ``complete_many(clouds, levels)``; loaded when None.
+    """
+    from agents.replay import ScanRecord, physical_probe_poses
+    from agents.scripted import linear, operator_points
+    from envs.ultrasound import simulate_bmode
+    from perception.compounding import Compounder
+    from perception.levels import level_crops
+    from perception.surface import extract_surface_points
+
+    if completion not in COMPLETIONS:
+        raise ValueError(f"completion must be one of {COMPLETIONS}, got {completion!r}")
+    if perception not in PERCEPTIONS:
+        raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
+    t = {}
+    t0 = time.perf_counter()
+    sim = patient.robot
+    start, end = operator_points(patient.spine, "linear", rng=seed)
+    lo, hi = sim.heightmap.bounds_xy
+    # The operator keeps the points on the scanned surface (the phantom's top may end
+    # short of the sacral crest).
+    start[:2] = np.clip(start[:2], lo + 0.01, hi - 0.01)
+    end[:2] = np.clip(end[:2], lo + 0.01, hi - 0.01)
+    traj = linear(start, end)
+    sweep = sim.follow(traj, speed_m_s=speed_m_s, frame_rate_hz=frame_rate_hz)
+    t["robot"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    res = simulate_bmode(patient.phantom, physical_probe_poses(sim, sweep), seed=seed,
+                         device="cpu")
+    keep = res.in_contact
+    t["bmode"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if perception == "learned":
+        from perception.segmentation import BoneSegmenter
+
+        masks = BoneSegmenter.pretrained(device="cpu").predict(res.images[keep])
+    else:
+        masks = res.bone_masks[keep]
+    spacing = speed_m_s / frame_rate_hz
+    comp = Compounder(spacing_m=5e-4, slice_thickness_m=max(spacing, 5e-4))
+    comp.add(np.asarray(masks), sweep.T_world_image[keep])
+    pts = extract_surface_points(comp, n=4096)
+    if perception == "learned":
+        from perception.levels import LevelClassifier
+
+        labels = LevelClassifier.pretrained(device="cpu").predict(pts)
+    else:
+        labels = patient.nearest_levels(pts)
+    crops = level_crops(pts, labels)
+    partial = {f"L{k}": pts[c.indices] for k, c in sorted(crops.items())}
+    t["perception"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    if completion == "truth":
+        shapes = {lv: patient.truth_m[lv] for lv in partial if lv in patient.truth_m}
+        source = "truth (pipeline check: the true surfaces, not a completion)"
+    else:
+        completer = completer if completer is not None else load_completer(completion)
+        levels = list(partial)
+        done = completer.complete_many([partial[lv] for lv in levels], levels) if levels else []
+        shapes = dict(zip(levels, done, strict=True))
+        source = ("network (weights/completion.pt)" if completion == "network"
+                  else "untrained network (random weights)")
+    t["completion"] = time.perf_counter() - t0
+    record = ScanRecord(trajectory=traj, shapes=shapes, partial=partial,
+                        completion_source=source, speed_m_s=speed_m_s,
+                        frame_rate_hz=frame_rate_hz, sweep=sweep)
+    return Scan(record, int(sweep.n_frames), int(len(pts)), t)
+
+
+def overlay_shapes(record, patient) -> dict:
+    """The meshes drawn on the live frames: the true meshes when the record holds the
+    truth, else closed surfaces through the completed clouds."""
+    from envs.overlay import cloud_to_mesh
+
+    if record.completion_source.startswith("truth"):
+        return {lv: patient.spine.meshes[lv] for lv in record.shapes}
+    return {lv: cloud_to_mesh(p) for lv, p in record.shapes.items()}
+
+
+def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.ndarray]]:
+    """``(name, planned (3,), true (3,))`` per target: planned from the completed
+    shapes (atlas landmarks; the true landmarks for a truth record), true from the
+    patient's spine."""
+    from envs.navigation import target_point, transfer_landmarks
+
+    truth_lm = patient.spine.landmarks
+    if record.completion_source.startswith("truth"):
+        planned_lm = truth_lm
+    else:
+        planned_lm = transfer_landmarks(record.shapes, [_atlas()])
+    out = []
+    for spec in targets:
+        try:
+            out.append((spec, target_point(spec, planned_lm), target_point(spec, truth_lm)))
+        except ValueError as exc:  # a level the scan did not complete
+            print(f"  target {spec!r} skipped: {exc}")
+    return out
+
+
+@functools.lru_cache(maxsize=1)
+def _atlas():
+    from envs.anatomy import sample_spine
+    from envs.navigation import atlas_from_spine
+
+    return atlas_from_spine(sample_spine(ATLAS_SEED, spacing_m=1e-3))
+
+
+def navigate_all(patient, planned, start_m: np.ndarray) -> list:
+    """Move to every planned target in turn (each move starts where the last ended)."""
+    from envs.navigation import navigate
+
+    results, here = [], np.asarray(start_m, dtype=np.float64)
+    for name, p, truth in planned:
+        r = navigate(patient.robot, p, here, true_target_m=truth, name=name)
+        results.append(r)
+        here = r.T_world_probe[:3, 3]
+    return results
+
+
+def navigation_table(results, title: str) -> str:
+    """Markdown table of navigation results (mm)."""
+    lines = [f"### {title}", "", "| target | planned error (mm) | true error (mm) | depth (mm) "
+             "| force (N) |", "|---|---|---|---|---|"]
+    for r in results:
+        row = r.row()
+        true = "n/a" if row["true_error_mm"] is None else f"{row['true_error_mm']:.2f}"
+        lines.append(f"| {row['target']} | {row['planned_error_mm']:.2f} | {true} | "
+                     f"{row['depth_mm']:.1f} | {row['force_n']:.2f} |")
+    if results:
+        pe = np.array([r.planned_error_m for r in results]) * 1e3
+        te = np.array([r.true_error_m for r in results if r.true_error_m is not None]) * 1e3
+        true = f"{np.median(te):.2f} / {te.max():.2f}" if len(te) else "n/a"
+        lines.append(f"| **median / max** | {np.median(pe):.2f} / {pe.max():.2f} | {true} | | |")
+    return "\n".join(lines) + "\n"
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    import imageio.v2 as imageio
+
+    with atomic_path(path) as tmp:
+        imageio.imwrite(tmp, img, format="png")
+
+
+def _label(img: np.ndarray, text: str) -> np.ndarray:
+    """Burn a short caption into the top-left corner (matplotlib's text rasteriser;
+    slow, so captions are drawn once per figure, not per video frame)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    h, w = img.shape[:2]
+    fig = plt.figure(figsize=(w / 100, h / 100), dpi=100)
+    fig.figimage(img, 0, 0)
+    fig.text(0.01, 0.99, text, color="white", fontsize=7, va="top", ha="left",
+             bbox=dict(facecolor="black", alpha=0.5, pad=1, linewidth=0))
+    fig.canvas.draw()
+    out = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
+    plt.close(fig)
+    return out
+
+
+def _upscale(rgb: np.ndarray, size: int) -> np.ndarray:
+    h, w = rgb.shape[:2]
+    rows = np.minimum((np.arange(size) * h) // size, h - 1)
+    cols = np.minimum((np.arange(size) * w) // size, w - 1)
+    return rgb[rows][:, cols]
+
+
+def run_demo(out: Path, completion: str = "network", perception: str = "learned",
+             spawn: bool = False, render_every: int = 8) -> dict:
+    """The demo on the gel phantom; returns the summary written to ``summary.json``."""
+    from agents.record import ScanRecording, verify_rrd
+    from agents.render3d import (
+        COMPLETION_RGBA,
+        PARTIAL_RGBA,
+        TRUTH_RGBA,
+        SceneRenderer,
+        qualitative_figure,
+    )
+    from agents.replay import overlay_echo_distances_m, replay
+    from envs.navigation import DEFAULT_TARGETS
+    from envs.overlay import Overlay
+    from envs.robot_video import write_video
+    from envs.ultrasound import CurvilinearProbe
+
+    out.mkdir(parents=True, exist_ok=True)
+    summary: dict = {"patient": "gel phantom (GelPhantom seed 0)", "protocol": "linear",
+                     "perception": perception}
+    print("building the gel phantom ...")
+    patient = _patient(None, "phantom")
+    print("scan (Linear) and completion ...")
+    scan = scan_and_complete(patient, completion, perception)
+    rec = scan.record
+    summary.update(completion_source=rec.completion_source, scan_frames=scan.n_frames,
+                   surface_points=scan.n_surface_points, levels_completed=list(rec.shapes),
+                   scan_seconds=scan.seconds)
+    print(f"  {scan.n_frames} frames, levels {list(rec.shapes)}; completion: "
+          f"{rec.completion_source}")
+    probe = CurvilinearProbe()
+    shapes = overlay_shapes(rec, patient)
+    overlay = Overlay(shapes, fan_mask=probe.fan_mask)
+    print("replay with overlay ...")
+    result = replay(patient.robot, patient.phantom, rec, overlay, probe)
+    tm = result.timings_s
+    d_shape = overlay_echo_distances_m(result.frames, probe)
+    # The fair geometric check: the true meshes' contours on the same live frames.
+    truth_overlay = Overlay(dict(patient.spine.meshes))
+    d_truth = np.concatenate([_echo(truth_overlay.contours(f.T_world_image), f, probe)
+                              for f in result.frames if f.in_contact] or [np.zeros(0)])
+    summary["replay"] = {k: tm[k] for k in ("robot", "bmode", "overlay", "total", "n_frames",
+                                            "frames_per_s", "overlay_ms_per_frame")}
+    summary["overlay_echo_distance_mm"] = {
+        "true_meshes_median": _med_mm(d_truth), "true_meshes_p90": _pct_mm(d_truth, 90),
+        "shown_shapes_median": _med_mm(d_shape), "shown_shapes_p90": _pct_mm(d_shape, 90),
+        "echo_points": int(len(d_truth))}
+    print(f"  {tm['n_frames']} frames at {tm['frames_per_s']:.1f} frames/s, overlay "
+          f"{tm['overlay_ms_per_frame']:.1f} ms/frame; echo-to-contour median "
+          f"{_med_mm(d_truth):.2f} mm (true meshes), {_med_mm(d_shape):.2f} mm (shown shapes)")
+
+    print("3D view and video ...")
+    caption = f"completion: {rec.completion_source}"
+    clouds_static = [(np.concatenate(list(patient.truth_m.values())), TRUTH_RGBA)]
+    if rec.shapes and not rec.completion_source.startswith("truth"):
+        clouds_static.append((np.concatenate(list(rec.shapes.values())), COMPLETION_RGBA))
+    if rec.partial:
+        clouds_static.append((np.concatenate(list(rec.partial.values())), PARTIAL_RGBA))
+    video, view = [], None
+    with SceneRenderer(patient.robot, PANEL_PX, PANEL_PX) as sr:
+        for f in result.frames:
+            if view is None or f.index % max(1, render_every) == 0:
+                view = sr.render(f.qpos, clouds_static, f.T_world_probe, probe,
+                                 f.force_n / patient.robot.tissue_stiffness_n_m)
+            video.append(np.concatenate([_upscale(f.rgb, PANEL_PX), view], axis=1))
+        bar = _label(np.zeros((24, video[0].shape[1], 3), np.uint8), caption)
+        video = [np.concatenate([bar, v], axis=0) for v in video]
+        write_video(video, out / "replay.mp4", fps=rec.frame_rate_hz)
+        mid = result.frames[len(result.frames) // 2]
+        _write_png(out / "view3d.png", sr.render(mid.qpos, clouds_static, mid.T_world_probe,
+                                                 probe))
+    for k, f in enumerate(result.frames[len(result.frames) // 5:: len(result.frames) // 5][:4]):
+        _write_png(out / f"overlay_{k}.png", _label(_upscale(f.rgb, 512), caption))
+    _write_png(out / "video_frame.png", video[len(video) // 2])
+    qualitative_figure(out / "qualitative.png", rec.partial,
+                       {} if rec.completion_source.startswith("truth") else rec.shapes,
+                       patient.truth_m, title=caption)
+
+    print("navigation to 10 targets ...")
+    planned = plan_targets(rec, patient, DEFAULT_TARGETS)
+    nav = navigate_all(patient, planned, result.sweep.T_world_probe[-1, :3, 3])
+    table = navigation_table(nav, f"Navigation, gel phantom; completion: {rec.completion_source}")
+    with atomic_path(out / "navigation.md") as tmp:
+        tmp.write_text(table)
+    write_json_atomic(out / "navigation.json", [r.row() for r in nav])
+    te = np.array([r.true_error_m for r in nav]) * 1e3
+    summary["navigation"] = {"targets": len(nav), "true_error_mm_median": float(np.median(te)),
+                             "true_error_mm_max": float(te.max()),
+                             "planned_error_mm_max": float(max(r.planned_error_m for r in nav)
+                                                           * 1e3)}
+    print(table)
+
+    print("rerun recording ...")
+    rr_rec = ScanRecording(out / "scan.rrd", spawn=spawn)
+    rr_rec.log_scene(patient.spine.meshes, rec.partial,
+                     {} if rec.completion_source.startswith("truth") else rec.shapes,
+                     rec.completion_source)
+    for f in result.frames:
+        rr_rec.log_frame(f, probe)
+    for i, r in enumerate(nav):
+        rr_rec.log_navigation(r, i)
+    rrd = rr_rec.close()
+    verify_rrd(rrd)
+    summary["files"] = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def run_patients(out: Path, seeds: list[int], completion: str, perception: str) -> dict:
+    """Scan, complete and navigate on held-out synthetic patients; writes the table."""
+    from envs.navigation import DEFAULT_TARGETS
+
+    out.mkdir(parents=True, exist_ok=True)
+    completer = None if completion == "truth" else load_completer(completion)
+    rows, md = [], ""
+    for s in seeds:
+        print(f"patient seed {s} ...")
+        patient = _patient(s, "patient")
+        scan = scan_and_complete(patient, completion, perception, completer=completer, seed=s)
+        planned = plan_targets(scan.record, patient, DEFAULT_TARGETS)
+        nav = navigate_all(patient, planned, scan.record.sweep.T_world_probe[-1, :3, 3])
+        md += navigation_table(nav, f"patient seed {s}; completion: "
+                                    f"{scan.record.completion_source}") + "\n"
+        rows += [{"patient": s, **r.row()} for r in nav]
+    with atomic_path(out / "navigation_patients.md") as tmp:
+        tmp.write_text(md)
+    write_json_atomic(out / "navigation_patients.json", rows)
+    te = np.array([r["true_error_mm"] for r in rows])
+    summary = {"patients": seeds, "targets": len(rows),
+               "true_error_mm_median": float(np.median(te)), "true_error_mm_max": float(te.max())}
+    print(md)
+    return summary
+
+
+def _echo(contours, frame, probe) -> np.ndarray:
+    from envs.overlay import echo_distances_m
+
+    return echo_distances_m(contours, frame.bone_depth_m, probe)
+
+
+def _med_mm(d: np.ndarray) -> float:
+    d = np.asarray(d, dtype=np.float64)
+    return float(np.median(d) * 1e3) if len(d) else float("nan")
+
+
+def _pct_mm(d: np.ndarray, q: float) -> float:
+    d = np.asarray(d, dtype=np.float64)
+    return float(np.percentile(d, q) * 1e3) if len(d) else float("nan")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, required=True, help="output folder")
+    p.add_argument("--completion", choices=COMPLETIONS, default="network",
+                   help="network (shipped weights), truth (pipeline check) or untrained")
+    p.add_argument("--perception", choices=PERCEPTIONS, default="learned")
+    p.add_argument("--spawn", action="store_true", help="open the rerun viewer live")
+    p.add_argument("--patients", type=str, default=None, metavar="SEED,SEED",
+                   help="held-out synthetic patients instead of the gel phantom")
+    p.add_argument("--render-every", type=int, default=8, help="3D view every N frames")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch CPU threads (one is fastest for single frames on few cores)")
+    args = p.parse_args(argv)
+    import torch
+
+    if args.threads < 1:
+        p.error(f"--threads must be >= 1, got {args.threads}")
+    torch.set_num_threads(args.threads)
+    from envs.io_utils import WeightsError
+
+    try:
+        if args.patients:
+            seeds = [int(s) for s in args.patients.split(",") if s.strip()]
+            summary = run_patients(args.out, seeds, args.completion, args.perception)
+        else:
+            summary = run_demo(args.out, args.completion, args.perception, args.spawn,
+                               args.render_every)
+    except WeightsError as exc:
+        print(f"error: a trained network is not available ({exc}).\n"
+              "Train it with the command above; for the completion, `--completion truth` "
+              "checks the pipeline with the true shapes in place of a completion, and "
+              "`--perception oracle` replaces segmentation and levels by the truth.",
+              file=sys.stderr)
+        return 2
+    print(json.dumps(summary, indent=1, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

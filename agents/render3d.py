@@ -1,0 +1,182 @@
+"""3D view of a scan: partial (red), completion (blue), truth (green), with the robot,
+the probe and its image plane (MuJoCo offscreen rendering), and the paper-style
+qualitative figure (matplotlib).
+
+Colours follow the paper's figures. MuJoCo draws the points as small spheres added to
+the scene (at most ``max_points`` per cloud) and the image plane as the outline of the
+fan; the skin (or gel top) is drawn translucent so the bones under it show. Headless
+machines need ``MUJOCO_GL=egl`` (``import envs`` sets it when there is no display).
+
+World frame (DESIGN.md), metres.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import numpy as np
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+
+PARTIAL_RGBA = (0.90, 0.15, 0.15, 1.0)
+COMPLETION_RGBA = (0.15, 0.35, 0.95, 1.0)
+TRUTH_RGBA = (0.15, 0.80, 0.25, 0.45)  # translucent: the completion shows through
+PLANE_RGBA = (1.0, 0.9, 0.1, 1.0)
+SKIN_ALPHA = 0.15
+
+
+def fan_outline_m(T_world_probe: np.ndarray, probe, n_arc: int = 24) -> np.ndarray:
+    """(K, 3) world metres of the fan's outline (array arc, a side, deep arc, side)."""
+    T = np.asarray(T_world_probe, dtype=np.float64)
+    lines = np.linspace(0, probe.n_lines - 1, n_arc)
+    deep = probe.n_samples - 1
+    loop = np.concatenate([
+        probe.polar_to_probe(lines, np.zeros(n_arc)),
+        probe.polar_to_probe(lines[::-1], np.full(n_arc, deep)),
+    ])
+    loop = np.concatenate([loop, loop[:1]])
+    return loop @ T[:3, :3].T + T[:3, 3]
+
+
+class SceneRenderer:
+    """Offscreen MuJoCo renderer of the robot over the patient, with clouds added.
+
+    Args:
+        sim: the :class:`envs.robot.RobotSim` (its model is copied, not changed).
+        width, height: image size (pixels).
+        lookat_m: (3,) camera target (world m); default above the lumbar spine.
+        distance_m, azimuth_deg, elevation_deg: the orbit camera.
+        max_points: spheres per cloud (clouds are evenly subsampled).
+        point_radius_m: sphere radius (m).
+    """
+
+    def __init__(self, sim, width: int = 480, height: int = 480, lookat_m=None,
+                 distance_m: float = 0.45, azimuth_deg: float = 200.0,
+                 elevation_deg: float = -45.0, max_points: int = 1500,
+                 point_radius_m: float = 0.0013) -> None:
+        if int(width) < 16 or int(height) < 16:
+            raise ValueError(f"width and height must be >= 16, got {width}, {height}")
+        if int(max_points) < 1 or not point_radius_m > 0:
+            raise ValueError(f"max_points must be >= 1 and point_radius_m > 0, got "
+                             f"{max_points}, {point_radius_m}")
+        self.sim = sim
+        self.model = copy.copy(sim.model)
+        back = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "back")
+        if back >= 0:
+            self.model.geom_matid[back] = -1
+            self.model.geom_rgba[back] = (0.93, 0.75, 0.65, SKIN_ALPHA)
+        self.data = mujoco.MjData(self.model)
+        needed = 3 * int(max_points) + 400
+        self.renderer = mujoco.Renderer(self.model, int(height), int(width), max_geom=needed)
+        self.camera = mujoco.MjvCamera()
+        self.camera.lookat[:] = [0.0, 0.0, 0.13] if lookat_m is None else lookat_m
+        self.camera.distance = float(distance_m)
+        self.camera.azimuth = float(azimuth_deg)
+        self.camera.elevation = float(elevation_deg)
+        self.max_points = int(max_points)
+        self.point_radius_m = float(point_radius_m)
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def __enter__(self) -> SceneRenderer:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _sphere(self, pos, rgba, radius: float) -> None:
+        scene = self.renderer.scene
+        if scene.ngeom >= scene.maxgeom:
+            return
+        mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE,
+                            np.array([radius, 0.0, 0.0]), np.asarray(pos, dtype=np.float64),
+                            np.eye(3).ravel(), np.asarray(rgba, dtype=np.float32))
+        scene.ngeom += 1
+
+    def _polyline(self, pts: np.ndarray, rgba, width_px: float = 3.0) -> None:
+        scene = self.renderer.scene
+        for a, b in zip(pts[:-1], pts[1:], strict=True):
+            if scene.ngeom >= scene.maxgeom:
+                return
+            g = scene.geoms[scene.ngeom]
+            mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_LINE, np.zeros(3), np.zeros(3),
+                                np.eye(3).ravel(), np.asarray(rgba, dtype=np.float32))
+            mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_LINE, width_px, a, b)
+            scene.ngeom += 1
+
+    def render(self, qpos: np.ndarray, clouds: list[tuple[np.ndarray, tuple]] = (),
+               T_world_probe: np.ndarray | None = None, probe=None,
+               compression_m: float = 0.0) -> np.ndarray:
+        """(height, width, 3) uint8 view of the robot at ``qpos`` (7,) rad.
+
+        Args:
+            clouds: ``(points (N, 3) world m, rgba)`` pairs drawn as spheres.
+            T_world_probe: (4, 4) probe pose whose image plane (fan outline) is drawn,
+                with ``probe`` (a :class:`envs.ultrasound.CurvilinearProbe`).
+            compression_m: skin compression under the probe face (m), for the face's
+                sprung joint.
+        """
+        q = np.asarray(qpos, dtype=np.float64).reshape(-1)
+        if q.shape != (7,) or not np.isfinite(q).all():
+            raise ValueError(f"qpos must be 7 finite joint angles (rad), got {q.shape}")
+        self.data.qpos[:7] = q
+        if self.model.nq > 7:
+            self.data.qpos[7] = -float(compression_m)
+        mujoco.mj_kinematics(self.model, self.data)
+        self.renderer.update_scene(self.data, self.camera)
+        for pts, rgba in clouds:
+            pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+            for p in pts[:: max(1, int(np.ceil(len(pts) / self.max_points)))]:
+                self._sphere(p, rgba, self.point_radius_m)
+        if T_world_probe is not None:
+            if probe is None:
+                raise ValueError("drawing the image plane needs the probe geometry")
+            self._polyline(fan_outline_m(T_world_probe, probe), PLANE_RGBA)
+        return self.renderer.render().copy()
+
+
+def qualitative_figure(path, partial: dict, completion: dict, truth: dict,
+                       title: str = "") -> None:
+    """Write a PNG in the paper's style: per level, partial (red), completion (blue)
+    and truth (green), posterior and lateral views (mm, world axes).
+
+    Args:
+        partial, completion, truth: level -> (N, 3) world metres (missing levels
+            are drawn empty).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs.io_utils import atomic_path
+
+    levels = [lv for lv in ("L1", "L2", "L3", "L4", "L5")
+              if lv in completion or lv in truth or lv in partial]
+    if not levels:
+        raise ValueError("no level to draw")
+    fig, axes = plt.subplots(2, len(levels), figsize=(2.6 * len(levels), 5.2), squeeze=False)
+    for j, lv in enumerate(levels):
+        for i, (a, b, name) in enumerate(((0, 1, "posterior (x, y)"), (1, 2, "lateral (y, z)"))):
+            ax = axes[i, j]
+            for cloud, color, size in ((truth.get(lv), "tab:green", 1.0),
+                                       (completion.get(lv), "tab:blue", 1.0),
+                                       (partial.get(lv), "tab:red", 1.5)):
+                if cloud is not None and len(cloud):
+                    c = 1e3 * np.asarray(cloud)
+                    ax.scatter(c[:, a], c[:, b], s=size, c=color, linewidths=0)
+            ax.set_aspect("equal")
+            ax.tick_params(labelsize=6)
+            if i == 0:
+                ax.set_title(lv)
+            if j == 0:
+                ax.set_ylabel(name, fontsize=7)
+    fig.suptitle(title + "  (red partial, blue completion, green truth; mm)", fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+    plt.close(fig)

@@ -1,0 +1,79 @@
+"""Replay speed: live frames per second with the overlay, and the overlay's time per frame.
+
+``python -m benchmarks.bench_replay [--out results/bench] [--repeats N]``
+
+On the gel phantom (:class:`envs.patients.GelPhantom`), the robot repeats a 6 cm piece
+of the Linear scan over L2-L4 at 20 mm/s, 20 frames/s; every frame is simulated
+(256 x 256 B-mode) and the five lumbar meshes plus the sacrum are cut and drawn on it.
+One thread (``torch.set_num_threads(1)``), CPU. Figures: the whole replay's frames per
+second (robot + B-mode + overlay, median over runs), the time per frame of each
+stage, and the overlay's time per frame for meshes and for completed point clouds
+(section points). Also the median distance of the true bone echo from the drawn
+contours, a check that the timed overlay is the right one.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from benchmarks._common import median_time, parse_args, write_report
+
+
+def main() -> None:
+    args = parse_args(__doc__.splitlines()[0])
+    torch.set_num_threads(1)
+    from agents.replay import ScanRecord, overlay_echo_distances_m, replay
+    from envs.overlay import Overlay
+    from envs.patients import GelPhantom
+    from envs.robot import Trajectory
+    from envs.ultrasound import CurvilinearProbe
+
+    src = GelPhantom()
+    patient = src.get(src.keys()[0])
+    probe = CurvilinearProbe()
+    lm = patient.spine.landmarks
+    y0, y1 = lm["L2/spinous_tip"][1], lm["L4/spinous_tip"][1]
+    traj = Trajectory(np.array([[0.0, y0, 0.0], [0.0, y1, 0.0]]), ("transverse",), "linear")
+    record = ScanRecord(traj, shapes=dict(patient.spine.meshes), completion_source="truth",
+                        speed_m_s=0.02, frame_rate_hz=20.0)
+    overlay = Overlay(record.shapes, fan_mask=probe.fan_mask)
+    runs = []
+
+    def run():
+        runs.append(replay(patient.robot, patient.phantom, record, overlay, probe))
+
+    median_time(run, repeats=args.repeats, warmup=1)
+    timed = runs[1:]
+    best = sorted(timed, key=lambda r: r.timings_s["total"])[len(timed) // 2]
+    tm = best.timings_s
+    n = tm["n_frames"]
+    frames = best.frames
+    cloud_overlay = Overlay({k: v for k, v in patient.truth_m.items()}, fan_mask=probe.fan_mask)
+    mesh_s = median_time(lambda: [overlay.draw(f.image, f.T_world_image) for f in frames],
+                         repeats=args.repeats)
+    cloud_s = median_time(lambda: [cloud_overlay.draw(f.image, f.T_world_image)
+                                   for f in frames], repeats=args.repeats)
+    d = overlay_echo_distances_m(frames, probe)
+    figures = {
+        "phantom": "GelPhantom seed 0 (1 mm voxels), L2-L4 spinous tips, 20 mm/s",
+        "image_shape": list(probe.image_shape),
+        "frames": n,
+        "replay_frames_per_s_threads1": float(np.median([r.timings_s["frames_per_s"]
+                                                         for r in timed])),
+        "robot_ms_per_frame": 1e3 * tm["robot"] / n,
+        "bmode_ms_per_frame": 1e3 * tm["bmode"] / n,
+        "overlay_ms_per_frame_in_replay": tm["overlay_ms_per_frame"],
+        "overlay_ms_per_frame_meshes_6_levels": 1e3 * mesh_s / n,
+        "overlay_ms_per_frame_clouds_5_levels": 1e3 * cloud_s / n,
+        "overlay_echo_distance_mm_median": float(np.median(d) * 1e3),
+        "overlay_echo_points": int(len(d)),
+    }
+    path = write_report("replay", figures, args.out)
+    print(path)
+    for k, v in figures.items():
+        print(f"{k}: {v}")
+
+
+if __name__ == "__main__":
+    main()

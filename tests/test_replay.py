@@ -1,0 +1,132 @@
+"""Replay with overlay on a small bone-block phantom; 3D view, video and .rrd outputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from agents.record import ScanRecording, verify_rrd
+from agents.render3d import (
+    COMPLETION_RGBA,
+    TRUTH_RGBA,
+    SceneRenderer,
+    fan_outline_m,
+    qualitative_figure,
+)
+from agents.replay import ScanRecord, overlay_echo_distances_m, replay
+from envs import labels as lab
+from envs.heightmap import grid_surface_mesh
+from envs.phantom import Phantom
+from envs.robot import RobotSim, Trajectory
+from envs.ultrasound import CurvilinearProbe
+
+SPACING = 1e-3
+GEL_TOP_Z = 0.15
+PROBE = CurvilinearProbe(n_lines=64, n_samples=128, image_shape=(128, 128))
+
+
+def block_phantom():
+    """Gel up to z = 0.15 m over a bone block (label L3) 4-6 cm deep; its true mesh."""
+    origin = np.array([-0.05, -0.05, 0.05])
+    shape = (101, 101, 121)
+    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
+    c = origin + SPACING * idx
+    labels = np.where(c[..., 2] <= GEL_TOP_Z, lab.GEL, lab.AIR).astype(np.uint8)
+    lo, hi = np.array([-0.015, -0.03, 0.09]), np.array([0.015, 0.03, 0.11])
+    inside = np.all((c >= lo - 1e-9) & (c <= hi + 1e-9), axis=-1)
+    labels[inside] = 22
+    # The label boundary lies half a voxel beyond the outermost bone voxel centres.
+    mesh = trimesh.creation.box(bounds=np.stack([lo - SPACING / 2, hi + SPACING / 2]))
+    back = grid_surface_mesh(lambda x, y: np.full_like(x, GEL_TOP_Z), 0.2, 0.3, 0.005)
+    return Phantom(labels, SPACING, origin, back_surface=back, kind="phantom"), mesh
+
+
+@pytest.fixture(scope="module")
+def scene():
+    phantom, mesh = block_phantom()
+    sim = RobotSim(phantom, T_probe_image=PROBE.T_probe_image)
+    traj = Trajectory(np.array([[0.0, 0.012, 0.0], [0.0, -0.012, 0.0]]), ("transverse",))
+    record = ScanRecord(traj, shapes={"L3": mesh}, completion_source="truth",
+                        speed_m_s=0.02, frame_rate_hz=20.0)
+    result = replay(sim, phantom, record, probe=PROBE)
+    return sim, phantom, mesh, record, result
+
+
+def test_replay_frames_and_timings(scene):
+    sim, _, _, _, result = scene
+    n = result.sweep.n_frames
+    assert n >= 15 and len(result.frames) == n
+    assert result.sweep.stopped_reason is None
+    f = result.frames[n // 2]
+    assert f.image.shape == PROBE.image_shape and f.rgb.shape == (*PROBE.image_shape, 3)
+    assert f.in_contact and "L3" in f.contours
+    assert abs(f.force_n - 5.0) < 1.0
+    assert np.allclose(f.T_world_image, f.T_world_probe @ PROBE.T_probe_image)
+    tm = result.timings_s
+    assert tm["n_frames"] == n and tm["frames_per_s"] > 0 and tm["overlay_ms_per_frame"] > 0
+    assert tm["total"] >= tm["robot"] + tm["bmode"] + tm["overlay"] - 1e-6
+
+
+def test_overlay_lies_on_the_true_bone_echo(scene):
+    d = overlay_echo_distances_m(scene[4].frames, PROBE)
+    assert len(d) > 100
+    assert np.median(d) < 1.0e-3  # metres; the issue asks for <= 2 mm
+
+
+def test_replay_rejects_bad_input(scene):
+    sim, phantom, mesh, record, _ = scene
+    with pytest.raises(ValueError, match="ScanRecord"):
+        replay(sim, phantom, object())
+    with pytest.raises(ValueError, match="T_probe_image"):
+        replay(sim, phantom, record, probe=CurvilinearProbe())
+    with pytest.raises(ValueError, match="empty"):
+        replay(sim, phantom, ScanRecord(record.trajectory, shapes={}), probe=PROBE)
+
+
+@pytest.mark.slow
+def test_scene_renderer_draws_clouds_and_plane(scene):
+    sim, _, mesh, _, result = scene
+    f = result.frames[0]
+    pts = trimesh.sample.sample_surface(mesh, 400, seed=0)[0]
+    with SceneRenderer(sim, 96, 96, max_points=200, point_radius_m=0.004) as sr:
+        bare = sr.render(f.qpos)
+        drawn = sr.render(f.qpos, [(pts, TRUTH_RGBA), (pts + [0, 0, 0.01], COMPLETION_RGBA)],
+                          f.T_world_probe, PROBE)
+        with pytest.raises(ValueError, match="qpos"):
+            sr.render(np.zeros(3))
+    assert bare.shape == (96, 96, 3) and bare.dtype == np.uint8
+    assert np.abs(drawn.astype(int) - bare).sum() > 0
+    loop = fan_outline_m(f.T_world_probe, PROBE)
+    assert np.allclose(loop[0], loop[-1]) and loop.shape[1] == 3
+
+
+@pytest.mark.slow
+def test_rrd_and_video_load_back(scene, tmp_path):
+    import imageio.v2 as imageio
+
+    from envs.robot_video import write_video
+
+    _, _, mesh, record, result = scene
+    rec = ScanRecording(tmp_path / "scan.rrd")
+    rec.log_scene({"L3": mesh}, {"L3": np.asarray(mesh.vertices)},
+                  {"L3": np.asarray(mesh.vertices)}, record.completion_source)
+    for f in result.frames[:5]:
+        rec.log_frame(f, PROBE)
+    path = rec.close()
+    listing = verify_rrd(path)
+    for entity in ("/bmode/image", "/world/probe", "/bmode/contours/L3", "/world/truth/L3"):
+        assert entity in listing
+    video = write_video([f.rgb for f in result.frames[:6]], tmp_path / "r.mp4", fps=10)
+    with imageio.get_reader(video) as reader:
+        first = reader.get_data(0)
+    assert first.shape[:2] == (128, 128)
+    qualitative_figure(tmp_path / "q.png", {"L3": pts_of(mesh)}, {"L3": pts_of(mesh)},
+                       {"L3": pts_of(mesh)})
+    assert imageio.imread(tmp_path / "q.png").ndim == 3
+    with pytest.raises(ValueError, match="rrd"):
+        ScanRecording(tmp_path / "scan.txt")
+
+
+def pts_of(mesh) -> np.ndarray:
+    return trimesh.sample.sample_surface(mesh, 300, seed=0)[0]
