@@ -38,6 +38,7 @@ a phantom by building a new one, not in place.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import weakref
 from dataclasses import dataclass
@@ -58,6 +59,7 @@ from envs.speckle import (
 )
 from envs.us_probe import (
     FWHM_PER_SIGMA,
+    TGC_PRESETS_DB_CM_MHZ,
     CurvilinearProbe,
     check_poses,
     line_geometry,
@@ -267,6 +269,9 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
     probe = CurvilinearProbe() if probe is None else probe
     if not isinstance(probe, CurvilinearProbe):
         raise ValueError(f"probe must be a CurvilinearProbe, got {type(probe)}")
+    if probe.tgc_db_cm_mhz is None:
+        preset = TGC_PRESETS_DB_CM_MHZ.get(phantom.kind, TGC_PRESETS_DB_CM_MHZ["patient"])
+        probe = dataclasses.replace(probe, tgc_db_cm_mhz=preset)
     T = check_poses(T_world_probe)
     for name, v in (("gain_db", gain_db), ("dynamic_range_db", dynamic_range_db),
                     ("bone_thickness_m", bone_thickness_m),

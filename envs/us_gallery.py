@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> list[Path]:
     phantom = Phantom.from_spine(sample_spine(args.seed), kind=args.kind)
     views = gallery_views(phantom, args.level)
     # A water-like gel barely attenuates: the operator turns the TGC down.
-    probe = CurvilinearProbe(tgc_db_cm_mhz=0.1 if args.kind == "phantom" else 0.9)
+    probe = CurvilinearProbe()
     res = simulate_bmode(phantom, np.stack(list(views.values())), probe, seed=args.seed)
     written, panels = [], []
     for k, name in enumerate(views):

@@ -23,6 +23,12 @@ SPEED_OF_SOUND_M_S = 1540.0
 FWHM_PER_SIGMA = 2.0 * math.sqrt(2.0 * math.log(2.0))
 
 
+#: Time-gain compensation an operator sets per kind of phantom (one-way dB/cm/MHz):
+#: soft tissue attenuates about 0.9 on average, so a patient gets full compensation; a
+#: water-like gel block hardly attenuates, and the same TGC would saturate the deep image.
+TGC_PRESETS_DB_CM_MHZ: dict[str, float] = {"patient": 0.9, "nifti": 0.9, "phantom": 0.1}
+
+
 @dataclass(frozen=True)
 class CurvilinearProbe:
     """A curvilinear (convex) array, 5C1-like by default.
@@ -41,8 +47,10 @@ class CurvilinearProbe:
             linear in depth between them.
         elevation_fwhm_m: elevation beam width (FWHM, metres); how far the probe can
             move across the image plane before the speckle decorrelates.
-        tgc_db_cm_mhz: time-gain compensation slope (one-way dB / cm / MHz) that
-            offsets the attenuation of average soft tissue.
+        tgc_db_cm_mhz: time-gain compensation slope (one-way dB / cm / MHz). None
+            (the default) takes the operator's preset for the phantom being imaged,
+            :data:`TGC_PRESETS_DB_CM_MHZ`: full compensation of average soft tissue
+            for a patient, almost none for a water-like gel block.
         contact_tolerance_m: air allowed between the face and the skin, beyond the
             gap the curved face itself leaves on a flat surface, before a scan line
             counts as uncoupled (the tissue conforms and gel fills the rest).
@@ -58,7 +66,7 @@ class CurvilinearProbe:
     pulse_cycles: float = 3.0
     lateral_fwhm_m: tuple[float, float] = (1.2e-3, 4.0e-3)
     elevation_fwhm_m: float = 3.5e-3
-    tgc_db_cm_mhz: float = 0.9
+    tgc_db_cm_mhz: float | None = None
     contact_tolerance_m: float = 2.0e-3
 
     def __post_init__(self) -> None:
@@ -85,7 +93,8 @@ class CurvilinearProbe:
         if len(fwhm) != 2 or not all(math.isfinite(v) and v > 0 for v in fwhm):
             raise ValueError(f"lateral_fwhm_m must be two positive numbers, got {fwhm!r}")
         object.__setattr__(self, "lateral_fwhm_m", (float(fwhm[0]), float(fwhm[1])))
-        if not (math.isfinite(self.tgc_db_cm_mhz) and self.tgc_db_cm_mhz >= 0):
+        if self.tgc_db_cm_mhz is not None and not (
+                math.isfinite(self.tgc_db_cm_mhz) and self.tgc_db_cm_mhz >= 0):
             raise ValueError(f"tgc_db_cm_mhz must be >= 0, got {self.tgc_db_cm_mhz!r}")
         if not (math.isfinite(self.contact_tolerance_m) and self.contact_tolerance_m >= 0):
             raise ValueError(
