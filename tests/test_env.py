@@ -28,12 +28,7 @@ FAST = dict(max_steps=6, max_step_m=0.03, speed_m_s=0.04, frame_spacing_m=4e-3,
             render_size=64)
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def _source() -> SyntheticPatients:

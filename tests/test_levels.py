@@ -23,12 +23,7 @@ SP = 1e-3  # phantom voxel (m)
 Y_CENTRES = {"L1": 0.05, "L2": 0.025, "L3": 0.0, "L4": -0.025, "L5": -0.05}
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def block_phantom() -> Phantom:

@@ -18,14 +18,7 @@ from perception.segmentation import (
 )
 from perception.unet import UNet
 
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # Small convolutions run fastest, and steadiest on a shared CPU, on one thread.
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def test_unet_shapes_and_size():
