@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from envs.overlay import to_image
+
 #: Distance (m) from the image plane within which points are drawn on the B-mode.
 PLANE_TOLERANCE_M = 2e-3
 #: Completed points drawn as spheres in the 3D view.
@@ -20,19 +22,6 @@ def _resize_nearest(img: np.ndarray, size: int) -> np.ndarray:
     rows = np.minimum((np.arange(size) * h) // size, h - 1)
     cols = np.minimum((np.arange(size) * w) // size, w - 1)
     return img[rows][:, cols]
-
-
-def image_coordinates(T_world_image: np.ndarray, points_m: np.ndarray) -> np.ndarray:
-    """(N, 3) (col, row, distance from the plane in m) of (N, 3) world points.
-
-    ``T_world_image`` maps (col, row, 0, 1) to world metres; its image axes may scale.
-    """
-    T = np.asarray(T_world_image, dtype=np.float64)
-    col_ax, row_ax = T[:3, 0], T[:3, 1]
-    normal = np.cross(col_ax, row_ax)
-    normal /= np.linalg.norm(normal)
-    A = np.stack([col_ax, row_ax, normal], axis=1)
-    return np.linalg.solve(A, (np.asarray(points_m, dtype=np.float64) - T[:3, 3]).T).T
 
 
 def bmode_panel(env, size: int) -> np.ndarray:
@@ -48,7 +37,7 @@ def bmode_panel(env, size: int) -> np.ndarray:
         for pts, color in layers:
             if len(pts) == 0:
                 continue
-            c = image_coordinates(env.last_T_world_image, pts)
+            c = to_image(env.last_T_world_image, pts)
             near = np.abs(c[:, 2]) < PLANE_TOLERANCE_M
             col, row = np.rint(c[near, 0]).astype(int), np.rint(c[near, 1]).astype(int)
             ok = (row >= 0) & (row < shape[0]) & (col >= 0) & (col < shape[1])
