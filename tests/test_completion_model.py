@@ -78,16 +78,8 @@ def test_chamfer_loss_matches_metric():
     assert float(chamfer_loss(ta, ta)[0]) < 1e-5
 
 
-@pytest.fixture
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 @pytest.mark.slow
-def test_training_lowers_loss(one_thread):
+def test_training_lowers_loss(one_torch_thread):
     torch.manual_seed(0)
     model = ShapeCompleter(SMALL).train()
     rng = np.random.default_rng(0)
@@ -143,7 +135,7 @@ def test_template_baseline_beats_misplaced_template():
         tpl.fit_to(partial, "L1")
 
 
-def test_finetune_and_evaluate_rows(tmp_path, monkeypatch, one_thread):
+def test_finetune_and_evaluate_rows(tmp_path, monkeypatch, one_torch_thread):
     from completion.dataset import PairDataset, make_pairs
     from completion.evaluate import evaluate_dataset, markdown_table, summarize
     from completion.refine import finetune_patient
@@ -203,7 +195,7 @@ def test_init_base_sets_mean_shape():
 
 
 @pytest.mark.slow
-def test_train_cli_writes_best_and_resumes(tmp_path, monkeypatch, one_thread):
+def test_train_cli_writes_best_and_resumes(tmp_path, monkeypatch, one_torch_thread):
     from completion import train
 
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
