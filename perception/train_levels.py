@@ -14,7 +14,6 @@ confusion matrix on ``chain`` clouds (or the chosen source). Seeded and resumabl
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -37,9 +36,8 @@ from perception.pointnet import PointNetSeg
 from perception.training import (
     cached_arrays,
     command_line,
-    load_state,
     parse_dataclass_args,
-    save_state,
+    run_steps,
 )
 
 HELD_OUT_SEED0 = 100_000
@@ -178,36 +176,18 @@ def main(argv: list[str] | None = None) -> dict:
 
     model = PointNetSeg(n_classes=N_CLASSES)
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
-    sched = lambda step: a.lr * 0.5 * (1 + np.cos(np.pi * min(step, a.steps) / a.steps))
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
                     "source", "seed")}
     state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
-    step, extra = load_state(state_path, model, opt, rng, key)
-    train_time = float(extra.get("train_time_s", 0.0))
-    t_start = time.perf_counter()
-    losses: list[float] = []
-    bar = tqdm(total=a.steps, initial=step, desc="train PointNet", unit="step", mininterval=2.0)
-    model.train()
-    while step < a.steps:
-        if (time.perf_counter() - t_start) / 60 > a.max_minutes:
-            break
+
+    def batch_loss() -> torch.Tensor:
         x, y = batch_tensors(train, rng.integers(0, len(train), a.batch), a.n_points, rng, True)
-        for g in opt.param_groups:
-            g["lr"] = sched(step)
-        loss = F.cross_entropy(model(x).reshape(-1, N_CLASSES), y.reshape(-1))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        losses.append(float(loss.detach()))
-        bar.update(1)
-        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
-        if step % a.ckpt_every == 0 or step == a.steps:
-            save_state(state_path, model, opt, step, rng, key,
-                       {"train_time_s": train_time + time.perf_counter() - t_start})
-    bar.close()
-    train_time += time.perf_counter() - t_start
+        return F.cross_entropy(model(x).reshape(-1, N_CLASSES), y.reshape(-1))
+
+    step, losses, train_time = run_steps(
+        model, opt, batch_loss, steps=a.steps, lr=a.lr, max_minutes=a.max_minutes,
+        ckpt_every=a.ckpt_every, state_path=state_path, rng=rng, key=key, desc="train PointNet")
     clf = LevelClassifier(model.eval(), device="cpu")
     scores = evaluate(clf, val)
     report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,

@@ -11,7 +11,6 @@ the same command continues from the last checkpoint in the cache folder.
 
 from __future__ import annotations
 
-import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -32,9 +31,8 @@ from perception.segmentation import (
 from perception.training import (
     cached_arrays,
     command_line,
-    load_state,
     parse_dataclass_args,
-    save_state,
+    run_steps,
 )
 from perception.unet import UNet
 
@@ -167,41 +165,23 @@ def main(argv: list[str] | None = None) -> dict:
 
     model = UNet(base=a.base)
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
-    sched = lambda step: a.lr * 0.5 * (1 + np.cos(np.pi * min(step, a.steps) / a.steps))
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("batch", "crop", "lr", "base", "train_patients", "frames_per_patient", "source",
                     "seed", "steps")}
     state_path = cache_dir("segmentation") / f"state_{a.source}_{a.seed}.pt"
-    step, extra = load_state(state_path, model, opt, rng, key)
-    train_time = float(extra.get("train_time_s", 0.0))
-    t_start = time.perf_counter()
-    bar = tqdm(total=a.steps, initial=step, desc="train U-Net", unit="step", mininterval=2.0)
-    losses: list[float] = []
-    model.train()
-    while step < a.steps:
-        if (time.perf_counter() - t_start) / 60 > a.max_minutes:
-            break
+
+    def batch_loss() -> torch.Tensor:
         idx = rng.integers(0, len(train_x), a.batch)
         x, y = data.augment_frames(train_x[idx], train_y[idx], rng)
         if a.crop:
             x, y = data.random_crops(x, y, a.crop, rng)
         x = torch.from_numpy(x).float().div_(255)[:, None]
         y = torch.from_numpy(y).float()[:, None]
-        for g in opt.param_groups:
-            g["lr"] = sched(step)
-        loss = dice_bce_loss(model(x), y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        step += 1
-        losses.append(float(loss.detach()))
-        bar.update(1)
-        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
-        if step % a.ckpt_every == 0 or step == a.steps:
-            save_state(state_path, model, opt, step, rng, key,
-                       {"train_time_s": train_time + time.perf_counter() - t_start})
-    bar.close()
-    train_time += time.perf_counter() - t_start
+        return dice_bce_loss(model(x), y)
+
+    step, losses, train_time = run_steps(
+        model, opt, batch_loss, steps=a.steps, lr=a.lr, max_minutes=a.max_minutes,
+        ckpt_every=a.ckpt_every, state_path=state_path, rng=rng, key=key, desc="train U-Net")
     seg = BoneSegmenter(model.eval(), device="cpu")
     scores = evaluate(seg, val_x, val_y, pixel_spacing_m(a))
     pick = np.linspace(0, len(val_x) - 1, 8).astype(int)

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import shlex
 import sys
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from envs.io_utils import atomic_path, save_weights
 
@@ -79,3 +81,40 @@ def parse_dataclass_args(cls: type, argv: list[str] | None, description: str) ->
         else:
             p.add_argument(flag, type=type(default), default=default)
     return cls(**vars(p.parse_args(argv)))
+
+
+def run_steps(model: torch.nn.Module, opt: torch.optim.Optimizer, batch_loss: Callable[[], Any],
+              *, steps: int, lr: float, max_minutes: float, ckpt_every: int, state_path: Path,
+              rng: np.random.Generator, key: dict, desc: str) -> tuple[int, list[float], float]:
+    """The resumable training loop shared by the perception trainers.
+
+    Resumes from ``state_path`` (when its ``key`` matches), sets a cosine learning rate
+    from ``lr`` to 0 over ``steps``, calls ``batch_loss()`` for each step's loss tensor,
+    checkpoints every ``ckpt_every`` steps and at the end, and stops early after
+    ``max_minutes`` of wall time. Returns (steps done, this run's losses, total
+    training seconds including earlier runs).
+    """
+    step, extra = load_state(state_path, model, opt, rng, key)
+    train_time = float(extra.get("train_time_s", 0.0))
+    t_start = time.perf_counter()
+    losses: list[float] = []
+    bar = tqdm(total=steps, initial=step, desc=desc, unit="step", mininterval=2.0)
+    model.train()
+    while step < steps:
+        if (time.perf_counter() - t_start) / 60 > max_minutes:
+            break
+        loss = batch_loss()
+        for g in opt.param_groups:
+            g["lr"] = lr * 0.5 * (1 + np.cos(np.pi * min(step, steps) / steps))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        step += 1
+        losses.append(float(loss.detach()))
+        bar.update(1)
+        bar.set_postfix(loss=f"{np.mean(losses[-20:]):.3f}")
+        if step % ckpt_every == 0 or step == steps:
+            save_state(state_path, model, opt, step, rng, key,
+                       {"train_time_s": train_time + time.perf_counter() - t_start})
+    bar.close()
+    return step, losses, train_time + time.perf_counter() - t_start
