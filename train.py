@@ -33,14 +33,23 @@ class TrainConfig:
     eval_perception: str = opt("learned", "the evaluation always uses the learned chain")
     eval_every: int = opt(1024, "timesteps between evaluations on held-out patients")
     eval_patients: int = opt(4, "held-out patients per periodic evaluation")
+    start_protocol: str = opt("linear", "whose operator points start each episode")
+    path_cost_per_m: float = opt(0.5, "reward cost per metre of probe path")
     learning_rate: float = opt(3e-4, "Adam learning rate")
     n_steps: int = opt(128, "rollout length per env")
     batch_size: int = opt(64, "PPO minibatch size")
     n_epochs: int = opt(5, "PPO epochs per rollout")
     gamma: float = opt(0.95, "discount factor")
+    ent_coef: float = opt(0.0, "entropy bonus")
+    checkpoint_every: int = opt(512, "timesteps between checkpoints (checkpoints/last.zip)")
+    torch_threads: int = opt(1, "torch threads of the learner process")
     out: Path = opt(Path("runs/ppo"), "run folder: checkpoints, TensorBoard logs, curve, table")
     resume: Path | None = opt(None, "checkpoint (.zip) to resume from; the step count continues")
+    final_eval: bool = opt(True, "after training, evaluate protocols and policy (eval_table.md)")
+    ship: bool = opt(False, "copy the best policy to weights/ppo_sweep.zip (+ manifest)")
     progress_bar: bool = opt(True, "show stable-baselines3's progress bar")
+    verbose: bool = opt(True, "print each held-out evaluation")
+    argv: tuple = field(default=(), metadata={"help": "the command line (set by parse_config)"})
 
 
 def parse_config(argv: list[str] | None = None) -> TrainConfig:
@@ -50,6 +59,8 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         formatter_class=argparse.ArgumentDefaultsHelpFormatter,
     )
     for f in dataclasses.fields(TrainConfig):
+        if f.name == "argv":
+            continue
         flag = "--" + f.name.replace("_", "-")
         default = f.default
         if f.type in ("bool", bool):  # annotations are strings (future import)
@@ -61,12 +72,19 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
             parser.add_argument(flag, type=type(default), default=default,
                                 help=f.metadata["help"])
     args = parser.parse_args(argv)
-    cfg = TrainConfig(**vars(args))
+    cfg = TrainConfig(**vars(args), argv=tuple(sys.argv[1:] if argv is None else argv))
     for name in ("perception", "eval_perception"):
         if getattr(cfg, name) not in ("oracle", "learned"):
             parser.error(f"--{name.replace('_', '-')} must be 'oracle' or 'learned', "
                          f"got {getattr(cfg, name)!r}")
-    for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs"):
+    from agents.scripted import PROTOCOLS
+
+    if cfg.start_protocol not in PROTOCOLS:
+        parser.error(f"--start-protocol must be one of {PROTOCOLS}, got {cfg.start_protocol!r}")
+    if cfg.resume is not None and not cfg.resume.is_file():
+        parser.error(f"--resume: no checkpoint at {cfg.resume}")
+    for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs",
+                 "eval_every", "eval_patients", "checkpoint_every", "torch_threads"):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
     return cfg

@@ -191,7 +191,8 @@ class LumbarSweepEnv(gym.Env):
     ``levels`` (per level: ``cd``, ``emd``, ``f1`` in the paper's units, ``cd_mm``,
     ``emd_mm``, ``f1_mm``, ``quality``, ``n_points``, ``uncertainty_mm``, ``seen``;
     metrics ``None`` while unseen), ``quality``, ``reward_quality``, ``reward_path``,
-    ``path_m``, ``path_left_m``, ``step_path_m``, ``steps``, ``frames``, ``frames_step``,
+    ``path_m``, ``path_left_m``, ``scan_time_s`` (simulated time of the motion along the
+    segments, s), ``step_path_m``, ``steps``, ``frames``, ``frames_step``,
     ``force_mean_n``, ``force_max_n``, ``force_min_n`` (last segment),
     ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``. The wall time per
     stage of the last step is ``env.unwrapped.timings`` (seconds); it enters ``info``
@@ -253,7 +254,7 @@ class LumbarSweepEnv(gym.Env):
                  render_size: int = 256, timings_in_info: bool = False,
                  emd_points: int = 256, speckle_seed: int = 0) -> None:
         from agents.scripted import PROTOCOLS
-        from envs.ultrasound import CurvilinearProbe
+        from envs.ultrasound import CurvilinearProbe, env_probe
 
         if perception not in PERCEPTION_MODES:
             raise ValueError(f"perception must be one of {PERCEPTION_MODES}, got {perception!r}")
@@ -296,8 +297,7 @@ class LumbarSweepEnv(gym.Env):
         if len(map_shape) != 2 or min(map_shape) < 36:
             raise ValueError(f"map_shape must be two integers >= 36 (the CNN's smallest "
                              f"input), got {map_shape}")
-        probe = CurvilinearProbe(n_lines=64, n_samples=128, image_shape=(128, 128)) \
-            if probe is None else probe
+        probe = env_probe() if probe is None else probe
         if not isinstance(probe, CurvilinearProbe):
             raise ValueError(f"probe must be an envs.ultrasound.CurvilinearProbe, got "
                              f"{type(probe).__name__}")
@@ -410,6 +410,7 @@ class LumbarSweepEnv(gym.Env):
         self.levels_state: dict[str, dict[str, Any]] = {}
         self.quality = 0.0
         self.path_m, self.steps, self.frames = 0.0, 0, 0
+        self.scan_time_s = 0.0
         self.last_force = (sweep.force_mean_n, sweep.force_max_n, sweep.force_min_n)
         self.episode_force_max_n = float(sweep.force_max_n)
         self.last_qpos = sweep.qpos[-1].copy()
@@ -527,6 +528,8 @@ class LumbarSweepEnv(gym.Env):
             else:
                 moved = 0.0
         self.path_m += moved
+        if sweep.n_frames:
+            self.scan_time_s += float(sweep.times_s[-1])
         frames = self._acquire(sweep)
         return moved, frames, reason
 
@@ -694,6 +697,7 @@ class LumbarSweepEnv(gym.Env):
             "levels": levels, "quality": float(self.quality),
             "reward_quality": float(r_quality), "reward_path": float(r_path),
             "path_m": float(self.path_m), "path_left_m": float(self.path_budget_m - self.path_m),
+            "scan_time_s": float(self.scan_time_s),
             "step_path_m": float(step_path), "steps": int(self.steps),
             "frames": int(self.frames), "frames_step": int(frames),
             "force_mean_n": finite(self.last_force[0]), "force_max_n": finite(self.last_force[1]),

@@ -62,13 +62,14 @@ from envs.us_probe import (
     TGC_PRESETS_DB_CM_MHZ,
     CurvilinearProbe,
     check_poses,
+    env_probe,
     line_geometry,
     line_points_world,
     probe_pose_looking_down,
 )
 
-__all__ = ["BModeResult", "CurvilinearProbe", "line_points_world", "probe_pose_looking_down",
-           "simulate_bmode"]
+__all__ = ["BModeResult", "CurvilinearProbe", "env_probe", "line_points_world",
+           "probe_pose_looking_down", "simulate_bmode"]
 
 #: Amplitude at the top of the displayed dynamic range (a soft tissue-bone interface
 #: at normal incidence reflects with amplitude ~0.6 and saturates).

@@ -237,6 +237,13 @@ class CurvilinearProbe:
         return self.radius_m * (1.0 / c - 1.0) + self.contact_tolerance_m
 
 
+def env_probe() -> CurvilinearProbe:
+    """The probe of the sweep environment: the default geometry at half the lines and
+    samples (64 x 128, scan-converted to 128 x 128 px, 1.0 mm per pixel), fast enough to
+    simulate every 2 mm of a sweep. The shipped U-Net is trained on both resolutions."""
+    return CurvilinearProbe(n_lines=64, n_samples=128, image_shape=(128, 128))
+
+
 def probe_pose_looking_down(point_m: np.ndarray, yaw_rad: float = 0.0) -> np.ndarray:
     """(4, 4) T_world_probe of a probe on the back at ``point_m`` beaming straight down.
 

@@ -1,12 +1,18 @@
 """Train the bone-segmentation U-Net on simulated frames; write weights/bone_unet.pt.
 
     python -m perception.train_segmentation [--steps 6000] [--train-patients 40] ...
+    python -m perception.train_segmentation --env-frames-per-patient 150 \
+        --init weights/bone_unet.pt --steps 1200     # fine-tune for both probes
 
 Frames come from ``perception.data.segmentation_frames`` (freehand-like poses over
 synthetic patients and gel phantoms, true masks from the simulator), cached outside the
-repo; training seeds are 0..N-1 and held-out seeds start at 100000, so the scores in
-the manifest are on patients never seen in training. Seeded and resumable: rerunning
-the same command continues from the last checkpoint in the cache folder.
+repo. With ``--env-frames-per-patient``, every batch is half frames of the default
+probe (256 x 256, cropped) and half whole frames of the sweep environment's probe
+(:func:`envs.ultrasound.env_probe`, 128 x 128), so one network serves both; the
+held-out scores are given per probe. Training seeds are 0..N-1 and held-out seeds
+start at 100000, so the scores in the manifest are on patients never seen in
+training. Seeded and resumable: rerunning the same command continues from the last
+checkpoint in the cache folder.
 """
 
 from __future__ import annotations
@@ -50,6 +56,8 @@ class Args:
     train_patients: int = 40
     val_patients: int = 6
     frames_per_patient: int = 150
+    env_frames_per_patient: int = 0  # frames per patient at the env probe (0: none)
+    init: str = ""  # weights to start from (fine-tuning), e.g. weights/bone_unet.pt
     source: str = "sim"  # "sim" (the simulator) or "synthetic" (procedural toy frames)
     seed: int = 0
     threads: int = 0
@@ -71,37 +79,44 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return a
 
 
-def patient_frames(seed: int, a: Args) -> tuple[np.ndarray, np.ndarray]:
-    """(images, masks) of one patient seed, from the cache when already made."""
+def patient_frames(seed: int, a: Args, env: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(images, masks) of one patient seed, from the cache when already made; ``env``:
+    at the sweep environment's probe (``--env-frames-per-patient`` frames)."""
+    n = a.env_frames_per_patient if env else a.frames_per_patient
+
     def make() -> dict[str, np.ndarray]:
         if a.source == "sim":
-            im, m = data.segmentation_frames(seed, a.frames_per_patient)
+            from envs.ultrasound import env_probe
+
+            im, m = data.segmentation_frames(seed, n, probe=env_probe() if env else None)
         else:
-            im, m = data.synthetic_frames(np.random.default_rng([seed, 2]), a.frames_per_patient)
+            im, m = data.synthetic_frames(np.random.default_rng([seed, 2]), n)
         return {"images": im, "masks": np.packbits(m, axis=-1), "width": np.array(m.shape[-1])}
 
-    f = cached_arrays(cache_dir("segmentation") / f"{a.source}_{seed}_{a.frames_per_patient}.npz",
-                      make)
+    name = f"{a.source}_{seed}_{n}{'_env' if env else ''}.npz"
+    f = cached_arrays(cache_dir("segmentation") / name, make)
     masks = np.unpackbits(f["masks"], axis=-1, count=int(f["width"])).astype(bool)
     return f["images"], masks
 
 
-def load_set(seeds: range, a: Args, desc: str) -> tuple[np.ndarray, np.ndarray]:
+def load_set(seeds: range, a: Args, desc: str, env: bool = False
+             ) -> tuple[np.ndarray, np.ndarray]:
     ims, ms = [], []
     for s in tqdm(seeds, desc=desc, unit="patient"):
-        im, m = patient_frames(s, a)
+        im, m = patient_frames(s, a, env)
         ims.append(im)
         ms.append(m)
     return np.concatenate(ims), np.concatenate(ms)
 
 
-def pixel_spacing_m(a: Args) -> tuple[float, float]:
-    """(row, column) pixel size in metres of the simulator's probe image."""
+def pixel_spacing_m(a: Args, env: bool = False) -> tuple[float, float]:
+    """(row, column) pixel size in metres of the simulator's probe image (``env``: the
+    sweep environment's probe)."""
     if a.source == "synthetic":
         return (5e-4, 5e-4)
-    from envs.ultrasound import CurvilinearProbe
+    from envs.ultrasound import CurvilinearProbe, env_probe
 
-    T = np.asarray(CurvilinearProbe().T_probe_image)
+    T = np.asarray((env_probe() if env else CurvilinearProbe()).T_probe_image)
     return (float(np.linalg.norm(T[:3, 1])), float(np.linalg.norm(T[:3, 0])))
 
 
@@ -121,6 +136,16 @@ def evaluate(seg: BoneSegmenter, images: np.ndarray, masks: np.ndarray,
             if np.isfinite(msd_f).any() else float("nan"),
             "frames_missed_entirely": int(np.sum(~np.isfinite(msd_f))),
             "frames": int(len(images)), "frames_with_bone": int(with_bone.sum())}
+
+
+def pad_to_multiple(images: np.ndarray, masks: np.ndarray, multiple: int = 16
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-pad frames (bottom, right) to sizes the U-Net's four poolings divide."""
+    ph, pw = (-images.shape[1]) % multiple, (-images.shape[2]) % multiple
+    if ph or pw:
+        images = np.pad(images, ((0, 0), (0, ph), (0, pw)))
+        masks = np.pad(masks, ((0, 0), (0, ph), (0, pw)))
+    return images, masks
 
 
 def save_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.ndarray) -> None:
@@ -156,25 +181,48 @@ def main(argv: list[str] | None = None) -> dict:
     train_x, train_y = load_set(range(a.train_patients), a, "train frames")
     val_x, val_y = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
                             "held-out frames")
-    multiple = 2**4
-    h, w = train_x.shape[1:]
-    if h % multiple or w % multiple:
-        ph, pw = (-h) % multiple, (-w) % multiple
-        train_x = np.pad(train_x, ((0, 0), (0, ph), (0, pw)))
-        train_y = np.pad(train_y, ((0, 0), (0, ph), (0, pw)))
+    train_x, train_y = pad_to_multiple(train_x, train_y)
+    env_sets = None
+    if a.env_frames_per_patient:
+        env_x, env_y = pad_to_multiple(*load_set(range(a.train_patients), a,
+                                                 "train frames (env probe)", env=True))
+        env_val = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
+                           "held-out frames (env probe)", env=True)
+        env_sets = (env_x, env_y)
 
     model = UNet(base=a.base)
+    init_from = None
+    if a.init:
+        from envs.io_utils import read_manifest
+
+        if Path(a.init).resolve() == WEIGHTS_FILE.resolve():
+            prev = read_manifest().get(WEIGHTS_NAME, {})
+            init_from = {k: prev.get(k) for k in ("command", "steps_done", "held_out")}
+        model = BoneSegmenter.pretrained(a.init, device="cpu").model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("batch", "crop", "lr", "base", "train_patients", "frames_per_patient", "source",
-                    "seed", "steps")}
-    state_path = cache_dir("segmentation") / f"state_{a.source}_{a.seed}.pt"
+                    "seed", "steps", "env_frames_per_patient", "init")}
+    tag = "_env" if a.env_frames_per_patient else ""
+    state_path = cache_dir("segmentation") / f"state_{a.source}_{a.seed}{tag}.pt"
+
+    def draw(images: np.ndarray, masks: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+        idx = rng.integers(0, len(images), n)
+        x, y = data.augment_frames(images[idx], masks[idx], rng)
+        if a.crop and min(x.shape[1:]) > a.crop:
+            x, y = data.random_crops(x, y, a.crop, rng)
+        return x, y
 
     def batch_loss() -> torch.Tensor:
-        idx = rng.integers(0, len(train_x), a.batch)
-        x, y = data.augment_frames(train_x[idx], train_y[idx], rng)
-        if a.crop:
-            x, y = data.random_crops(x, y, a.crop, rng)
+        if env_sets is None:
+            x, y = draw(train_x, train_y, a.batch)
+        else:  # half of each probe; whole env frames when they match the crop
+            x0, y0 = draw(train_x, train_y, a.batch - a.batch // 2)
+            x1, y1 = draw(*env_sets, a.batch // 2)
+            if x0.shape[1:] != x1.shape[1:]:
+                raise ValueError(f"--crop {a.crop} must equal the env frame size "
+                                 f"{x1.shape[1:]} to mix the probes in one batch")
+            x, y = np.concatenate([x0, x1]), np.concatenate([y0, y1])
         x = torch.from_numpy(x).float().div_(255)[:, None]
         y = torch.from_numpy(y).float()[:, None]
         return dice_bce_loss(model(x), y)
@@ -184,6 +232,8 @@ def main(argv: list[str] | None = None) -> dict:
         ckpt_every=a.ckpt_every, state_path=state_path, rng=rng, key=key, desc="train U-Net")
     seg = BoneSegmenter(model.eval(), device="cpu")
     scores = evaluate(seg, val_x, val_y, pixel_spacing_m(a))
+    if env_sets is not None:
+        scores["env_probe"] = evaluate(seg, *env_val, pixel_spacing_m(a, env=True))
     pick = np.linspace(0, len(val_x) - 1, 8).astype(int)
     save_figure(a.figure, val_x[pick], seg.predict(val_x[pick]), val_y[pick])
     report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,
@@ -194,7 +244,7 @@ def main(argv: list[str] | None = None) -> dict:
               "loss_first_20": float(np.mean(losses[:20])) if losses else None,
               "loss_last_20": float(np.mean(losses[-20:])) if losses else None,
               "held_out": scores, "figure": str(a.figure.name),
-              "config": model.config}
+              "config": model.config, "init": a.init or None, "init_from": init_from}
     seg.save(a.out, scores=scores)
     if not a.no_manifest:
         update_manifest(WEIGHTS_NAME, report)

@@ -1,0 +1,348 @@
+"""Evaluate the scripted protocols and the PPO policy on the same held-out patients and
+write the paper's tables.
+
+    python -m agents.evaluate                        # 20 held-out patients + the gel phantom
+    python -m agents.evaluate --patients 4 --policy runs/ppo/best.zip --out results/quick
+
+Every policy runs on the same patients with the same reset seed, through the learned
+perception chain (U-Net, PointNet, completion network) unless ``--perception oracle``.
+Outputs in ``--out`` (written atomically):
+
+- ``agents.md`` / ``agents.csv`` / ``agents.png``: per level and on average CD, EMD, F1
+  (paper units), path length, scan time and frames, mean +- SD over patients, with a
+  paired Wilcoxon test of PPO against the best protocol (by mean CD), and a bar chart.
+- ``table_i.md``: the paper's Table I layout, the three protocols on the gel phantom.
+- ``table_ii.md``: the paper's Table II layout, the population network (US) against
+  the network refined on each patient's CT (Ref., :func:`completion.refine.finetune_patient`),
+  on ``--refine-patients`` held-out patients scanned with the Linear protocol.
+
+Patients: synthetic seeds from :data:`EVAL_SEED0` upwards, which no network of the
+project was trained or selected on (U-Net and PointNet held-out sets start at 100000,
+completion uses 0-1199, PPO trains on :data:`TRAIN_SEEDS`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.rollout import METRICS, run_episode
+from agents.scripted import PROTOCOLS
+from envs.labels import LUMBAR
+
+#: First seed of the held-out evaluation patients.
+EVAL_SEED0 = 300_000
+#: Seeds of the PPO training patients.
+TRAIN_SEEDS = tuple(range(2000, 2016))
+#: The shipped policy.
+POLICY_FILE = Path(__file__).resolve().parents[1] / "weights" / "ppo_sweep.zip"
+NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "PPO"}
+#: Env settings of the evaluation (a policy's sidecar JSON overrides them).
+DEFAULT_ENV_KWARGS: dict[str, Any] = {}
+
+
+def load_policy(path: Path | str):
+    """``(model, meta)``: the stable-baselines3 PPO at ``path`` and its sidecar JSON
+    (``<path>.json``: env settings and start protocol of its training).
+
+    Raises:
+        FileNotFoundError: naming the file and the command that makes it.
+    """
+    from stable_baselines3 import PPO
+
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no PPO checkpoint at {path}; train one with `python train.py` "
+                                f"(it writes runs/ppo/best.zip; `--ship` copies it to "
+                                f"{POLICY_FILE})")
+    meta_path = path.with_suffix(".json")
+    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    return PPO.load(path, device="cpu"), meta
+
+
+def check_protocols(names) -> tuple[str, ...]:
+    """The protocol names, or a ValueError naming the unknown one."""
+    out = tuple(n.strip() for n in names if n.strip())
+    for n in out:
+        if n not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {n!r}; choose from {PROTOCOLS}")
+    return out
+
+
+def evaluate(env, policies: dict[str, Any], patients: list[str], seed: int = 0,
+             start_protocol: str = "linear", progress: bool = True) -> list[dict]:
+    """One row per (patient, policy) (see :func:`agents.rollout.run_episode`); each
+    policy runs on each patient with the same reset seed."""
+    rows = []
+    for i, key in enumerate(patients):
+        for name, pol in policies.items():
+            t0 = time.perf_counter()
+            row = run_episode(env, pol, patient=key, seed=seed, start_protocol=start_protocol)
+            row["policy"] = name
+            row["wall_s"] = time.perf_counter() - t0
+            rows.append(row)
+            if progress:
+                print(f"[{i + 1}/{len(patients)}] {key} {NAMES.get(name, name):8s} "
+                      f"CD {row['cd']:8.2f}  F1 {row['f1']:.3f}  path {row['path_m']:.3f} m  "
+                      f"({row['wall_s']:.1f} s)", flush=True)
+    return rows
+
+
+def _stat(rows: list[dict], policy: str, key: str) -> tuple[float, float, int]:
+    vals = np.array([r[key] for r in rows if r["policy"] == policy and r[key] is not None],
+                    dtype=float)
+    vals = vals[np.isfinite(vals)]  # a scan that saw no level has no CD (counted as unseen)
+    if not len(vals):
+        return float("nan"), float("nan"), 0
+    return float(vals.mean()), float(vals.std(ddof=1)) if len(vals) > 1 else 0.0, len(vals)
+
+
+def best_protocol(rows: list[dict], protocols) -> str:
+    """The protocol of lowest mean CD (over patients of the five-level mean)."""
+    return min(protocols, key=lambda p: _stat(rows, p, "cd")[0])
+
+
+def paired_test(rows: list[dict], a: str, b: str, key: str = "cd") -> dict[str, float]:
+    """Wilcoxon signed-rank test (one-sided: ``a`` lower than ``b``) of ``key`` over the
+    patients both policies ran on; also the mean relative change of ``a`` vs ``b``."""
+    from scipy.stats import wilcoxon
+
+    va = {r["patient"]: r[key] for r in rows if r["policy"] == a}
+    vb = {r["patient"]: r[key] for r in rows if r["policy"] == b}
+    common = sorted(set(va) & set(vb))
+    x = np.array([va[k] for k in common])
+    y = np.array([vb[k] for k in common])
+    out = {"n": len(common), "mean_a": float(x.mean()), "mean_b": float(y.mean()),
+           "relative_change": float(x.mean() / y.mean() - 1.0)}
+    out["p_value"] = (float(wilcoxon(x, y, alternative="less").pvalue)
+                      if len(common) >= 2 and np.any(x != y) else float("nan"))
+    return out
+
+
+def _fmt(mean: float, sd: float | None = None, digits: int = 2) -> str:
+    if not np.isfinite(mean):
+        return "-"
+    return f"{mean:.{digits}f}" if sd is None else f"{mean:.{digits}f} ± {sd:.{digits}f}"
+
+
+def metric_table(rows: list[dict], policies, title: str) -> str:
+    """Markdown: one row per level and the average, CD | EMD | F1 blocks with one column
+    per policy (the paper's Table I layout), mean over patients (± SD on the average);
+    the best value of each block in bold."""
+    names = [NAMES.get(p, p) for p in policies]
+    head = "| Vertebra | " + " | ".join(f"{m.upper()} {n}" for m in METRICS for n in names) + " |"
+    lines = [f"### {title}", "", head, "|---" * (1 + len(METRICS) * len(policies)) + "|"]
+    for lv in (*LUMBAR, None):
+        cells = []
+        for m in METRICS:
+            key = m if lv is None else f"{m}_{lv}"
+            stats = [_stat(rows, p, key) for p in policies]
+            means = [s[0] for s in stats]
+            finite = [v for v in means if np.isfinite(v)]
+            best = (max if m == "f1" else min)(finite) if finite else None
+            for mean, sd, _ in stats:
+                digits = 2 if m == "cd" else 3
+                txt = _fmt(mean, sd if lv is None else None, digits)
+                cells.append(f"**{txt}**" if best is not None and mean == best
+                             and len(policies) > 1 else txt)
+        lines.append(f"| {lv or '**Average**'} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def scan_table(rows: list[dict], policies) -> str:
+    """Markdown: path length, scan time, frames, unseen levels, mean ± SD per policy."""
+    lines = ["| Policy | path (m) | scan time (s) | frames | levels unseen | steps |",
+             "|---|---|---|---|---|---|"]
+    for p in policies:
+        cells = [_fmt(*_stat(rows, p, k)[:2], digits=d) for k, d in
+                 (("path_m", 3), ("scan_time_s", 1), ("frames", 0), ("levels_unseen", 2),
+                  ("steps", 1))]
+        lines.append(f"| {NAMES.get(p, p)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def bar_chart(rows: list[dict], policies, path: Path) -> None:
+    """PNG: mean CD per level (and average) per policy, with SD error bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs.io_utils import atomic_path
+
+    groups = [*LUMBAR, "Average"]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    width = 0.8 / max(len(policies), 1)
+    for ax, m in zip(axes, METRICS, strict=True):
+        for j, p in enumerate(policies):
+            stats = [_stat(rows, p, m if g == "Average" else f"{m}_{g}") for g in groups]
+            ax.bar(np.arange(len(groups)) + (j - (len(policies) - 1) / 2) * width,
+                   [s[0] for s in stats], width, yerr=[s[1] for s in stats], capsize=2,
+                   label=NAMES.get(p, p))
+        ax.set_xticks(np.arange(len(groups)), groups)
+        ax.set_title(f"{m.upper()} ({'higher' if m == 'f1' else 'lower'} is better)")
+        if m == "cd":
+            ax.set_yscale("log")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
+
+
+def write_csv(rows: list[dict], path: Path) -> None:
+    import csv
+    import io
+
+    from envs.io_utils import atomic_path
+
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    w.writerows(rows)
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(buf.getvalue())
+
+
+def write_text(path: Path, text: str) -> None:
+    from envs.io_utils import atomic_path
+
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(text)
+
+
+def make_env(patients, perception: str, env_kwargs: dict | None = None, **stages):
+    """The evaluation env (a plain ``LumbarSweepEnv``)."""
+    from envs.spine_sweep import LumbarSweepEnv
+
+    return LumbarSweepEnv(patients=patients, perception=perception,
+                          **{**DEFAULT_ENV_KWARGS, **(env_kwargs or {})}, **stages)
+
+
+def table_ii(n_patients: int, perception: str, seed: int, env_kwargs: dict | None,
+             epochs: int = 10, views: int = 8) -> tuple[str, list[dict]]:
+    """Population network (US) vs patient-refined network (Ref.) on ``n_patients``
+    held-out patients, each scanned with the Linear protocol, same seed."""
+    from completion.refine import finetune_patient
+    from envs.patients import SyntheticPatients
+
+    source = SyntheticPatients([EVAL_SEED0 + i for i in range(n_patients)])
+    base = make_env(source, perception, env_kwargs)
+    population = base.completer
+    rows = []
+    for key in source.keys():
+        row = run_episode(base, "linear", patient=key, seed=seed)
+        rows.append({**row, "policy": "us"})
+        t0 = time.perf_counter()
+        refined = finetune_patient(population, source.get(key).phantom, epochs=epochs,
+                                   views=views, seed=seed)
+        ref_env = make_env(source, perception, env_kwargs, completer=refined,
+                           segmenter=base.segmenter, level_classifier=base.level_classifier)
+        row = run_episode(ref_env, "linear", patient=key, seed=seed)
+        rows.append({**row, "policy": "ref", "refine_s": time.perf_counter() - t0})
+        print(f"table II {key}: CD US {rows[-2]['cd']:.2f} -> Ref. {rows[-1]['cd']:.2f}",
+              flush=True)
+    NAMES.update(us="US", ref="Ref.")
+    text = metric_table(rows, ("ref", "us"),
+                        f"Table II: population (US) vs patient-refined (Ref.) network, "
+                        f"{n_patients} held-out patients, Linear scan")
+    return text, rows
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    parser.add_argument("--policy", type=Path, default=POLICY_FILE,
+                        help="PPO checkpoint (.zip); 'none' evaluates the protocols only")
+    parser.add_argument("--protocols", default=",".join(PROTOCOLS),
+                        help="comma-separated scripted protocols")
+    parser.add_argument("--patients", type=int, default=20, help="held-out synthetic patients")
+    parser.add_argument("--perception", default="learned", choices=("learned", "oracle"))
+    parser.add_argument("--phantom", action=argparse.BooleanOptionalAction, default=True,
+                        help="also scan the gel phantom (Table I)")
+    parser.add_argument("--refine-patients", type=int, default=3,
+                        help="held-out patients of Table II (0: skip)")
+    parser.add_argument("--seed", type=int, default=0, help="reset seed of every episode")
+    parser.add_argument("--out", type=Path, default=Path("results/agents"))
+    args = parser.parse_args(argv)
+    try:
+        protocols = check_protocols(args.protocols.split(","))
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.patients < 1 or args.refine_patients < 0:
+        parser.error(f"--patients must be >= 1 and --refine-patients >= 0, got "
+                     f"{args.patients} and {args.refine_patients}")
+    import torch
+
+    from envs.patients import GelPhantom, SyntheticPatients
+
+    torch.set_num_threads(1)
+    t_start = time.perf_counter()
+    policies: dict[str, Any] = {p: p for p in protocols}
+    meta: dict[str, Any] = {}
+    if str(args.policy).lower() != "none":
+        try:
+            model, meta = load_policy(args.policy)
+        except FileNotFoundError as exc:
+            parser.error(str(exc))
+        policies["ppo"] = model
+    env_kwargs = meta.get("env_kwargs", {})
+    start = meta.get("start_protocol", "linear")
+    source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)])
+    env = make_env(source, args.perception, env_kwargs)
+    rows = evaluate(env, policies, source.keys(), args.seed, start)
+    names = list(policies)
+    best = best_protocol(rows, protocols) if protocols else None
+    report: dict[str, Any] = {"patients": source.keys(), "perception": args.perception,
+                              "policy": str(args.policy) if "ppo" in policies else None,
+                              "best_protocol": best}
+    md = [f"# Scan policies on {args.patients} held-out patients ({args.perception} perception)",
+          "", f"Command: `python -m agents.evaluate {' '.join(argv or [])}`".rstrip(), "",
+          metric_table(rows, names, "Completion quality (paper units), mean over patients"),
+          "### Scans", "", scan_table(rows, names)]
+    if "ppo" in policies and best is not None:
+        for key in ("cd", "path_m"):
+            report[f"ppo_vs_{best}_{key}"] = paired_test(rows, "ppo", best, key)
+        t = report[f"ppo_vs_{best}_cd"]
+        md += ["### PPO against the best protocol", "",
+               f"Best protocol by mean CD: {NAMES[best]}. PPO mean CD {t['mean_a']:.2f} vs "
+               f"{t['mean_b']:.2f} ({100 * t['relative_change']:+.1f} %), Wilcoxon one-sided "
+               f"p = {t['p_value']:.3g} over {t['n']} patients; path "
+               f"{report[f'ppo_vs_{best}_path_m']['mean_a']:.3f} vs "
+               f"{report[f'ppo_vs_{best}_path_m']['mean_b']:.3f} m.", ""]
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, args.out / "agents.csv")
+    bar_chart(rows, names, args.out / "agents.png")
+    if args.phantom and protocols:
+        ph = make_env(GelPhantom(), args.perception, env_kwargs,
+                      segmenter=env.segmenter, level_classifier=env.level_classifier,
+                      completer=env.completer)
+        ph_rows = evaluate(ph, {p: p for p in protocols}, ph.source.keys(), args.seed)
+        write_text(args.out / "table_i.md", metric_table(
+            ph_rows, protocols, "Table I: the three protocols on the gel phantom") + "\n"
+            + scan_table(ph_rows, protocols))
+        write_csv(ph_rows, args.out / "table_i.csv")
+        report["table_i"] = str(args.out / "table_i.md")
+    if args.refine_patients:
+        text, t2_rows = table_ii(args.refine_patients, args.perception, args.seed, env_kwargs)
+        write_text(args.out / "table_ii.md", text)
+        write_csv(t2_rows, args.out / "table_ii.csv")
+        report["table_ii"] = str(args.out / "table_ii.md")
+    report["wall_s"] = round(time.perf_counter() - t_start, 1)
+    md.append(f"Wall time {report['wall_s']:.0f} s.")
+    write_text(args.out / "agents.md", "\n".join(md) + "\n")
+    from envs.io_utils import write_json_atomic
+
+    write_json_atomic(args.out / "agents.json", report)
+    print("\n".join(md))
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,99 @@
+"""Run one episode of :class:`envs.spine_sweep.LumbarSweepEnv` under a scripted protocol
+or a trained policy, and summarise it as one row of the evaluation tables.
+
+A row holds per level (L1..L5) the paper's CD, EMD and F1 of the final completed shape
+against the true vertebra, their mean over the five levels, the path length (m), the
+simulated scan time (s) and the frames acquired. A level the scan never saw has no
+completion: it is counted in ``levels_unseen`` and enters the mean CD and EMD at the
+worst value of its metric over the levels that were seen in the same episode (F1 at
+0), so that skipping a vertebra never looks better than scanning it badly.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+
+from envs.labels import LUMBAR
+
+METRICS = ("cd", "emd", "f1")
+
+
+class Policy(Protocol):
+    """Anything with stable-baselines3's ``predict(obs, deterministic=...)``."""
+
+    def predict(self, observation, deterministic: bool = True) -> tuple[Any, Any]: ...
+
+
+def _protocol_actions(env, protocol: str) -> np.ndarray:
+    from agents.scripted import PROTOCOLS
+
+    if protocol not in PROTOCOLS:
+        raise ValueError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS} or 'ppo'")
+    return env.unwrapped.scripted_actions(protocol)
+
+
+def summarise(info: dict) -> dict[str, Any]:
+    """The row of one finished episode from its last ``info``."""
+    row: dict[str, Any] = {"patient": info["patient"]}
+    levels = info["levels"]
+    seen = [lv for lv in LUMBAR if levels[lv]["seen"]]
+    # No level seen: the metrics are undefined (NaN); ``quality`` is still 0.
+    for m in METRICS:
+        vals = []
+        for lv in LUMBAR:
+            v = levels[lv][m]
+            row[f"{m}_{lv}"] = None if v is None else float(v)
+            vals.append(v)
+        if m == "f1":
+            filled = [0.0 if v is None else v for v in vals]
+        else:
+            worst = max((v for v in vals if v is not None), default=float("nan"))
+            filled = [worst if v is None else v for v in vals]
+        row[m] = float(np.mean(filled)) if seen or m == "f1" else float("nan")
+    row.update(levels_unseen=len(LUMBAR) - len(seen), path_m=float(info["path_m"]),
+               scan_time_s=float(info["scan_time_s"]), frames=int(info["frames"]),
+               steps=int(info["steps"]), quality=float(info["quality"]),
+               end_reason=info["end_reason"],
+               force_max_n=float(info["episode_force_max_n"]))
+    return row
+
+
+def run_episode(env, policy: str | Policy, *, patient: str | None = None, seed: int = 0,
+                start_protocol: str = "zigzag") -> dict[str, Any]:
+    """Run one episode and return its :func:`summarise` row (plus ``policy``, ``seed``).
+
+    Args:
+        env: a ``LumbarSweepEnv`` (wrapped or not).
+        policy: a protocol name of :data:`agents.scripted.PROTOCOLS`, whose actions are
+            planned from the episode's operator points of that protocol, or a policy
+            with ``predict`` (stable-baselines3), run deterministically from the
+            operator points of ``start_protocol``.
+        patient: key of the patient in the env's source (default: drawn from ``seed``).
+        seed: reset seed (operator error, tracking noise, sampled completions).
+    """
+    options: dict[str, Any] = {}
+    if patient is not None:
+        options["patient"] = patient
+    scripted = isinstance(policy, str)
+    options["protocol"] = policy if scripted else start_protocol
+    if scripted:
+        from agents.scripted import PROTOCOLS
+
+        if policy not in PROTOCOLS:
+            raise ValueError(f"unknown protocol {policy!r}; choose one of {PROTOCOLS}")
+    obs, info = env.reset(seed=seed, options=options)
+    actions = _protocol_actions(env, policy) if scripted else None
+    done, t = False, 0
+    while not done:
+        if scripted:
+            action = actions[min(t, len(actions) - 1)]
+        else:
+            action, _ = policy.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        t += 1
+    row = summarise(info)
+    row.update(policy=policy if scripted else "ppo", seed=int(seed))
+    return row

@@ -1,0 +1,307 @@
+"""PPO training of the scanning policy (stable-baselines3), driven by ``train.py``.
+
+``run_training(cfg)`` trains ``MultiInputPolicy`` with the :class:`agents.features.SweepFeatures`
+extractor on ``cfg.n_envs`` :class:`envs.spine_sweep.LumbarSweepEnv` workers in
+subprocesses (``SubprocVecEnv``), each with its own slice of the training patients
+(:data:`agents.evaluate.TRAIN_SEEDS`, kept built in the worker). Every
+``cfg.eval_every`` steps the deterministic policy runs on ``cfg.eval_patients``
+held-out patients through ``cfg.eval_perception`` (the learned chain by default); the
+best of those evaluations is kept. Written under ``cfg.out``:
+
+- ``checkpoints/last.zip`` (every ``cfg.checkpoint_every`` steps and at the end, written
+  atomically) and ``best.zip``, each with a ``.json`` sidecar (env settings, start
+  protocol, step, scores), which ``--resume`` and ``agents.evaluate`` read;
+- ``tb/`` (TensorBoard), ``monitor.csv`` (training episodes), ``eval.csv``;
+- ``curve.png`` (training return and held-out CD against steps) and ``eval_table.md``
+  (the protocols and the final policy on the held-out patients).
+
+Resuming (``--resume checkpoints/last.zip``) reloads the policy, optimiser and step
+count, and trains on to ``cfg.total_timesteps``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agents.evaluate import EVAL_SEED0, POLICY_FILE, TRAIN_SEEDS
+
+#: Settings of the training and evaluation envs (the policy's sidecar records them).
+ENV_KWARGS: dict[str, Any] = {}
+
+
+def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int):
+    """Factory of one training env (runs in the worker process)."""
+    def thunk():
+        import torch
+
+        torch.set_num_threads(1)
+        import gymnasium as gym
+
+        import envs  # noqa: F401  (registers RoboUS/LumbarSweep-v0)
+        from envs.patients import SyntheticPatients
+
+        env = gym.make("RoboUS/LumbarSweep-v0", patients=SyntheticPatients(seeds),
+                       perception=perception, **env_kwargs)
+        env.reset(seed=rank)
+        return env
+
+    return thunk
+
+
+def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
+    """Disjoint slices of the training seeds, one per worker (each fits its patient
+    cache, so no worker rebuilds a patient)."""
+    from envs.patients import CACHE_SIZE
+
+    if n_envs > len(seeds):
+        raise ValueError(f"n_envs ({n_envs}) exceeds the {len(seeds)} training patients")
+    return [list(seeds[i::n_envs])[:CACHE_SIZE] for i in range(n_envs)]
+
+
+def _atomic_save(model, path: Path, meta: dict) -> None:
+    """``model.save`` and its JSON sidecar, each through a temporary file and a rename."""
+    from envs.io_utils import write_json_atomic
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.zip")
+    model.save(tmp)
+    os.replace(tmp, path)
+    write_json_atomic(path.with_suffix(".json"), meta)
+
+
+def _callbacks(cfg, env_kwargs: dict, meta: dict):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from agents.evaluate import make_env
+    from agents.rollout import run_episode
+    from envs.patients import SyntheticPatients
+
+    class Checkpoint(BaseCallback):
+        """``checkpoints/last.zip`` every ``cfg.checkpoint_every`` steps."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.last = 0
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps - self.last >= cfg.checkpoint_every:
+                self.last = self.num_timesteps
+                _atomic_save(self.model, cfg.out / "checkpoints" / "last.zip",
+                             {**meta, "num_timesteps": int(self.num_timesteps)})
+            return True
+
+    class HeldOutEval(BaseCallback):
+        """The deterministic policy on held-out patients every ``cfg.eval_every`` steps;
+        logs ``eval/*`` to TensorBoard, appends ``eval.csv``, keeps ``best.zip`` (highest
+        mean quality ``Q``, the reward's measure, defined even when a scan sees no level)."""
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.source = SyntheticPatients([EVAL_SEED0 + i for i in range(cfg.eval_patients)])
+            self.env = None
+            self.last = -1
+            self.best = -float("inf")
+            path = cfg.out / "eval.csv"
+            if path.is_file() and cfg.resume:
+                rows = [ln.split(",") for ln in path.read_text().splitlines()[1:] if ln]
+                if rows:
+                    self.best = max(float(r[5]) for r in rows)
+
+        def _on_training_start(self) -> None:
+            self.last = self.num_timesteps if cfg.resume else -1
+
+        def _on_step(self) -> bool:
+            if self.last >= 0 and self.num_timesteps - self.last < cfg.eval_every:
+                return True
+            self.last = self.num_timesteps
+            self.run()
+            return True
+
+        def run(self) -> dict:
+            if self.env is None:
+                self.env = make_env(self.source, cfg.eval_perception, env_kwargs)
+            t0 = time.perf_counter()
+            rows = [run_episode(self.env, self.model, patient=k, seed=cfg.seed,
+                                start_protocol=cfg.start_protocol) for k in self.source.keys()]
+            def mean(vals: list[float]) -> float:  # NaN only when no scan saw any level
+                v = np.asarray(vals, dtype=float)
+                return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
+
+            score = {k: mean([r[k] for r in rows])
+                     for k in ("cd", "emd", "f1", "path_m", "quality", "levels_unseen")}
+            for k, v in score.items():
+                self.logger.record(f"eval/{k}", v)
+            self.logger.record("eval/wall_s", time.perf_counter() - t0)
+            path = cfg.out / "eval.csv"
+            new = not path.is_file()
+            with path.open("a") as f:
+                if new:
+                    f.write("timesteps,cd,emd,f1,path_m,quality,levels_unseen\n")
+                f.write(f"{self.num_timesteps}," + ",".join(f"{score[k]:.6g}" for k in (
+                    "cd", "emd", "f1", "path_m", "quality", "levels_unseen")) + "\n")
+            if score["quality"] > self.best:
+                self.best = score["quality"]
+                _atomic_save(self.model, cfg.out / "best.zip",
+                             {**meta, "num_timesteps": int(self.num_timesteps),
+                              "eval": score, "eval_patients": self.source.keys(),
+                              "eval_perception": cfg.eval_perception})
+            if cfg.verbose:
+                print(f"eval @ {self.num_timesteps}: Q {score['quality']:.3f} CD {score['cd']:.2f} "
+                      f"F1 {score['f1']:.3f} "
+                      f"path {score['path_m']:.3f} m ({time.perf_counter() - t0:.0f} s)",
+                      flush=True)
+            return score
+
+    return Checkpoint(), HeldOutEval()
+
+
+def plot_curve(out: Path) -> Path | None:
+    """``curve.png``: training episode return (``monitor_*.csv``, one per start) and
+    held-out CD (``eval.csv``) against environment steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from envs.io_utils import atomic_path
+
+    ev = out / "eval.csv"
+    ret_l, steps_l = [], []
+    for mon in sorted(out.glob("monitor_*.monitor.csv")):
+        first = int(mon.name.split("_")[1].split(".")[0])
+        rows = [ln.split(",") for ln in mon.read_text().splitlines()[2:] if ln]
+        ret_l += [float(r[0]) for r in rows]
+        steps_l += list(first + np.cumsum([float(r[1]) for r in rows]))
+    if not ret_l:
+        return None
+    ret, steps = np.array(ret_l), np.array(steps_l)
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    k = max(1, len(ret) // 20)
+    smooth = np.convolve(ret, np.ones(k) / k, mode="valid")
+    ax[0].plot(steps, ret, ".", ms=2, alpha=0.3, label="episode")
+    ax[0].plot(steps[k - 1:], smooth, label=f"mean of {k}")
+    ax[0].set(xlabel="environment steps", ylabel="return", title="training (oracle perception)")
+    ax[0].legend(fontsize=8)
+    if ev.is_file():
+        e = np.array([[float(v) for v in ln.split(",")] for ln in ev.read_text().splitlines()[1:]
+                      if ln])
+        if len(e):
+            ax[1].plot(e[:, 0], e[:, 1], "o-")
+    ax[1].set(xlabel="environment steps", ylabel="mean CD (paper units)", yscale="log",
+              title="held-out patients (deterministic policy)")
+    fig.tight_layout()
+    path = out / "curve.png"
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, format="png", dpi=90)
+    plt.close(fig)
+    return path
+
+
+def final_table(cfg, env_kwargs: dict, policy_path: Path) -> Path:
+    """``eval_table.md``: the protocols and the policy on the held-out patients."""
+    from agents import evaluate as ev
+
+    out = cfg.out / "final_eval"
+    ev.main(["--policy", str(policy_path), "--patients", str(cfg.eval_patients),
+             "--perception", cfg.eval_perception, "--no-phantom", "--refine-patients", "0",
+             "--seed", str(cfg.seed), "--out", str(out)])
+    dst = cfg.out / "eval_table.md"
+    shutil.copyfile(out / "agents.md", dst)
+    return dst
+
+
+def ship(cfg, src: Path, meta: dict) -> None:
+    """Copy ``src`` (and its sidecar) to weights/ and record it in the manifest."""
+    from envs.io_utils import update_manifest, write_json_atomic
+
+    tmp = POLICY_FILE.with_name(f".{POLICY_FILE.name}.tmp")
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, POLICY_FILE)
+    side = json.loads(src.with_suffix(".json").read_text())
+    write_json_atomic(POLICY_FILE.with_suffix(".json"), side)
+    update_manifest("ppo_sweep", {"file": POLICY_FILE.name, **meta, **{
+        k: side.get(k) for k in ("num_timesteps", "eval", "eval_patients", "eval_perception")}})
+
+
+def run_training(cfg) -> dict:
+    """Train (or resume) PPO as configured by ``cfg`` (:class:`train.TrainConfig`)."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import SubprocVecEnv, VecMonitor
+
+    from agents.features import SweepFeatures
+
+    t_start = time.perf_counter()
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    if cfg.resume is not None and not Path(cfg.resume).is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {cfg.resume}")
+    torch.set_num_threads(max(1, cfg.torch_threads))
+    env_kwargs = dict(ENV_KWARGS, protocol=cfg.start_protocol,
+                      path_cost_per_m=cfg.path_cost_per_m)
+    config = {k: (str(v) if isinstance(v, Path) else v)
+              for k, v in dataclasses.asdict(cfg).items()}
+    meta = {"command": "python train.py " + " ".join(cfg.argv), "seed": cfg.seed,
+            "config": config, "env_kwargs": env_kwargs, "start_protocol": cfg.start_protocol,
+            "train_seeds": list(TRAIN_SEEDS), "perception": cfg.perception}
+    fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i)
+           for i, s in enumerate(worker_seeds(cfg.n_envs))]
+    venv = SubprocVecEnv(fns, start_method="forkserver") if cfg.n_envs > 1 else None
+    if venv is None:
+        from stable_baselines3.common.vec_env import DummyVecEnv
+
+        venv = DummyVecEnv(fns)
+    start_step = 0
+    if cfg.resume is not None:
+        start_step = int(json.loads(Path(cfg.resume).with_suffix(".json").read_text()).get(
+            "num_timesteps", 0)) if Path(cfg.resume).with_suffix(".json").is_file() else 0
+    # One monitor file per (re)start, named by its first step, so a resume keeps the past.
+    venv = VecMonitor(venv, str(cfg.out / f"monitor_{start_step:09d}.monitor.csv"))
+    venv.seed(cfg.seed)
+    if cfg.resume is not None:
+        model = PPO.load(cfg.resume, env=venv, device="cpu",
+                         tensorboard_log=str(cfg.out / "tb"))
+        print(f"resumed from {cfg.resume} at step {model.num_timesteps}")
+    else:
+        model = PPO("MultiInputPolicy", venv, learning_rate=cfg.learning_rate,
+                    n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
+                    gamma=cfg.gamma, gae_lambda=0.95, ent_coef=cfg.ent_coef, seed=cfg.seed,
+                    policy_kwargs={"features_extractor_class": SweepFeatures,
+                                   "net_arch": {"pi": [64, 64], "vf": [64, 64]}},
+                    tensorboard_log=str(cfg.out / "tb"), device="cpu", verbose=0)
+        # Start from a policy that seldom stops (mean of the stop action -1, P(stop) 16 %),
+        # so that early episodes explore more than one segment.
+        with torch.no_grad():
+            model.policy.action_net.bias[3] = -1.0
+    remaining = cfg.total_timesteps - model.num_timesteps
+    ckpt, held_out = _callbacks(cfg, env_kwargs, meta)
+    try:
+        if remaining > 0:
+            model.learn(remaining, callback=[ckpt, held_out], progress_bar=cfg.progress_bar,
+                        reset_num_timesteps=cfg.resume is None, tb_log_name="ppo")
+        _atomic_save(model, cfg.out / "checkpoints" / "last.zip",
+                     {**meta, "num_timesteps": int(model.num_timesteps)})
+        if held_out.last != model.num_timesteps:
+            held_out.model = model
+            held_out.num_timesteps = model.num_timesteps
+            held_out.run()
+    finally:
+        venv.close()
+    plot_curve(cfg.out)
+    best = cfg.out / "best.zip"
+    table = final_table(cfg, env_kwargs, best) if cfg.final_eval else None
+    result = {"num_timesteps": int(model.num_timesteps), "best": str(best),
+              "best_eval_quality": held_out.best, "table": str(table) if table else None,
+              "wall_s": round(time.perf_counter() - t_start, 1)}
+    if cfg.ship:
+        ship(cfg, best, {**meta, "train_wall_s": result["wall_s"]})
+        result["shipped"] = str(POLICY_FILE)
+    print(json.dumps(result, indent=1))
+    return result

@@ -1,0 +1,144 @@
+"""Agents: rollout rows, evaluation tables and statistics, the features extractor, and
+PPO training with resume through train.py."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from agents import evaluate as ev
+from agents.rollout import summarise
+from envs.labels import LUMBAR
+
+
+def _info(cds, path=0.1):
+    levels = {}
+    for lv, cd in zip(LUMBAR, cds, strict=True):
+        seen = cd is not None
+        levels[lv] = {"seen": seen, "cd": cd, "emd": None if not seen else cd / 100,
+                      "f1": None if not seen else 0.2}
+    return {"patient": "seed-1", "levels": levels, "path_m": path, "scan_time_s": 3.0,
+            "frames": 10, "steps": 2, "quality": 0.1, "end_reason": "stop",
+            "episode_force_max_n": 5.5}
+
+
+def test_summarise_counts_unseen_levels_at_the_worst_seen_value():
+    row = summarise(_info([10.0, 20.0, None, 30.0, None]))
+    assert row["levels_unseen"] == 2
+    assert row["cd"] == pytest.approx(np.mean([10, 20, 30, 30, 30]))
+    assert row["f1"] == pytest.approx(0.2 * 3 / 5)
+    assert row["cd_L3"] is None
+    none = summarise(_info([None] * 5))
+    assert np.isnan(none["cd"]) and none["f1"] == 0.0 and none["levels_unseen"] == 5
+
+
+def _rows(a_cds, b_cds):
+    return ([{"policy": "a", "patient": f"p{i}", "cd": v} for i, v in enumerate(a_cds)]
+            + [{"policy": "b", "patient": f"p{i}", "cd": v} for i, v in enumerate(b_cds)])
+
+
+def test_paired_test_matches_scipy_and_the_means():
+    from scipy.stats import wilcoxon
+
+    rng = np.random.default_rng(0)
+    b = rng.uniform(10, 20, 12)
+    a = b * rng.uniform(0.6, 0.95, 12)
+    t = ev.paired_test(_rows(a, b), "a", "b")
+    assert t["n"] == 12
+    assert t["relative_change"] == pytest.approx(a.mean() / b.mean() - 1)
+    assert t["p_value"] == pytest.approx(wilcoxon(a, b, alternative="less").pvalue)
+    assert t["p_value"] < 0.01
+    assert ev.paired_test(_rows(b, a), "a", "b")["p_value"] > 0.5
+
+
+def test_metric_table_bolds_the_best_and_skips_missing_values():
+    rows = []
+    for pol, scale in (("linear", 1.0), ("zigzag", 2.0)):
+        for i in range(3):
+            r = summarise(_info([scale * (10 + i)] * 4 + [None]))
+            r.update(policy=pol, patient=f"p{i}")
+            rows.append(r)
+    md = ev.metric_table(rows, ("linear", "zigzag"), "t")
+    l2 = next(line for line in md.splitlines() if line.startswith("| L2"))
+    assert "**11.00**" in l2 and "22.00" in l2
+    assert "| L5 | - | - |" in md
+    assert ev.best_protocol(rows, ("linear", "zigzag")) == "linear"
+
+
+def test_bad_protocol_and_missing_checkpoint_get_clear_errors(tmp_path, capsys):
+    with pytest.raises(ValueError, match="unknown protocol 'spiral'"):
+        ev.check_protocols(["linear", "spiral"])
+    with pytest.raises(FileNotFoundError, match="no PPO checkpoint at"):
+        ev.load_policy(tmp_path / "nope.zip")
+    with pytest.raises(SystemExit) as exc:
+        ev.main(["--protocols", "linear,spiral", "--out", str(tmp_path)])
+    assert exc.value.code == 2 and "spiral" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        ev.main(["--policy", str(tmp_path / "missing.zip"), "--out", str(tmp_path)])
+    assert "no PPO checkpoint" in capsys.readouterr().err
+
+
+def test_train_config_rejects_bad_values(tmp_path, capsys):
+    from train import parse_config
+
+    for argv, msg in ((["--resume", str(tmp_path / "x.zip")], "no checkpoint"),
+                      (["--start-protocol", "spiral"], "start-protocol"),
+                      (["--n-envs", "0"], "n-envs"),
+                      (["--perception", "magic"], "perception")):
+        with pytest.raises(SystemExit):
+            parse_config(argv)
+        assert msg in capsys.readouterr().err
+    cfg = parse_config(["--total-timesteps", "100", "--no-progress-bar"])
+    assert cfg.total_timesteps == 100 and not cfg.progress_bar
+    assert cfg.argv == ("--total-timesteps", "100", "--no-progress-bar")
+
+
+def test_features_extractor_fits_the_env_observation(one_torch_thread):
+    import torch
+    from gymnasium import spaces
+
+    from agents.features import SweepFeatures
+    from envs.env_maps import CHANNELS
+    from envs.spine_sweep import VECTOR_FIELDS
+
+    space = spaces.Dict({"maps": spaces.Box(0, 255, (len(CHANNELS), 96, 48), np.uint8),
+                         "vector": spaces.Box(-1, 1, (len(VECTOR_FIELDS),), np.float32)})
+    f = SweepFeatures(space)
+    out = f({"maps": torch.rand(3, len(CHANNELS), 96, 48),
+             "vector": torch.rand(3, len(VECTOR_FIELDS))})
+    assert out.shape == (3, f.features_dim) and torch.isfinite(out).all()
+    with pytest.raises(ValueError, match="'maps' and 'vector'"):
+        SweepFeatures(spaces.Dict({"maps": space["maps"]}))
+
+
+def test_worker_seeds_are_disjoint_and_fit_the_cache():
+    from agents.training import worker_seeds
+    from envs.patients import CACHE_SIZE
+
+    parts = worker_seeds(2)
+    assert not set(parts[0]) & set(parts[1])
+    assert all(0 < len(p) <= CACHE_SIZE for p in parts)
+    with pytest.raises(ValueError, match="n_envs"):
+        worker_seeds(100)
+
+
+def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
+    """A short oracle run, then a resume from its last checkpoint to twice the steps."""
+    import train
+
+    out = tmp_path / "run"
+    common = ["--n-envs", "1", "--n-steps", "8", "--batch-size", "8", "--n-epochs", "1",
+              "--eval-every", "100", "--eval-patients", "1", "--eval-perception", "oracle",
+              "--checkpoint-every", "8", "--no-progress-bar", "--no-final-eval",
+              "--out", str(out)]
+    assert train.main(["--total-timesteps", "8", *common]) == 0
+    last = out / "checkpoints" / "last.zip"
+    assert json.loads(last.with_suffix(".json").read_text())["num_timesteps"] == 8
+    assert train.main(["--total-timesteps", "16", "--resume", str(last), *common]) == 0
+    meta = json.loads(last.with_suffix(".json").read_text())
+    assert meta["num_timesteps"] == 16
+    assert len(list(out.glob("monitor_*.monitor.csv"))) == 2
+    assert (out / "best.zip").is_file() and (out / "curve.png").is_file()
+    assert len((out / "eval.csv").read_text().splitlines()) >= 3  # header, start, end
