@@ -236,6 +236,36 @@ class ShapeCompleter(nn.Module):
         return self.complete_many([points], [level])[0]
 
     @torch.no_grad()
+    def complete_and_sample(self, clouds: list[np.ndarray], levels: list[str], k: int
+                            ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Posterior-mean completions and ``k`` sampled ones of several vertebrae, with
+        one encoder pass and one batched decoder pass.
+
+        Returns:
+            (means, draws): per cloud, the (n_out, 3) mean completion and the
+            (k, n_out, 3) draws from q(z | partial), world metres (as :meth:`complete`
+            and :meth:`sample`).
+        """
+        if not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"k must be a positive integer, got {k!r}")
+        if len(clouds) != len(levels) or not clouds:
+            raise ValueError(f"need as many levels as clouds (>= 1), got {len(clouds)} clouds "
+                             f"and {len(levels)} levels")
+        was_training = self.training
+        self.eval()
+        norms, x, idx = self._batch(list(clouds), list(levels))
+        cond = self._cond(self.enc_partial(x), idx)
+        mu, logvar = self.posterior(cond)
+        std = (0.5 * logvar).exp()
+        z = torch.cat([mu] + [mu + torch.randn_like(mu) * std for _ in range(k)])
+        _, fine = self.decode(z, cond.repeat(k + 1, 1), x.repeat(k + 1, 1, 1))
+        self.train(was_training)
+        fine = fine.cpu().numpy().astype(np.float64).reshape(k + 1, len(x), -1, 3)
+        means = [n.invert(fine[0, i]) for i, n in enumerate(norms)]
+        draws = [n.invert(fine[1:, i]) for i, n in enumerate(norms)]
+        return means, draws
+
+    @torch.no_grad()
     def sample(self, points: np.ndarray, k: int, level: str = "L3") -> np.ndarray:
         """(k, n_out, 3) completions in world metres drawn from q(z | partial).
 

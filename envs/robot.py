@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import mujoco
 import numpy as np
@@ -286,6 +286,9 @@ class RobotSim:
         self._flange_site = self.model.site("flange").id
         self._ft_site = self.model.site("ft").id
         self._T_base_world = np.linalg.inv(self.T_world_base)
+        # Controller state after the last sweep that ended in steady contact (see
+        # ``follow(continue_contact=True)``); None when the robot must start afresh.
+        self._carry: _LoopState | None = None
 
     @property
     def tissue_stiffness_n_m(self) -> float:
@@ -422,8 +425,16 @@ class RobotSim:
                lost_contact_s: float = 0.3, accel_m_s2: float = 0.05,
                yaw_rate_rad_s: float = 0.6, settle_timeout_s: float = 4.0,
                tracking_noise_m: float = 0.0, tracking_noise_rad: float = 0.0,
-               rng: np.random.Generator | int | None = None) -> Sweep:
+               rng: np.random.Generator | int | None = None,
+               continue_contact: bool = False) -> Sweep:
         """Make contact at the first waypoint, then sweep the path under force control.
+
+        With ``continue_contact``, a sweep that starts where the previous one ended in
+        steady contact (probe within :data:`CONTINUE_MAX_OFFSET_M` of the first waypoint
+        and within :data:`CONTINUE_MAX_ANGLE_RAD` of its orientation) goes on from the
+        robot's current state, force loop included, as a robot that never lifts the
+        probe between segments; otherwise (and by default) the robot starts at rest
+        1 cm above the first waypoint and makes contact first.
 
         Args:
             trajectory: :class:`Trajectory` (x, y of each waypoint are used).
@@ -438,6 +449,7 @@ class RobotSim:
             settle_timeout_s: longest time allowed to reach the force before moving.
             tracking_noise_m, tracking_noise_rad: std of the noise on each tracked pose.
             rng: generator or seed of the tracking noise.
+            continue_contact: go on from the previous sweep's contact when it fits.
 
         Raises:
             ValueError: bad arguments, waypoints off the back surface or out of reach.
@@ -472,6 +484,22 @@ class RobotSim:
         p_ref, R_d, v_d, seg, dense, dense_n = self._plan(trajectory, speed_m_s, accel_m_s2,
                                                           yaw_rate_rad_s)
         q_start = self._check_reachable(p_ref, R_d, seg)
+        carry, self._carry = (self._carry if continue_contact else None), None
+        if carry is not None:
+            sid = self._probe_site
+            R_now = self.data.site_xmat[sid].reshape(3, 3)
+            cos = (np.trace(R_now.T @ R_d[0]) - 1.0) / 2.0
+            off = float(np.linalg.norm(self.data.site_xpos[sid][:2] - p_ref[0][:2]))
+            if np.arccos(np.clip(cos, -1.0, 1.0)) > CONTINUE_MAX_ANGLE_RAD or \
+                    off > CONTINUE_MAX_OFFSET_M:
+                carry = None
+        if carry is not None:
+            st = replace(carry, force_n=force_n, force_limit_n=force_limit_n,
+                         threshold_n=contact_threshold_n,
+                         lost_steps=max(1, int(lost_contact_s * self.control_hz)),
+                         f_max=0.0, torque_ratio=0.0, steps=0, reason=None)
+            return self._sweep(p_ref, R_d, v_d, seg, dense, dense_n, st, frame_rate_hz,
+                               tracking_noise_m, tracking_noise_rad, rng, t_wall)
 
         # Start 1 cm above the first point, at rest.
         T0 = np.eye(4)
@@ -497,18 +525,27 @@ class RobotSim:
         hold = lambda a: np.broadcast_to(a[0], (n_settle,) + a.shape[1:])
         self._loop(hold(p_ref), hold(R_d), np.zeros((1, 3)).repeat(n_settle, 0), st,
                    settle=True)
+        if st.reason is None and not st.settled:
+            st.reason = "contact_lost"  # never reached a steady contact before moving
+        return self._sweep(p_ref, R_d, v_d, seg, dense, dense_n, st, frame_rate_hz,
+                           tracking_noise_m, tracking_noise_rad, rng, t_wall)
+
+    def _sweep(self, p_ref, R_d, v_d, seg, dense, dense_n, st: _LoopState,
+               frame_rate_hz: float, tracking_noise_m: float, tracking_noise_rad: float,
+               rng, t_wall: float) -> Sweep:
+        """The motion along the planned references from a settled contact ``st``."""
         steps_per_frame = max(1, int(round(self.control_hz / frame_rate_hz)))
         n_frames_max = (len(p_ref) + steps_per_frame - 1) // steps_per_frame
         rec_q = np.zeros((n_frames_max, _NJ))
         rec_f = np.zeros(n_frames_max)
         rec_i = np.zeros(n_frames_max, dtype=np.int64)
         reason = st.reason
-        if reason is None and not st.settled:
-            reason = "contact_lost"  # never reached a steady contact before moving
         n_rec = 0
         if reason is None:
             n_rec = self._loop(p_ref, R_d, v_d, st, rec=(rec_q, rec_f, rec_i, steps_per_frame))
             reason = st.reason
+            if reason is None:
+                self._carry = st
         return self._finish(rec_q[:n_rec], rec_f[:n_rec], rec_i[:n_rec], p_ref, R_d, seg,
                             dense, dense_n, st, reason, tracking_noise_m, tracking_noise_rad,
                             rng, t_wall)
@@ -673,6 +710,12 @@ class RobotSim:
             sim_time_s=st.steps / self.control_hz,
             wall_time_s=time.perf_counter() - t_wall, control_hz=self.control_hz,
             info={"planned_steps": int(len(p_ref)), "depth_m": float(st.depth)})
+
+
+#: Largest probe offset (m) across the skin and orientation change (rad) from the end of
+#: the previous sweep at which ``follow(continue_contact=True)`` goes on in contact.
+CONTINUE_MAX_OFFSET_M = 2e-3
+CONTINUE_MAX_ANGLE_RAD = 0.05
 
 
 @dataclass

@@ -441,13 +441,16 @@ class LumbarSweepEnv(gym.Env):
                                f"{self.patient.key} ({sweep.stopped_reason})")
         return sweep
 
-    def _follow(self, traj):
+    def _follow(self, traj, continue_contact: bool = False):
+        """Sweep ``traj``; with ``continue_contact`` the robot goes on from the contact
+        of the previous segment (no lift-off between segments) when the segment starts
+        where that one ended in the same orientation."""
         rate = min(self.patient.robot.control_hz, 2.0 * self.speed_m_s / self.frame_spacing_m)
         return self.patient.robot.follow(
             traj, speed_m_s=self.speed_m_s, frame_rate_hz=rate, accel_m_s2=self.accel_m_s2,
             force_n=self.force_n,
             force_limit_n=self.force_limit_n, tracking_noise_m=self.tracking_noise_m,
-            rng=int(self.np_random.integers(2**31)))
+            rng=int(self.np_random.integers(2**31)), continue_contact=continue_contact)
 
     # ------------------------------------------------------------------ step
     def step(self, action):
@@ -508,7 +511,7 @@ class LumbarSweepEnv(gym.Env):
         traj = Trajectory(np.array([[*self.xy, 0.0], [*target, 0.0]]), (self.orientation,))
         t0 = time.perf_counter()
         try:
-            sweep = self._follow(traj)
+            sweep = self._follow(traj, continue_contact=True)
         except ValueError:
             self.timings["robot"] = time.perf_counter() - t0
             return 0.0, 0, "unreachable"
@@ -615,24 +618,35 @@ class LumbarSweepEnv(gym.Env):
         partials = [p if n_in is None else resample(p, n_in, np.random.default_rng(0))
                     for _, p, _ in changed]
         names = [c[0] for c in changed]
-        if callable(getattr(self.completer, "complete_many", None)):
-            outs = self.completer.complete_many(partials, names)
+        k = self.uncertainty_samples
+        t1 = None
+        draws: list = [None] * len(changed)
+        if k and callable(getattr(self.completer, "complete_and_sample", None)):
+            # One encoder pass and one decoder batch for means and draws. The completer
+            # draws from torch's global generator: seed it from the episode's generator
+            # so that equal seeds give equal observations.
+            with torch.random.fork_rng(devices=[]):
+                torch.manual_seed(int(self.np_random.integers(2**31)))
+                outs, draws = self.completer.complete_and_sample(partials, names, k)
         else:
-            outs = [self.completer.complete(p, lv) for p, lv in zip(partials, names, strict=True)]
-        t1 = time.perf_counter()
-        spreads = []
-        for (name, _, _), partial, out in zip(changed, partials, outs, strict=True):
-            spread = np.zeros(len(out))
-            if self.uncertainty_samples and callable(getattr(self.completer, "sample", None)):
-                # The completer draws from torch's global generator: seed it from the
-                # episode's generator so that equal seeds give equal observations.
+            if callable(getattr(self.completer, "complete_many", None)):
+                outs = self.completer.complete_many(partials, names)
+            else:
+                outs = [self.completer.complete(p, lv)
+                        for p, lv in zip(partials, names, strict=True)]
+            t1 = time.perf_counter()
+            if k and callable(getattr(self.completer, "sample", None)):
                 with torch.random.fork_rng(devices=[]):
                     torch.manual_seed(int(self.np_random.integers(2**31)))
-                    draws = np.asarray(self.completer.sample(partial, self.uncertainty_samples,
-                                                             level=name))
-                if draws.shape[1:] == np.shape(out):
-                    spread = np.linalg.norm(draws.std(axis=0), axis=1)
-            spreads.append(spread)
+                    draws = [self.completer.sample(p, k, level=lv)
+                             for p, lv in zip(partials, names, strict=True)]
+        spreads = []
+        for out, d in zip(outs, draws, strict=True):
+            d = None if d is None else np.asarray(d)
+            spreads.append(np.linalg.norm(d.std(axis=0), axis=1)
+                           if d is not None and d.shape[1:] == np.shape(out)
+                           else np.zeros(len(out)))
+        t1 = time.perf_counter() if t1 is None else t1
         t2 = time.perf_counter()
         for (name, partial, n_level), out, spread in zip(changed, outs, spreads, strict=True):
             out = np.asarray(out, dtype=np.float64)

@@ -69,6 +69,24 @@ def test_sample_spread(model):
     assert np.all(np.isfinite(spread)) and spread.max() > 0
 
 
+def test_complete_and_sample_matches_the_separate_calls(model):
+    """One batched pass gives the posterior means of complete_many and draws distributed
+    like sample's (same per-point spread to within sampling error)."""
+    clouds, levels = [_partial(seed=0), _partial(300, seed=1)], ["L2", "L5"]
+    means, draws = model.complete_and_sample(clouds, levels, 3)
+    for got, want in zip(means, model.complete_many(clouds, levels), strict=True):
+        np.testing.assert_allclose(got, want, atol=1e-6)
+    assert [d.shape for d in draws] == [(3, SMALL.n_out, 3)] * 2
+    torch.manual_seed(1)
+    _, many = model.complete_and_sample(clouds[:1], levels[:1], 64)
+    torch.manual_seed(1)
+    ref = model.sample(clouds[0], 64, "L2")
+    a, b = many[0].std(axis=0).mean(), ref.std(axis=0).mean()
+    assert a > 0 and abs(a / b - 1) < 0.2
+    with pytest.raises(ValueError, match="k must be"):
+        model.complete_and_sample(clouds, levels, 0)
+
+
 def test_chamfer_loss_matches_metric():
     rng = np.random.default_rng(0)
     a, b = rng.normal(size=(1, 300, 3)), rng.normal(size=(1, 200, 3))

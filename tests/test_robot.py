@@ -304,3 +304,26 @@ def test_bad_arguments_are_rejected(gel_sim):
         RobotSim(ph, T_probe_image=np.eye(4), T_ee_probe=np.ones((4, 4)))
     with pytest.raises(ValueError, match="back_surface"):
         RobotSim(dataclasses.replace(ph, back_surface=None), T_probe_image=np.eye(4))
+
+
+def test_continued_segments_stay_in_contact_without_a_new_approach(patient_sim):
+    """Two segments in a row with continue_contact: the second starts where the first
+    ended, needs no settling, and holds force, path and orientation as well."""
+    from envs.robot import Trajectory
+
+    first = Trajectory(np.array([[0.0, 0.04, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
+    second = Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, -0.04, 0.0]]), ("transverse",))
+    a = patient_sim.follow(first, speed_m_s=0.02, continue_contact=True)
+    b = patient_sim.follow(second, speed_m_s=0.02, continue_contact=True)
+    fresh = patient_sim.follow(second, speed_m_s=0.02)
+    for sw in (a, b, fresh):
+        check_sweep_quality(sw)
+    # Continuing skips the approach and the settling: less simulated time, same motion.
+    assert b.sim_time_s < fresh.sim_time_s - 0.2
+    assert b.n_frames == fresh.n_frames
+    np.testing.assert_allclose(b.T_world_probe[0, :3, 3], a.T_world_probe[-1, :3, 3], atol=2e-3)
+    # A segment that starts elsewhere, or turns the probe, starts afresh (at rest above).
+    turned = Trajectory(np.array([[0.0, -0.04, 0.0], [0.0, -0.06, 0.0]]), ("sagittal",))
+    c = patient_sim.follow(turned, speed_m_s=0.02, continue_contact=True)
+    check_sweep_quality(c)
+    assert c.sim_time_s == pytest.approx(patient_sim.follow(turned, speed_m_s=0.02).sim_time_s)
