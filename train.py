@@ -27,11 +27,11 @@ class TrainConfig:
     """Every knob of a training run; each field is a ``--kebab-case`` flag."""
 
     seed: int = opt(0, "seeds the policy, the env patients and the evaluation split")
-    total_timesteps: int = opt(4096, "PPO environment steps (one step = one sweep segment)")
+    total_timesteps: int = opt(12288, "PPO environment steps (one step = one sweep segment)")
     n_envs: int = opt(2, "environments in subprocesses")
     perception: str = opt("oracle", "training fidelity: 'oracle' (true masks, levels) or 'learned'")
     eval_perception: str = opt("learned", "the evaluation always uses the learned chain")
-    eval_every: int = opt(1024, "timesteps between evaluations on held-out patients")
+    eval_every: int = opt(2048, "timesteps between evaluations on held-out patients")
     eval_patients: int = opt(4, "held-out patients per periodic evaluation")
     start_protocol: str = opt("linear", "whose operator points start each episode")
     path_cost_per_m: float = opt(0.5, "reward cost per metre of probe path")

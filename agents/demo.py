@@ -163,15 +163,16 @@ def overlay_shapes(record, patient) -> dict:
 
 def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``(name, planned (3,), true (3,))`` per target: planned from the completed
-    shapes (atlas landmarks; the true landmarks for a truth record), true from the
-    patient's spine."""
+    shapes corrected by the observed bone points (atlas landmarks,
+    :func:`envs.navigation.transfer_landmarks`; the true landmarks for a truth record),
+    true from the patient's spine."""
     from envs.navigation import target_point, transfer_landmarks
 
     truth_lm = patient.spine.landmarks
     if record.completion_source.startswith("truth"):
         planned_lm = truth_lm
     else:
-        planned_lm = transfer_landmarks(record.shapes, [_atlas()])
+        planned_lm = transfer_landmarks(record.shapes, [_atlas()], observed=record.partial)
     out = []
     for spec in targets:
         try:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 #: Squared-distance threshold (units^2) of the paper's F1.
 F1_THRESHOLD_SQ = 1e-4
@@ -130,7 +131,7 @@ def matched_distances(pred: np.ndarray, truth: np.ndarray, max_points: int = EMD
     points each (seeded).
     """
     p, t = _equal_size(_cloud(pred, "pred"), _cloud(truth, "truth"), max_points, seed)
-    cost = np.sqrt(((p[:, None, :] - t[None, :, :]) ** 2).sum(-1))
+    cost = cdist(p, t)
     rows, cols = linear_sum_assignment(cost)
     return cost[rows, cols]
 

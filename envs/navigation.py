@@ -127,9 +127,22 @@ def _umeyama(a: np.ndarray, b: np.ndarray, scale: bool = True) -> np.ndarray:
     return T
 
 
+def _observed_fit(observed: np.ndarray, atlas_moved: np.ndarray) -> np.ndarray | None:
+    """(4, 4) rigid correction of an atlas already fitted to a completion, from the
+    observed bone points: they lie on the true surface, so each is matched to the
+    nearest atlas point (observed -> atlas, one-sided: the atlas has more surface
+    than was seen) and the inverse of that fit moves the atlas. None with too few
+    points."""
+    if len(observed) < 32:
+        return None
+    U = similarity_icp(observed, atlas_moved, init="identity", scale=False, trim=0.8)
+    return np.linalg.inv(U)
+
+
 def transfer_landmarks(shapes: dict[str, np.ndarray],
                        atlases: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]],
-                       max_points: int = 3000, local_radius_m: float | None = 0.015
+                       max_points: int = 3000, local_radius_m: float | None = 0.015,
+                       observed: dict[str, np.ndarray] | None = None
                        ) -> dict[str, np.ndarray]:
     """Landmarks of completed shapes, carried over from one or more atlas spines.
 
@@ -145,6 +158,11 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
         local_radius_m: after the whole-level fit, each landmark is refined by a
             second fit of only the atlas points within this radius of it (local shape
             differences, e.g. of a facet, then move it too); None skips it.
+        observed: level -> (K, 3) world metres of the bone surface actually seen
+            (the partial cloud). When given, the fits use it after the completion:
+            the atlas fitted to the completed shape is corrected by a rigid fit of the
+            observed points onto it (whole level, then within ``local_radius_m`` of
+            each landmark), since the seen surface is more exact than the completion.
 
     Returns:
         ``"Lk/name"`` -> (3,) world metres for every level in ``shapes`` and an atlas.
@@ -160,12 +178,27 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
             src = src[:: max(1, len(src) // max_points)]
             pts = np.asarray(pts, dtype=np.float64)
             T = similarity_icp(src, pts)
+            obs = None if observed is None else np.asarray(
+                observed.get(level, np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+            if obs is not None:
+                C = _observed_fit(obs, src @ T[:3, :3].T + T[:3, 3])
+                T = T if C is None else C @ T
             for name, p in atlas_landmarks.items():
                 if name.split("/", 1)[0] != level:
                     continue
                 p = np.asarray(p, dtype=np.float64)
                 q = T[:3, :3] @ p + T[:3, 3]
-                if local_radius_m is not None:
+                if local_radius_m is None:
+                    votes.setdefault(name, []).append(q)
+                    continue
+                moved = src @ T[:3, :3].T + T[:3, 3]
+                near_obs = (np.zeros((0, 3)) if obs is None
+                            else obs[np.linalg.norm(obs - q, axis=1) <= local_radius_m])
+                near_src = moved[np.linalg.norm(moved - q, axis=1) <= 1.5 * local_radius_m]
+                if len(near_obs) >= 32 and len(near_src) >= 32:
+                    C = _observed_fit(near_obs, near_src)
+                    q = C[:3, :3] @ q + C[:3, 3]
+                else:  # nothing seen here: the completed shape decides locally
                     near = np.linalg.norm(src - p, axis=1) <= local_radius_m
                     if near.sum() >= 32:
                         moved = src[near] @ T[:3, :3].T + T[:3, 3]

@@ -86,6 +86,29 @@ def test_transfer_landmarks_follows_the_shape():
         transfer_landmarks(shape, [])
 
 
+def test_observed_points_correct_a_misplaced_completion():
+    """A completion 3 mm off the true bone misplaces the landmarks by 3 mm; the seen
+    (posterior) surface pulls the atlas back onto the truth."""
+    parts = [trimesh.creation.box([0.04, 0.02, 0.012]),
+             trimesh.creation.box([0.008, 0.012, 0.01]).apply_translation([0.012, 0.004, 0.01])]
+    atlas = np.concatenate([trimesh.sample.sample_surface(m, 3000, seed=i)[0]
+                            for i, m in enumerate(parts)])
+    tip = np.array([0.012, 0.004, 0.015])
+    T = _similarity(1.0, 0.04, [0.003, -0.002, 0.001])
+    truth = atlas @ T[:3, :3].T + T[:3, 3]
+    want = T[:3, :3] @ tip + T[:3, 3]
+    completion = {"L3": truth + [0.0, 0.003, -0.001]}
+    seen = {"L3": truth[truth[:, 2] > np.quantile(truth[:, 2], 0.6)]}
+    atlases = [({"L3": atlas}, {"L3/spinous_tip": tip})]
+    off = transfer_landmarks(completion, atlases)["L3/spinous_tip"]
+    fixed = transfer_landmarks(completion, atlases, observed=seen)["L3/spinous_tip"]
+    assert np.linalg.norm(off - want) > 2.5e-3
+    assert np.linalg.norm(fixed - want) < 0.7e-3
+    # Too few seen points: the completion alone decides.
+    few = transfer_landmarks(completion, atlases, observed={"L3": seen["L3"][:10]})
+    np.testing.assert_allclose(few["L3/spinous_tip"], off, atol=1e-9)
+
+
 def test_contact_point_puts_the_target_on_the_normal_line():
     hm = HeightMap.from_mesh(grid_surface_mesh(back, 0.2, 0.3, 0.005), spacing_m=0.003)
     target = np.array([0.03, 0.05, 0.12])
