@@ -142,3 +142,17 @@ def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
     assert len(list(out.glob("monitor_*.monitor.csv"))) == 2
     assert (out / "best.zip").is_file() and (out / "curve.png").is_file()
     assert len((out / "eval.csv").read_text().splitlines()) >= 3  # header, start, end
+
+
+def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread):
+    out = tmp_path / "eval"
+    report = ev.main(["--policy", "none", "--protocols", "linear,u_shape", "--patients", "1",
+                      "--perception", "oracle", "--no-phantom", "--refine-patients", "0",
+                      "--out", str(out)])
+    assert report["best_protocol"] in ("linear", "u_shape")
+    for name in ("agents.md", "agents.csv", "agents.png", "agents.json"):
+        assert (out / name).is_file() and (out / name).stat().st_size > 0
+    md = (out / "agents.md").read_text()
+    assert "| L3 |" in md and "Linear" in md and "U-shape" in md and "PPO" not in md
+    rows = (out / "agents.csv").read_text().splitlines()
+    assert len(rows) == 3 and rows[0].startswith("patient,")

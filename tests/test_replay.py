@@ -130,3 +130,22 @@ def test_rrd_and_video_load_back(scene, tmp_path):
 
 def pts_of(mesh) -> np.ndarray:
     return trimesh.sample.sample_surface(mesh, 300, seed=0)[0]
+
+
+def test_spawn_starts_the_viewer_and_streams_to_it(tmp_path, monkeypatch):
+    """--spawn: the viewer process is started and gets a live gRPC sink beside the file.
+    (The viewer and its socket are replaced by a record of the calls and a second file.)"""
+    import rerun as rr
+
+    calls = []
+    monkeypatch.setattr(rr.RecordingStream, "spawn",
+                        lambda self, **kw: calls.append(("spawn", kw)))
+    monkeypatch.setattr(rr, "GrpcSink", lambda *a, **kw: rr.FileSink(str(tmp_path / "live.rrd")))
+    rec = ScanRecording(tmp_path / "scan.rrd", spawn=True)
+    rec.log_scene(completion={"L3": np.zeros((10, 3))})
+    path = rec.close()
+    assert calls == [("spawn", {"connect": False})]
+    assert "/world/completion/L3" in verify_rrd(path)
+    assert "/world/completion/L3" in verify_rrd(tmp_path / "live.rrd")
+    with pytest.raises(ValueError, match="spawn"):
+        ScanRecording(None, spawn=False)
