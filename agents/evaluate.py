@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -303,7 +304,8 @@ def main(argv: list[str] | None = None) -> dict:
                               "policy": str(args.policy) if "ppo" in policies else None,
                               "best_protocol": best}
     md = [f"# Scan policies on {args.patients} held-out patients ({args.perception} perception)",
-          "", f"Command: `python -m agents.evaluate {' '.join(argv or [])}`".rstrip(), "",
+          "", "Command: `" + " ".join(["python -m agents.evaluate",
+                                        *(sys.argv[1:] if argv is None else argv)]) + "`", "",
           metric_table(rows, names, "Completion quality (paper units), mean over patients"),
           "### Scans", "", scan_table(rows, names)]
     if "ppo" in policies and best is not None:

@@ -108,7 +108,9 @@ class LumbarSweepEnv(gym.Env):
 
     ## Description
     A KUKA iiwa 14 (MuJoCo) holds a curvilinear probe on the back of a prone patient
-    under 5 N force control. Each step sweeps one straight segment across the skin;
+    under 5 N force control. Each step sweeps one straight segment across the skin
+    (the probe stays in contact from one segment to the next; it lifts and makes
+    contact again only where the probe turns between transverse and sagittal);
     the frames acquired on it (one per ``frame_spacing_m`` travelled) are simulated
     (B-mode), segmented (U-Net, or the true masks in ``perception="oracle"``),
     compounded into a 3D bone volume, turned into surface points, split into
