@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
+#: Vertebra order (cranial to caudal) for neighbour lookups.
+LEVEL_ORDER = ("T12", "L1", "L2", "L3", "L4", "L5", "L6", "S")
 LANDMARK_KINDS = ("body_center", "spinous_tip", "lamina_center", "tp_left", "tp_right",
                   "facet_left", "facet_right")
 _INTERLAMINAR = re.compile(r"^\s*(L[1-5]|T12)\s*-\s*(L[1-6]|S)\s+interlaminar\s*$", re.I)
@@ -142,8 +144,8 @@ def _observed_fit(observed: np.ndarray, atlas_moved: np.ndarray) -> np.ndarray |
 def transfer_landmarks(shapes: dict[str, np.ndarray],
                        atlases: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]],
                        max_points: int = 3000, local_radius_m: float | None = 0.015,
-                       observed: dict[str, np.ndarray] | None = None
-                       ) -> dict[str, np.ndarray]:
+                       observed: dict[str, np.ndarray] | None = None,
+                       weak_fraction: float = 0.5) -> dict[str, np.ndarray]:
     """Landmarks of completed shapes, carried over from one or more atlas spines.
 
     Each atlas level is aligned to the shape by :func:`similarity_icp` and its
@@ -163,14 +165,23 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
             the atlas fitted to the completed shape is corrected by a rigid fit of the
             observed points onto it (whole level, then within ``local_radius_m`` of
             each landmark), since the seen surface is more exact than the completion.
+        weak_fraction: with ``observed``, a level with fewer observed points than this
+            share of the median over the levels takes the whole-level pose of the
+            nearest well-seen level instead of its own (the local refinement by its
+            observed points still applies).
 
     Returns:
         ``"Lk/name"`` -> (3,) world metres for every level in ``shapes`` and an atlas.
     """
     if not atlases:
         raise ValueError("need at least one atlas (points, landmarks)")
+    obs_of = {} if observed is None else {
+        lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in observed.items()}
+    counts = {lv: len(obs_of.get(lv, ())) for lv in shapes}
+    typical = float(np.median(list(counts.values()))) if counts else 0.0
     votes: dict[str, list[np.ndarray]] = {}
     for atlas_points, atlas_landmarks in atlases:
+        fits: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for level, pts in shapes.items():
             if level not in atlas_points:
                 continue
@@ -178,11 +189,29 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
             src = src[:: max(1, len(src) // max_points)]
             pts = np.asarray(pts, dtype=np.float64)
             T = similarity_icp(src, pts)
-            obs = None if observed is None else np.asarray(
-                observed.get(level, np.zeros((0, 3))), dtype=np.float64).reshape(-1, 3)
+            obs = obs_of.get(level) if observed is not None else None
             if obs is not None:
                 C = _observed_fit(obs, src @ T[:3, :3].T + T[:3, 3])
                 T = T if C is None else C @ T
+            fits[level] = (src, pts, T)
+        borrowed: set[str] = set()
+        if observed is not None:
+            # A level seen far less than the others (e.g. half of L1 outside the sweep)
+            # has a doubtful completion: its atlas takes the pose of the nearest
+            # well-seen neighbour level (adjacent vertebrae move together).
+            strong = [lv for lv in fits if counts[lv] >= weak_fraction * typical]
+            for level in fits:
+                if level in strong or not strong or level not in LEVEL_ORDER:
+                    continue
+                near = min((lv for lv in strong if lv in LEVEL_ORDER),
+                           key=lambda lv: abs(LEVEL_ORDER.index(lv) - LEVEL_ORDER.index(level)),
+                           default=None)
+                if near is not None:
+                    src, pts, _ = fits[level]
+                    fits[level] = (src, pts, fits[near][2])
+                    borrowed.add(level)
+        for level, (src, pts, T) in fits.items():
+            obs = obs_of.get(level) if observed is not None else None
             for name, p in atlas_landmarks.items():
                 if name.split("/", 1)[0] != level:
                     continue
@@ -198,7 +227,7 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
                 if len(near_obs) >= 32 and len(near_src) >= 32:
                     C = _observed_fit(near_obs, near_src)
                     q = C[:3, :3] @ q + C[:3, 3]
-                else:  # nothing seen here: the completed shape decides locally
+                elif level not in borrowed:  # nothing seen here: the completion decides
                     near = np.linalg.norm(src - p, axis=1) <= local_radius_m
                     if near.sum() >= 32:
                         moved = src[near] @ T[:3, :3].T + T[:3, 3]

@@ -109,6 +109,25 @@ def test_observed_points_correct_a_misplaced_completion():
     np.testing.assert_allclose(few["L3/spinous_tip"], off, atol=1e-9)
 
 
+def test_a_barely_seen_level_takes_the_pose_of_its_well_seen_neighbour():
+    box = trimesh.creation.box([0.04, 0.02, 0.012])
+    l2 = trimesh.sample.sample_surface(box, 3000, seed=0)[0]
+    l1 = l2 + [0.0, 0.035, 0.0]
+    tip = np.array([0.0, 0.035, 0.006])
+    T = _similarity(1.0, 0.03, [0.002, -0.003, 0.001])
+    move = lambda p: p @ T[:3, :3].T + T[:3, 3]  # noqa: E731
+    truth1, truth2 = move(l1), move(l2)
+    shapes = {"L1": truth1 + [0.0, 0.006, 0.0], "L2": truth2}  # L1's completion is off
+    seen = {"L1": truth1[truth1[:, 1] < np.quantile(truth1[:, 1], 0.02)],  # a sliver
+            "L2": truth2[truth2[:, 2] > np.quantile(truth2[:, 2], 0.6)]}
+    atlases = [({"L1": l1, "L2": l2}, {"L1/spinous_tip": tip})]
+    want = move(tip[None])[0]
+    alone = transfer_landmarks(shapes, atlases, observed=seen, weak_fraction=0.0)
+    borrowed = transfer_landmarks(shapes, atlases, observed=seen)
+    assert np.linalg.norm(alone["L1/spinous_tip"] - want) > 4e-3
+    assert np.linalg.norm(borrowed["L1/spinous_tip"] - want) < 1e-3
+
+
 def test_contact_point_puts_the_target_on_the_normal_line():
     hm = HeightMap.from_mesh(grid_surface_mesh(back, 0.2, 0.3, 0.005), spacing_m=0.003)
     target = np.array([0.03, 0.05, 0.12])
