@@ -131,7 +131,10 @@ def scan_and_complete(patient, completion: str = "network", perception: str = "l
     else:
         labels = patient.nearest_levels(pts)
     crops = level_crops(pts, labels)
-    partial = {f"L{k}": pts[c.indices] for k, c in sorted(crops.items())}
+    # The completion takes each level's crop (with its neighbours' context, as in
+    # training); the record keeps each level's own points, the bone seen of it.
+    crop_pts = {f"L{k}": pts[c.indices] for k, c in sorted(crops.items())}
+    partial = {lv: pts[labels == int(lv[1:])] for lv in crop_pts}
     t["perception"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     if completion == "truth":
@@ -139,13 +142,13 @@ def scan_and_complete(patient, completion: str = "network", perception: str = "l
         source = "truth (pipeline check: the true surfaces, not a completion)"
     else:
         completer = completer if completer is not None else load_completer(completion)
-        levels = list(partial)
-        done = completer.complete_many([partial[lv] for lv in levels], levels) if levels else []
+        levels = list(crop_pts)
+        done = completer.complete_many([crop_pts[lv] for lv in levels], levels) if levels else []
         shapes = dict(zip(levels, done, strict=True))
         source = ("network (weights/completion.pt)" if completion == "network"
                   else "untrained network (random weights)")
     t["completion"] = time.perf_counter() - t0
-    record = ScanRecord(trajectory=traj, shapes=shapes, partial=partial,
+    record = ScanRecord(trajectory=traj, shapes=shapes, partial=partial, crops=crop_pts,
                         completion_source=source, speed_m_s=speed_m_s,
                         frame_rate_hz=frame_rate_hz, sweep=sweep)
     return Scan(record, int(sweep.n_frames), int(len(pts)), t)
@@ -172,7 +175,8 @@ def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.nda
     if record.completion_source.startswith("truth"):
         planned_lm = truth_lm
     else:
-        planned_lm = transfer_landmarks(record.shapes, [_atlas()], observed=record.partial)
+        planned_lm = transfer_landmarks(record.shapes, [_atlas()], observed=record.partial,
+                                        observed_local=record.crops or None)
     out = []
     for spec in targets:
         try:

@@ -29,7 +29,10 @@ class ScanRecord:
     Attributes:
         trajectory: the :class:`envs.robot.Trajectory` that was swept.
         shapes: level -> completed shape (``(N, 3)`` world metres cloud or a trimesh).
-        partial: level -> (M, 3) world metres observed points (may be empty).
+        partial: level -> (M, 3) world metres observed points of that level (may be
+            empty).
+        crops: level -> (K, 3) world metres, the completion's input: the level's
+            points with the neighbours' points inside its box (empty when unknown).
         completion_source: what made ``shapes`` (``"network"``, ``"truth"``, ...);
             shown in every output so the truth is never passed off as a completion.
         speed_m_s, frame_rate_hz, force_n: the sweep settings (m/s, Hz, N).
@@ -39,6 +42,7 @@ class ScanRecord:
     trajectory: object
     shapes: dict
     partial: dict = field(default_factory=dict)
+    crops: dict = field(default_factory=dict)
     completion_source: str = "network"
     speed_m_s: float = 0.01
     frame_rate_hz: float = 20.0

@@ -145,7 +145,9 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
                        atlases: list[tuple[dict[str, np.ndarray], dict[str, np.ndarray]]],
                        max_points: int = 3000, local_radius_m: float | None = 0.015,
                        observed: dict[str, np.ndarray] | None = None,
-                       weak_fraction: float = 0.5) -> dict[str, np.ndarray]:
+                       weak_fraction: float = 0.5,
+                       observed_local: dict[str, np.ndarray] | None = None
+                       ) -> dict[str, np.ndarray]:
     """Landmarks of completed shapes, carried over from one or more atlas spines.
 
     Each atlas level is aligned to the shape by :func:`similarity_icp` and its
@@ -169,6 +171,9 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
             share of the median over the levels takes the whole-level pose of the
             nearest well-seen level instead of its own (the local refinement by its
             observed points still applies).
+        observed_local: level -> seen points for the local refinements only (e.g. the
+            level's crop with its neighbours' points near the joints); default
+            ``observed``.
 
     Returns:
         ``"Lk/name"`` -> (3,) world metres for every level in ``shapes`` and an atlas.
@@ -177,6 +182,8 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
         raise ValueError("need at least one atlas (points, landmarks)")
     obs_of = {} if observed is None else {
         lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in observed.items()}
+    local_of = obs_of if observed_local is None else {
+        lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in observed_local.items()}
     counts = {lv: len(obs_of.get(lv, ())) for lv in shapes}
     typical = float(np.median(list(counts.values()))) if counts else 0.0
     votes: dict[str, list[np.ndarray]] = {}
@@ -211,7 +218,7 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
                     fits[level] = (src, pts, fits[near][2])
                     borrowed.add(level)
         for level, (src, pts, T) in fits.items():
-            obs = obs_of.get(level) if observed is not None else None
+            obs = local_of.get(level) if observed is not None else None
             for name, p in atlas_landmarks.items():
                 if name.split("/", 1)[0] != level:
                     continue
