@@ -197,7 +197,9 @@ class LumbarSweepEnv(gym.Env):
     segments, s), ``step_path_m``, ``steps``, ``frames``, ``frames_step``,
     ``force_mean_n``, ``force_max_n``, ``force_min_n`` (last segment),
     ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``. The wall time per
-    stage of the last step is ``env.unwrapped.timings`` (seconds); it enters ``info``
+    stage of the last step is ``env.unwrapped.timings`` (seconds; with a completer that
+    has ``complete_and_sample`` the uncertainty draws are timed under ``completion``
+    and ``uncertainty`` stays 0); it enters ``info``
     as ``timings_s`` only with ``timings_in_info=True`` because it differs between
     identical runs.
 
