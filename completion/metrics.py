@@ -8,7 +8,8 @@ clouds normalised per vertebra: centred on the *partial* cloud's centroid and sc
   distances pred -> truth and d2 truth -> pred, in units (about mm^2).
 * EMD (printed): the mean matched distance (not squared) of an optimal one-to-one
   matching between equal-size clouds, in units (0.1 ~ 10 mm). Here the matching is
-  *exact*: :func:`scipy.optimize.linear_sum_assignment` on the full distance matrix.
+  *exact*: the optimal assignment on the full distance matrix (POT's network simplex,
+  checked to be a permutation, else :func:`scipy.optimize.linear_sum_assignment`).
   Clouds larger than ``max_points`` are first subsampled (seeded, without replacement)
   to keep the cubic cost down; the authors use an approximate auction matching instead.
 * F1: precision = share of predicted points whose squared distance to the truth is
@@ -130,8 +131,19 @@ def matched_distances(pred: np.ndarray, truth: np.ndarray, max_points: int = EMD
     Unequal or large clouds are subsampled to ``min(len(pred), len(truth), max_points)``
     points each (seeded).
     """
+    import ot
+
     p, t = _equal_size(_cloud(pred, "pred"), _cloud(truth, "truth"), max_points, seed)
     cost = cdist(p, t)
+    # Exact optimal transport with uniform weights (POT's network simplex) is the
+    # assignment problem: its optimal vertex is a permutation, found about twice as
+    # fast as the Hungarian method on these clouds. Anything else falls back to it.
+    n = len(p)
+    w = np.full(n, 1.0 / n)
+    plan = ot.emd(w, w, cost)
+    cols = plan.argmax(axis=1)
+    if len(np.unique(cols)) == n and np.allclose(plan[np.arange(n), cols], 1.0 / n):
+        return cost[np.arange(n), cols]
     rows, cols = linear_sum_assignment(cost)
     return cost[rows, cols]
 

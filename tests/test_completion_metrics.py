@@ -117,3 +117,24 @@ def test_bad_clouds_raise(bad):
         M.chamfer(bad, np.zeros((3, 3)))
     with pytest.raises(ValueError):
         M.emd(np.zeros((3, 3)), bad)
+
+
+def test_matching_equals_the_hungarian_optimum_with_ties():
+    """The network-simplex matching gives the Hungarian optimum, ties included."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.spatial.distance import cdist
+
+    from completion.metrics import matched_distances
+
+    rng = np.random.default_rng(1)
+    for k in range(60):
+        n = int(rng.integers(2, 50))
+        a = rng.normal(size=(n, 3))
+        b = a.copy() if k % 5 == 0 else rng.normal(size=(n, 3)) + rng.normal()
+        if k % 7 == 0:
+            a, b = np.round(a, 1), np.round(b, 1)
+        cost = cdist(a, b)
+        r, c = linear_sum_assignment(cost)
+        d = matched_distances(a, b, max_points=1000)
+        assert d.shape == (n,)
+        assert d.mean() == pytest.approx(cost[r, c].mean(), abs=1e-12)
