@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.io_utils import atomic_path, write_json_atomic
+from envs.io_utils import atomic_path, write_json_atomic, write_text_atomic
 
 COMPLETIONS = ("network", "truth", "untrained")
 PERCEPTIONS = ("learned", "oracle")
@@ -338,8 +338,7 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
     planned = plan_targets(rec, patient, DEFAULT_TARGETS)
     nav = navigate_all(patient, planned, result.sweep.T_world_probe[-1, :3, 3])
     table = navigation_table(nav, f"Navigation, gel phantom; completion: {rec.completion_source}")
-    with atomic_path(out / "navigation.md") as tmp:
-        tmp.write_text(table)
+    write_text_atomic(out / "navigation.md", table)
     write_json_atomic(out / "navigation.json", [r.row() for r in nav])
     te = np.array([r.true_error_m for r in nav]) * 1e3
     summary["navigation"] = {"targets": len(nav), "true_error_mm_median": float(np.median(te)),
@@ -380,8 +379,7 @@ def run_patients(out: Path, seeds: list[int], completion: str, perception: str) 
         md += navigation_table(nav, f"patient seed {s}; completion: "
                                     f"{scan.record.completion_source}") + "\n"
         rows += [{"patient": s, **r.row()} for r in nav]
-    with atomic_path(out / "navigation_patients.md") as tmp:
-        tmp.write_text(md)
+    write_text_atomic(out / "navigation_patients.md", md)
     write_json_atomic(out / "navigation_patients.json", rows)
     te = np.array([r["true_error_mm"] for r in rows])
     summary = {"patients": seeds, "targets": len(rows),

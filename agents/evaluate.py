@@ -34,6 +34,7 @@ import numpy as np
 
 from agents.rollout import METRICS, run_episode
 from agents.scripted import PROTOCOLS
+from envs.io_utils import save_figure, write_json_atomic, write_text_atomic
 from envs.labels import LUMBAR
 
 #: First seed of the held-out evaluation patients.
@@ -174,8 +175,6 @@ def bar_chart(rows: list[dict], policies, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.io_utils import atomic_path
-
     groups = [*LUMBAR, "Average"]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     width = 0.8 / max(len(policies), 1)
@@ -191,31 +190,19 @@ def bar_chart(rows: list[dict], policies, path: Path) -> None:
             ax.set_yscale("log")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
     import csv
     import io
 
-    from envs.io_utils import atomic_path
-
     keys = list(dict.fromkeys(k for r in rows for k in r))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys)
     w.writeheader()
     w.writerows(rows)
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text(buf.getvalue())
-
-
-def write_text(path: Path, text: str) -> None:
-    from envs.io_utils import atomic_path
-
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text(text)
+    write_text_atomic(path, buf.getvalue())
 
 
 def make_env(patients, perception: str, env_kwargs: dict | None = None, **stages):
@@ -326,21 +313,19 @@ def main(argv: list[str] | None = None) -> dict:
                       segmenter=env.segmenter, level_classifier=env.level_classifier,
                       completer=env.completer)
         ph_rows = evaluate(ph, {p: p for p in protocols}, ph.source.keys(), args.seed)
-        write_text(args.out / "table_i.md", metric_table(
+        write_text_atomic(args.out / "table_i.md", metric_table(
             ph_rows, protocols, "Table I: the three protocols on the gel phantom") + "\n"
             + scan_table(ph_rows, protocols))
         write_csv(ph_rows, args.out / "table_i.csv")
         report["table_i"] = str(args.out / "table_i.md")
     if args.refine_patients:
         text, t2_rows = table_ii(args.refine_patients, args.perception, args.seed, env_kwargs)
-        write_text(args.out / "table_ii.md", text)
+        write_text_atomic(args.out / "table_ii.md", text)
         write_csv(t2_rows, args.out / "table_ii.csv")
         report["table_ii"] = str(args.out / "table_ii.md")
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
     md.append(f"Wall time {report['wall_s']:.0f} s.")
-    write_text(args.out / "agents.md", "\n".join(md) + "\n")
-    from envs.io_utils import write_json_atomic
-
+    write_text_atomic(args.out / "agents.md", "\n".join(md) + "\n")
     write_json_atomic(args.out / "agents.json", report)
     print("\n".join(md))
     return report

@@ -153,7 +153,7 @@ def qualitative_figure(path, partial: dict, completion: dict, truth: dict,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.io_utils import atomic_path
+    from envs.io_utils import save_figure
 
     levels = [lv for lv in ("L1", "L2", "L3", "L4", "L5")
               if lv in completion or lv in truth or lv in partial]
@@ -177,6 +177,4 @@ def qualitative_figure(path, partial: dict, completion: dict, truth: dict,
                 ax.set_ylabel(name, fontsize=7)
     fig.suptitle(title + "  (red partial, blue completion, green truth; mm)", fontsize=8)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=120, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)

@@ -171,7 +171,7 @@ def plot_curve(out: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.io_utils import atomic_path
+    from envs.io_utils import save_figure
 
     ev = out / "eval.csv"
     ret_l, steps_l = [], []
@@ -199,9 +199,7 @@ def plot_curve(out: Path) -> Path | None:
               title="held-out patients (deterministic policy)")
     fig.tight_layout()
     path = out / "curve.png"
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
     return path
 
 

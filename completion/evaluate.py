@@ -22,7 +22,7 @@ from completion.baselines import MeanShapeTemplate, partial_as_prediction
 from completion.dataset import LEVELS, TEST_SEEDS, TRAIN_SEED0, PairDataset, spine_for_seed
 from completion.metrics import Normalization, all_metrics, split_metrics
 from completion.model import ShapeCompleter
-from envs.io_utils import atomic_path, write_json_atomic
+from envs.io_utils import save_figure, write_json_atomic, write_text_atomic
 
 METHODS = ("network", "partial", "template")
 KEYS = ("cd", "emd", "f1", "cd_mm", "emd_mm", "f1_mm")
@@ -121,9 +121,7 @@ def plot_completion(partial: np.ndarray, completion: np.ndarray, truth: np.ndarr
     fig.axes[0].legend(loc="upper left", markerscale=10)
     fig.suptitle(title)
     path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
     return path
 
 
@@ -220,8 +218,7 @@ def main(argv: list[str] | None = None) -> dict:
     if a.weights is None and a.manifest:
         _record_in_manifest(report)
     write_json_atomic(a.out / "completion_eval.json", report)
-    with atomic_path(a.out / "completion_eval.md") as tmp:
-        tmp.write_text(md + "\n")
+    write_text_atomic(a.out / "completion_eval.md", md + "\n")
     print(md)
     return report
 

@@ -59,10 +59,27 @@ def atomic_path(path: Path | str):
             os.unlink(tmp)
 
 
+def write_text_atomic(path: Path | str, text: str) -> None:
+    """Write ``text`` through a temporary file and a rename."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
+
+
 def write_json_atomic(path: Path | str, data: Any) -> None:
     """Write ``data`` as indented JSON through a temporary file and a rename."""
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, default=float) + "\n")
+    write_text_atomic(path, json.dumps(data, indent=2, default=float) + "\n")
+
+
+def save_figure(fig: Any, path: Path | str, **savefig_kwargs: Any) -> None:
+    """Save a matplotlib figure as PNG through a temporary file and a rename, then
+    close it (``savefig_kwargs`` go to ``Figure.savefig``, e.g. ``dpi``)."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, format="png", **savefig_kwargs)
+    finally:
+        plt.close(fig)
 
 
 def read_manifest() -> dict[str, Any]:

@@ -68,7 +68,7 @@ def save_views(spine, path: Path | str, axial_level: str = "L3",
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.io_utils import atomic_path
+    from envs.io_utils import save_figure
 
     if axial_level not in spine.meshes:
         raise ValueError(f"axial_level {axial_level!r} not in the spine ({spine.levels})")
@@ -102,7 +102,5 @@ def save_views(spine, path: Path | str, axial_level: str = "L3",
     fig.suptitle(f"procedural lumbar spine, seed {seed}")
     fig.tight_layout()
     path = Path(path)
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, dpi=110, format="png")
-    plt.close(fig)
+    save_figure(fig, path, dpi=110)
     return path

@@ -148,14 +148,14 @@ def pad_to_multiple(images: np.ndarray, masks: np.ndarray, multiple: int = 16
     return images, masks
 
 
-def save_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.ndarray) -> None:
+def heldout_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.ndarray) -> None:
     """A PNG grid: one column per frame; rows frame, prediction, truth."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.io_utils import atomic_path
+    from envs.io_utils import save_figure
 
     n = len(images)
     fig, axes = plt.subplots(3, n, figsize=(2.2 * n, 6.6), squeeze=False)
@@ -167,9 +167,7 @@ def save_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.ndar
             if j == 0:
                 axes[i, j].set_title(title, loc="left", fontsize=9)
     fig.tight_layout()
-    with atomic_path(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=80)
-    plt.close(fig)
+    save_figure(fig, path, dpi=80)
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -235,7 +233,7 @@ def main(argv: list[str] | None = None) -> dict:
     if env_sets is not None:
         scores["env_probe"] = evaluate(seg, *env_val, pixel_spacing_m(a, env=True))
     pick = np.linspace(0, len(val_x) - 1, 8).astype(int)
-    save_figure(a.figure, val_x[pick], seg.predict(val_x[pick]), val_y[pick])
+    heldout_figure(a.figure, val_x[pick], seg.predict(val_x[pick]), val_y[pick])
     report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,
               "train_seeds": [0, a.train_patients - 1],
               "held_out_seeds": [HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients - 1],
