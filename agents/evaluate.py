@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.rollout import METRICS, run_episode
+from agents.rollout import METRICS, finite_stats, run_episode
 from agents.scripted import PROTOCOLS
 from envs.io_utils import save_figure, write_json_atomic, write_text_atomic
 from envs.labels import LUMBAR
@@ -43,9 +43,9 @@ EVAL_SEED0 = 300_000
 TRAIN_SEEDS = tuple(range(2000, 2016))
 #: The shipped policy.
 POLICY_FILE = Path(__file__).resolve().parents[1] / "weights" / "ppo_sweep.zip"
-NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "PPO"}
-#: Env settings of the evaluation (a policy's sidecar JSON overrides them).
-DEFAULT_ENV_KWARGS: dict[str, Any] = {}
+#: Column names of the tables (``us`` / ``ref``: Table II's population and refined network).
+NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "PPO",
+         "us": "US", "ref": "Ref."}
 
 
 def load_policy(path: Path | str):
@@ -96,12 +96,9 @@ def evaluate(env, policies: dict[str, Any], patients: list[str], seed: int = 0,
 
 
 def _stat(rows: list[dict], policy: str, key: str) -> tuple[float, float, int]:
-    vals = np.array([r[key] for r in rows if r["policy"] == policy and r[key] is not None],
-                    dtype=float)
-    vals = vals[np.isfinite(vals)]  # a scan that saw no level has no CD (counted as unseen)
-    if not len(vals):
-        return float("nan"), float("nan"), 0
-    return float(vals.mean()), float(vals.std(ddof=1)) if len(vals) > 1 else 0.0, len(vals)
+    """:func:`agents.rollout.finite_stats` of ``key`` over ``policy``'s rows (a scan that
+    saw no level has no CD; it is counted as unseen)."""
+    return finite_stats([r[key] for r in rows if r["policy"] == policy])
 
 
 def best_protocol(rows: list[dict], protocols) -> str:
@@ -206,22 +203,31 @@ def write_csv(rows: list[dict], path: Path) -> None:
 
 
 def make_env(patients, perception: str, env_kwargs: dict | None = None, **stages):
-    """The evaluation env (a plain ``LumbarSweepEnv``)."""
+    """The evaluation env (a plain ``LumbarSweepEnv``); ``stages`` are networks to share
+    (``segmenter``, ``level_classifier``, ``completer``), loaded when not given."""
     from envs.spine_sweep import LumbarSweepEnv
 
-    return LumbarSweepEnv(patients=patients, perception=perception,
-                          **{**DEFAULT_ENV_KWARGS, **(env_kwargs or {})}, **stages)
+    return LumbarSweepEnv(patients=patients, perception=perception, **(env_kwargs or {}),
+                          **stages)
+
+
+def stages_of(env) -> dict[str, Any]:
+    """The networks of ``env``, for :func:`make_env` to reuse instead of loading again."""
+    return {"segmenter": env.segmenter, "level_classifier": env.level_classifier,
+            "completer": env.completer}
 
 
 def table_ii(n_patients: int, perception: str, seed: int, env_kwargs: dict | None,
-             epochs: int = 10, views: int = 8) -> tuple[str, list[dict]]:
+             epochs: int = 10, views: int = 8, stages: dict | None = None
+             ) -> tuple[str, list[dict]]:
     """Population network (US) vs patient-refined network (Ref.) on ``n_patients``
-    held-out patients, each scanned with the Linear protocol, same seed."""
+    held-out patients, each scanned with the Linear protocol, same seed; ``stages``:
+    the networks to use (see :func:`make_env`)."""
     from completion.refine import finetune_patient
     from envs.patients import SyntheticPatients
 
     source = SyntheticPatients([EVAL_SEED0 + i for i in range(n_patients)])
-    base = make_env(source, perception, env_kwargs)
+    base = make_env(source, perception, env_kwargs, **(stages or {}))
     population = base.completer
     rows = []
     for key in source.keys():
@@ -230,13 +236,12 @@ def table_ii(n_patients: int, perception: str, seed: int, env_kwargs: dict | Non
         t0 = time.perf_counter()
         refined = finetune_patient(population, source.get(key).phantom, epochs=epochs,
                                    views=views, seed=seed)
-        ref_env = make_env(source, perception, env_kwargs, completer=refined,
-                           segmenter=base.segmenter, level_classifier=base.level_classifier)
+        ref_env = make_env(source, perception, env_kwargs,
+                           **{**stages_of(base), "completer": refined})
         row = run_episode(ref_env, "linear", patient=key, seed=seed)
         rows.append({**row, "policy": "ref", "refine_s": time.perf_counter() - t0})
         print(f"table II {key}: CD US {rows[-2]['cd']:.2f} -> Ref. {rows[-1]['cd']:.2f}",
               flush=True)
-    NAMES.update(us="US", ref="Ref.")
     text = metric_table(rows, ("ref", "us"),
                         f"Table II: population (US) vs patient-refined (Ref.) network, "
                         f"{n_patients} held-out patients, Linear scan")
@@ -309,9 +314,7 @@ def main(argv: list[str] | None = None) -> dict:
     write_csv(rows, args.out / "agents.csv")
     bar_chart(rows, names, args.out / "agents.png")
     if args.phantom and protocols:
-        ph = make_env(GelPhantom(), args.perception, env_kwargs,
-                      segmenter=env.segmenter, level_classifier=env.level_classifier,
-                      completer=env.completer)
+        ph = make_env(GelPhantom(), args.perception, env_kwargs, **stages_of(env))
         ph_rows = evaluate(ph, {p: p for p in protocols}, ph.source.keys(), args.seed)
         write_text_atomic(args.out / "table_i.md", metric_table(
             ph_rows, protocols, "Table I: the three protocols on the gel phantom") + "\n"
@@ -319,7 +322,8 @@ def main(argv: list[str] | None = None) -> dict:
         write_csv(ph_rows, args.out / "table_i.csv")
         report["table_i"] = str(args.out / "table_i.md")
     if args.refine_patients:
-        text, t2_rows = table_ii(args.refine_patients, args.perception, args.seed, env_kwargs)
+        text, t2_rows = table_ii(args.refine_patients, args.perception, args.seed, env_kwargs,
+                                 stages=stages_of(env))
         write_text_atomic(args.out / "table_ii.md", text)
         write_csv(t2_rows, args.out / "table_ii.csv")
         report["table_ii"] = str(args.out / "table_ii.md")

@@ -26,12 +26,14 @@ class Policy(Protocol):
     def predict(self, observation, deterministic: bool = True) -> tuple[Any, Any]: ...
 
 
-def _protocol_actions(env, protocol: str) -> np.ndarray:
-    from agents.scripted import PROTOCOLS
-
-    if protocol not in PROTOCOLS:
-        raise ValueError(f"unknown protocol {protocol!r}; choose one of {PROTOCOLS} or 'ppo'")
-    return env.unwrapped.scripted_actions(protocol)
+def finite_stats(values) -> tuple[float, float, int]:
+    """``(mean, sample SD, n)`` of the finite values (None and NaN, e.g. the CD of a scan
+    that saw no level, are left out); NaN mean and SD when there is none."""
+    v = np.array([np.nan if x is None else x for x in values], dtype=float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return float("nan"), float("nan"), 0
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else 0.0, len(v)
 
 
 def summarise(info: dict) -> dict[str, Any]:
@@ -72,19 +74,17 @@ def run_episode(env, policy: str | Policy, *, patient: str | None = None, seed: 
             operator points of ``start_protocol``.
         patient: key of the patient in the env's source (default: drawn from ``seed``).
         seed: reset seed (operator error, tracking noise, sampled completions).
+
+    Raises:
+        ValueError: from the env's reset, for a protocol it does not know.
     """
     options: dict[str, Any] = {}
     if patient is not None:
         options["patient"] = patient
     scripted = isinstance(policy, str)
     options["protocol"] = policy if scripted else start_protocol
-    if scripted:
-        from agents.scripted import PROTOCOLS
-
-        if policy not in PROTOCOLS:
-            raise ValueError(f"unknown protocol {policy!r}; choose one of {PROTOCOLS}")
     obs, info = env.reset(seed=seed, options=options)
-    actions = _protocol_actions(env, policy) if scripted else None
+    actions = env.unwrapped.scripted_actions(policy) if scripted else None
     done, t = False, 0
     while not done:
         if scripted:

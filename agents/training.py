@@ -23,18 +23,16 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from agents.evaluate import EVAL_SEED0, POLICY_FILE, TRAIN_SEEDS
 
-#: Settings of the training and evaluation envs (the policy's sidecar records them).
-ENV_KWARGS: dict[str, Any] = {}
+#: Columns of ``eval.csv`` after ``timesteps``: means over the held-out patients.
+EVAL_COLUMNS = ("cd", "emd", "f1", "path_m", "quality", "levels_unseen")
 
 
 def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int):
@@ -68,20 +66,28 @@ def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
 
 def _atomic_save(model, path: Path, meta: dict) -> None:
     """``model.save`` and its JSON sidecar, each through a temporary file and a rename."""
-    from envs.io_utils import write_json_atomic
+    from envs.io_utils import atomic_path, write_json_atomic
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.zip")
-    model.save(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        model.save(f)
     write_json_atomic(path.with_suffix(".json"), meta)
+
+
+def _read_eval_csv(path: Path) -> list[dict[str, float]]:
+    """Rows of ``eval.csv`` (``timesteps`` and :data:`EVAL_COLUMNS`), [] without one."""
+    import csv
+
+    if not path.is_file():
+        return []
+    with path.open() as f:
+        return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def _callbacks(cfg, env_kwargs: dict, meta: dict):
     from stable_baselines3.common.callbacks import BaseCallback
 
     from agents.evaluate import make_env
-    from agents.rollout import run_episode
+    from agents.rollout import finite_stats, run_episode
     from envs.patients import SyntheticPatients
 
     class Checkpoint(BaseCallback):
@@ -108,12 +114,8 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
             self.source = SyntheticPatients([EVAL_SEED0 + i for i in range(cfg.eval_patients)])
             self.env = None
             self.last = -1
-            self.best = -float("inf")
-            path = cfg.out / "eval.csv"
-            if path.is_file() and cfg.resume:
-                rows = [ln.split(",") for ln in path.read_text().splitlines()[1:] if ln]
-                if rows:
-                    self.best = max(float(r[5]) for r in rows)
+            past = _read_eval_csv(cfg.out / "eval.csv") if cfg.resume else []
+            self.best = max((r["quality"] for r in past), default=-float("inf"))
 
         def _on_training_start(self) -> None:
             self.last = self.num_timesteps if cfg.resume else -1
@@ -131,12 +133,8 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
             t0 = time.perf_counter()
             rows = [run_episode(self.env, self.model, patient=k, seed=cfg.seed,
                                 start_protocol=cfg.start_protocol) for k in self.source.keys()]
-            def mean(vals: list[float]) -> float:  # NaN only when no scan saw any level
-                v = np.asarray(vals, dtype=float)
-                return float(v[np.isfinite(v)].mean()) if np.isfinite(v).any() else float("nan")
-
-            score = {k: mean([r[k] for r in rows])
-                     for k in ("cd", "emd", "f1", "path_m", "quality", "levels_unseen")}
+            # NaN only when no scan saw any level
+            score = {k: finite_stats([r[k] for r in rows])[0] for k in EVAL_COLUMNS}
             for k, v in score.items():
                 self.logger.record(f"eval/{k}", v)
             self.logger.record("eval/wall_s", time.perf_counter() - t0)
@@ -144,9 +142,9 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
             new = not path.is_file()
             with path.open("a") as f:
                 if new:
-                    f.write("timesteps,cd,emd,f1,path_m,quality,levels_unseen\n")
-                f.write(f"{self.num_timesteps}," + ",".join(f"{score[k]:.6g}" for k in (
-                    "cd", "emd", "f1", "path_m", "quality", "levels_unseen")) + "\n")
+                    f.write(",".join(("timesteps", *EVAL_COLUMNS)) + "\n")
+                f.write(f"{self.num_timesteps}," + ",".join(f"{score[k]:.6g}" for k in EVAL_COLUMNS)
+                        + "\n")
             if score["quality"] > self.best:
                 self.best = score["quality"]
                 _atomic_save(self.model, cfg.out / "best.zip",
@@ -173,7 +171,6 @@ def plot_curve(out: Path) -> Path | None:
 
     from envs.io_utils import save_figure
 
-    ev = out / "eval.csv"
     ret_l, steps_l = [], []
     for mon in sorted(out.glob("monitor_*.monitor.csv")):
         first = int(mon.name.split("_")[1].split(".")[0])
@@ -190,11 +187,9 @@ def plot_curve(out: Path) -> Path | None:
     ax[0].plot(steps[k - 1:], smooth, label=f"mean of {k}")
     ax[0].set(xlabel="environment steps", ylabel="return", title="training (oracle perception)")
     ax[0].legend(fontsize=8)
-    if ev.is_file():
-        e = np.array([[float(v) for v in ln.split(",")] for ln in ev.read_text().splitlines()[1:]
-                      if ln])
-        if len(e):
-            ax[1].plot(e[:, 0], e[:, 1], "o-")
+    evals = _read_eval_csv(out / "eval.csv")
+    if evals:
+        ax[1].plot([r["timesteps"] for r in evals], [r["cd"] for r in evals], "o-")
     ax[1].set(xlabel="environment steps", ylabel="mean CD (paper units)", yscale="log",
               title="held-out patients (deterministic policy)")
     fig.tight_layout()
@@ -218,11 +213,10 @@ def final_table(cfg, env_kwargs: dict, policy_path: Path) -> Path:
 
 def ship(cfg, src: Path, meta: dict) -> None:
     """Copy ``src`` (and its sidecar) to weights/ and record it in the manifest."""
-    from envs.io_utils import update_manifest, write_json_atomic
+    from envs.io_utils import atomic_path, update_manifest, write_json_atomic
 
-    tmp = POLICY_FILE.with_name(f".{POLICY_FILE.name}.tmp")
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, POLICY_FILE)
+    with atomic_path(POLICY_FILE) as tmp:
+        shutil.copyfile(src, tmp)
     side = json.loads(src.with_suffix(".json").read_text())
     write_json_atomic(POLICY_FILE.with_suffix(".json"), side)
     update_manifest("ppo_sweep", {"file": POLICY_FILE.name, **meta, **{
@@ -233,7 +227,7 @@ def run_training(cfg) -> dict:
     """Train (or resume) PPO as configured by ``cfg`` (:class:`train.TrainConfig`)."""
     import torch
     from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import SubprocVecEnv, VecMonitor
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
     from agents.features import SweepFeatures
 
@@ -242,8 +236,7 @@ def run_training(cfg) -> dict:
     if cfg.resume is not None and not Path(cfg.resume).is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {cfg.resume}")
     torch.set_num_threads(max(1, cfg.torch_threads))
-    env_kwargs = dict(ENV_KWARGS, protocol=cfg.start_protocol,
-                      path_cost_per_m=cfg.path_cost_per_m)
+    env_kwargs = {"protocol": cfg.start_protocol, "path_cost_per_m": cfg.path_cost_per_m}
     config = {k: (str(v) if isinstance(v, Path) else v)
               for k, v in dataclasses.asdict(cfg).items()}
     meta = {"command": "python train.py " + " ".join(cfg.argv), "seed": cfg.seed,
@@ -251,22 +244,19 @@ def run_training(cfg) -> dict:
             "train_seeds": list(TRAIN_SEEDS), "perception": cfg.perception}
     fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i)
            for i, s in enumerate(worker_seeds(cfg.n_envs))]
-    venv = SubprocVecEnv(fns, start_method="forkserver") if cfg.n_envs > 1 else None
-    if venv is None:
-        from stable_baselines3.common.vec_env import DummyVecEnv
-
-        venv = DummyVecEnv(fns)
-    start_step = 0
-    if cfg.resume is not None:
-        start_step = int(json.loads(Path(cfg.resume).with_suffix(".json").read_text()).get(
-            "num_timesteps", 0)) if Path(cfg.resume).with_suffix(".json").is_file() else 0
-    # One monitor file per (re)start, named by its first step, so a resume keeps the past.
-    venv = VecMonitor(venv, str(cfg.out / f"monitor_{start_step:09d}.monitor.csv"))
-    venv.seed(cfg.seed)
+    venv = (SubprocVecEnv(fns, start_method="forkserver") if cfg.n_envs > 1
+            else DummyVecEnv(fns))
+    model = None
     if cfg.resume is not None:
         model = PPO.load(cfg.resume, env=venv, device="cpu",
                          tensorboard_log=str(cfg.out / "tb"))
         print(f"resumed from {cfg.resume} at step {model.num_timesteps}")
+    # One monitor file per (re)start, named by its first step, so a resume keeps the past.
+    start_step = 0 if model is None else model.num_timesteps
+    venv = VecMonitor(venv, str(cfg.out / f"monitor_{start_step:09d}.monitor.csv"))
+    venv.seed(cfg.seed)
+    if model is not None:
+        model.set_env(venv)
     else:
         model = PPO("MultiInputPolicy", venv, learning_rate=cfg.learning_rate,
                     n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
