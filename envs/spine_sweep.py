@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 from typing import Any
 
 import gymnasium as gym
@@ -612,7 +613,6 @@ class LumbarSweepEnv(gym.Env):
         self.timings["maps"] += time.perf_counter() - t2
 
     def _complete(self, changed: list[tuple[str, np.ndarray, int]]) -> None:
-        import torch
 
         from completion.metrics import Normalization
         from completion.partial import resample
@@ -626,11 +626,8 @@ class LumbarSweepEnv(gym.Env):
         t1 = None
         draws: list = [None] * len(changed)
         if k and callable(getattr(self.completer, "complete_and_sample", None)):
-            # One encoder pass and one decoder batch for means and draws. The completer
-            # draws from torch's global generator: seed it from the episode's generator
-            # so that equal seeds give equal observations.
-            with torch.random.fork_rng(devices=[]):
-                torch.manual_seed(int(self.np_random.integers(2**31)))
+            # One encoder pass and one decoder batch for means and draws.
+            with self._seeded_torch():
                 outs, draws = self.completer.complete_and_sample(partials, names, k)
         else:
             if callable(getattr(self.completer, "complete_many", None)):
@@ -640,8 +637,7 @@ class LumbarSweepEnv(gym.Env):
                         for p, lv in zip(partials, names, strict=True)]
             t1 = time.perf_counter()
             if k and callable(getattr(self.completer, "sample", None)):
-                with torch.random.fork_rng(devices=[]):
-                    torch.manual_seed(int(self.np_random.integers(2**31)))
+                with self._seeded_torch():
                     draws = [self.completer.sample(p, k, level=lv)
                              for p, lv in zip(partials, names, strict=True)]
         spreads = []
@@ -665,6 +661,17 @@ class LumbarSweepEnv(gym.Env):
                 "uncertainty_mm": float(spread.mean() * 1e3)}
         self.timings.update(completion=t1 - t0, uncertainty=t2 - t1,
                             metrics=time.perf_counter() - t2)
+
+    @contextmanager
+    def _seeded_torch(self):
+        """Torch's global generator, which the completer draws from, seeded from the
+        episode's generator (so that equal seeds give equal observations) and restored
+        afterwards."""
+        import torch
+
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self.np_random.integers(2**31)))
+            yield
 
     def _level_quality(self, name: str) -> float:
         state = self.levels_state.get(name)
