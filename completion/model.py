@@ -19,6 +19,7 @@ metres and normalise inside.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -208,23 +209,31 @@ class ShapeCompleter(nn.Module):
         return norm, norm.apply(inp).astype(np.float32), LEVELS.index(level)
 
     def _batch(self, clouds: list[np.ndarray], levels: list[str]):
+        if len(clouds) != len(levels) or not len(clouds):
+            raise ValueError(f"need as many levels as clouds (>= 1), got {len(clouds)} clouds "
+                             f"and {len(levels)} levels")
         prepared = [self._prepare(p, lv) for p, lv in zip(clouds, levels, strict=True)]
         dev = next(self.parameters()).device
         x = torch.from_numpy(np.stack([p[1] for p in prepared])).to(dev)
         idx = torch.tensor([p[2] for p in prepared], device=dev)
         return [p[0] for p in prepared], x, idx
 
-    @torch.no_grad()
-    def complete_many(self, clouds: list[np.ndarray], levels: list[str]) -> list[np.ndarray]:
-        """Complete several vertebrae in one batch: lists of (N_i, 3) world metres."""
-        if len(clouds) != len(levels) or not clouds:
-            raise ValueError(f"need as many levels as clouds (>= 1), got {len(clouds)} clouds "
-                             f"and {len(levels)} levels")
+    @contextmanager
+    def _inference(self):
+        """Evaluation mode without gradients, the previous mode restored afterwards."""
         was_training = self.training
         self.eval()
-        norms, x, idx = self._batch(list(clouds), list(levels))
-        fine = self(x, idx)["fine"].cpu().numpy().astype(np.float64)
-        self.train(was_training)
+        try:
+            with torch.no_grad():
+                yield
+        finally:
+            self.train(was_training)
+
+    def complete_many(self, clouds: list[np.ndarray], levels: list[str]) -> list[np.ndarray]:
+        """Complete several vertebrae in one batch: lists of (N_i, 3) world metres."""
+        with self._inference():
+            norms, x, idx = self._batch(list(clouds), list(levels))
+            fine = self(x, idx)["fine"].cpu().numpy().astype(np.float64)
         return [n.invert(f) for n, f in zip(norms, fine, strict=True)]
 
     def complete(self, points: np.ndarray, level: str) -> np.ndarray:
@@ -235,7 +244,6 @@ class ShapeCompleter(nn.Module):
         """
         return self.complete_many([points], [level])[0]
 
-    @torch.no_grad()
     def complete_and_sample(self, clouds: list[np.ndarray], levels: list[str], k: int
                             ) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Posterior-mean completions and ``k`` sampled ones of several vertebrae, with
@@ -246,39 +254,29 @@ class ShapeCompleter(nn.Module):
             (k, n_out, 3) draws from q(z | partial), world metres (as :meth:`complete`
             and :meth:`sample`).
         """
-        if not isinstance(k, (int, np.integer)) or k < 1:
-            raise ValueError(f"k must be a positive integer, got {k!r}")
-        if len(clouds) != len(levels) or not clouds:
-            raise ValueError(f"need as many levels as clouds (>= 1), got {len(clouds)} clouds "
-                             f"and {len(levels)} levels")
-        was_training = self.training
-        self.eval()
-        norms, x, idx = self._batch(list(clouds), list(levels))
-        cond = self._cond(self.enc_partial(x), idx)
-        mu, logvar = self.posterior(cond)
-        std = (0.5 * logvar).exp()
-        z = torch.cat([mu] + [mu + torch.randn_like(mu) * std for _ in range(k)])
-        _, fine = self.decode(z, cond.repeat(k + 1, 1), x.repeat(k + 1, 1, 1))
-        self.train(was_training)
+        _check_draws(k)
+        with self._inference():
+            norms, x, idx = self._batch(list(clouds), list(levels))
+            cond = self._cond(self.enc_partial(x), idx)
+            mu, logvar = self.posterior(cond)
+            std = (0.5 * logvar).exp()
+            z = torch.cat([mu] + [mu + torch.randn_like(mu) * std for _ in range(k)])
+            _, fine = self.decode(z, cond.repeat(k + 1, 1), x.repeat(k + 1, 1, 1))
         fine = fine.cpu().numpy().astype(np.float64).reshape(k + 1, len(x), -1, 3)
         means = [n.invert(fine[0, i]) for i, n in enumerate(norms)]
         draws = [n.invert(fine[1:, i]) for i, n in enumerate(norms)]
         return means, draws
 
-    @torch.no_grad()
     def sample(self, points: np.ndarray, k: int, level: str = "L3") -> np.ndarray:
         """(k, n_out, 3) completions in world metres drawn from q(z | partial).
 
         Point i of every draw comes from the same decoder slot, so
         ``samples.std(axis=0)`` is a per-point spread (metres) usable as uncertainty.
         """
-        if not isinstance(k, (int, np.integer)) or k < 1:
-            raise ValueError(f"k must be a positive integer, got {k!r}")
-        was_training = self.training
-        self.eval()
-        (norm,), x, idx = self._batch([points], [level])
-        out = self(x.expand(k, -1, -1), idx.expand(k), sample=True)["fine"]
-        self.train(was_training)
+        _check_draws(k)
+        with self._inference():
+            (norm,), x, idx = self._batch([points], [level])
+            out = self(x.expand(k, -1, -1), idx.expand(k), sample=True)["fine"]
         return norm.invert(out.cpu().numpy().astype(np.float64))
 
     # ------------------------------------------------------------------ weights
@@ -312,6 +310,11 @@ class ShapeCompleter(nn.Module):
         """Parameter count; ``inference_only`` leaves out the training-only prior path."""
         skip = ("enc_complete.", "prior.") if inference_only else ()
         return sum(p.numel() for n, p in self.named_parameters() if not n.startswith(skip))
+
+
+def _check_draws(k) -> None:
+    if not isinstance(k, (int, np.integer)) or k < 1:
+        raise ValueError(f"k must be a positive integer, got {k!r}")
 
 
 def _kl(mu1, lv1, mu2, lv2) -> torch.Tensor:
