@@ -102,7 +102,7 @@ def similarity_icp(source: np.ndarray, target: np.ndarray, iters: int = 40,
     if init == "centroid":
         T[:3, 3] = dst.mean(0) - src.mean(0)
     for _ in range(int(iters)):
-        moved = src @ T[:3, :3].T + T[:3, 3]
+        moved = _apply(T, src)
         dist, idx = tree.query(moved)
         keep = dist <= np.quantile(dist, trim)
         T_new = _umeyama(src[keep], dst[idx[keep]], scale)
@@ -111,6 +111,11 @@ def similarity_icp(source: np.ndarray, target: np.ndarray, iters: int = 40,
             break
         T = T_new
     return T
+
+
+def _apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """A (4, 4) transform applied to (3,) or (N, 3) points."""
+    return points @ T[:3, :3].T + T[:3, 3]
 
 
 def _umeyama(a: np.ndarray, b: np.ndarray, scale: bool = True) -> np.ndarray:
@@ -182,7 +187,7 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
         raise ValueError("need at least one atlas (points, landmarks)")
     obs_of = {} if observed is None else {
         lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in observed.items()}
-    local_of = obs_of if observed_local is None else {
+    local_of = obs_of if observed is None or observed_local is None else {
         lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in observed_local.items()}
     counts = {lv: len(obs_of.get(lv, ())) for lv in shapes}
     typical = float(np.median(list(counts.values()))) if counts else 0.0
@@ -196,9 +201,9 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
             src = src[:: max(1, len(src) // max_points)]
             pts = np.asarray(pts, dtype=np.float64)
             T = similarity_icp(src, pts)
-            obs = obs_of.get(level) if observed is not None else None
+            obs = obs_of.get(level)
             if obs is not None:
-                C = _observed_fit(obs, src @ T[:3, :3].T + T[:3, 3])
+                C = _observed_fit(obs, _apply(T, src))
                 T = T if C is None else C @ T
             fits[level] = (src, pts, T)
         borrowed: set[str] = set()
@@ -218,28 +223,24 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
                     fits[level] = (src, pts, fits[near][2])
                     borrowed.add(level)
         for level, (src, pts, T) in fits.items():
-            obs = local_of.get(level) if observed is not None else None
+            obs = local_of.get(level, np.zeros((0, 3)))
+            moved = _apply(T, src)
             for name, p in atlas_landmarks.items():
                 if name.split("/", 1)[0] != level:
                     continue
                 p = np.asarray(p, dtype=np.float64)
-                q = T[:3, :3] @ p + T[:3, 3]
+                q = _apply(T, p)
                 if local_radius_m is None:
                     votes.setdefault(name, []).append(q)
                     continue
-                moved = src @ T[:3, :3].T + T[:3, 3]
-                near_obs = (np.zeros((0, 3)) if obs is None
-                            else obs[np.linalg.norm(obs - q, axis=1) <= local_radius_m])
+                near_obs = obs[np.linalg.norm(obs - q, axis=1) <= local_radius_m]
                 near_src = moved[np.linalg.norm(moved - q, axis=1) <= 1.5 * local_radius_m]
                 if len(near_obs) >= 32 and len(near_src) >= 32:
-                    C = _observed_fit(near_obs, near_src)
-                    q = C[:3, :3] @ q + C[:3, 3]
+                    q = _apply(_observed_fit(near_obs, near_src), q)
                 elif level not in borrowed:  # nothing seen here: the completion decides
                     near = np.linalg.norm(src - p, axis=1) <= local_radius_m
                     if near.sum() >= 32:
-                        moved = src[near] @ T[:3, :3].T + T[:3, 3]
-                        T_loc = similarity_icp(moved, pts, init="identity")
-                        q = T_loc[:3, :3] @ q + T_loc[:3, 3]
+                        q = _apply(similarity_icp(moved[near], pts, init="identity"), q)
                 votes.setdefault(name, []).append(q)
     return {k: np.median(np.stack(v), axis=0) for k, v in votes.items()}
 
