@@ -38,6 +38,7 @@ from perception.training import (
     command_line,
     parse_dataclass_args,
     run_steps,
+    seed_run,
 )
 
 HELD_OUT_SEED0 = 100_000
@@ -163,10 +164,7 @@ def evaluate(clf: LevelClassifier, clouds) -> dict:
 
 def main(argv: list[str] | None = None) -> dict:
     a = parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
+    rng = seed_run(a.seed, a.threads)
     sources = ("chain", "raycast") if a.source == "mixed" else (a.source,)
     train = load_set(range(a.train_patients), sources, a, "train clouds")
     val = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), (a.eval_source,), a,

@@ -39,6 +39,7 @@ from perception.training import (
     command_line,
     parse_dataclass_args,
     run_steps,
+    seed_run,
 )
 from perception.unet import UNet
 
@@ -172,10 +173,7 @@ def heldout_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.n
 
 def main(argv: list[str] | None = None) -> dict:
     a = parse_args(argv)
-    if a.threads:
-        torch.set_num_threads(a.threads)
-    torch.manual_seed(a.seed)
-    rng = np.random.default_rng(a.seed)
+    rng = seed_run(a.seed, a.threads)
     train_x, train_y = load_set(range(a.train_patients), a, "train frames")
     val_x, val_y = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
                             "held-out frames")

@@ -64,6 +64,13 @@ def load_state(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
     return int(state["step"]), dict(state["extra"])
 
 
+def seed_run(seed: int, threads: int = 0) -> np.random.Generator:
+    """Seed torch, set its CPU threads (0: leave the default) and return the run's NumPy
+    generator."""
+    if threads:
+        torch.set_num_threads(threads)
+    torch.manual_seed(seed)
+    return np.random.default_rng(seed)
 
 
 def parse_dataclass_args(cls: type, argv: list[str] | None, description: str) -> Any:
