@@ -93,20 +93,25 @@ def _ellipsoid(q0, q1, q2, r0, r1, r2):
 
 
 @njit(cache=True)
-def _oriented_ellipsoid(x, y, z, p, o):
+def _local(x, y, z, p, o):
+    """The point in a part's frame: origin ``p[o:o + 3]``, axes the rows
+    ``p[o + 3:o + 12]``."""
     dx, dy, dz = x - p[o], y - p[o + 1], z - p[o + 2]
     q0 = p[o + 3] * dx + p[o + 4] * dy + p[o + 5] * dz
     q1 = p[o + 6] * dx + p[o + 7] * dy + p[o + 8] * dz
     q2 = p[o + 9] * dx + p[o + 10] * dy + p[o + 11] * dz
+    return q0, q1, q2
+
+
+@njit(cache=True)
+def _oriented_ellipsoid(x, y, z, p, o):
+    q0, q1, q2 = _local(x, y, z, p, o)
     return _ellipsoid(q0, q1, q2, p[o + 12], p[o + 13], p[o + 14])
 
 
 @njit(cache=True)
 def _slab(x, y, z, p, o):
-    dx, dy, dz = x - p[o], y - p[o + 1], z - p[o + 2]
-    q0 = p[o + 3] * dx + p[o + 4] * dy + p[o + 5] * dz
-    q1 = p[o + 6] * dx + p[o + 7] * dy + p[o + 8] * dz
-    q2 = p[o + 9] * dx + p[o + 10] * dy + p[o + 11] * dz
+    q0, q1, q2 = _local(x, y, z, p, o)
     length = p[o + 12]
     t = min(max(q0 / length, 0.0), 1.0)
     hv = p[o + 13] + (p[o + 14] - p[o + 13]) * t
