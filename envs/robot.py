@@ -484,19 +484,18 @@ class RobotSim:
         p_ref, R_d, v_d, seg, dense, dense_n = self._plan(trajectory, speed_m_s, accel_m_s2,
                                                           yaw_rate_rad_s)
         q_start = self._check_reachable(p_ref, R_d, seg)
+        lost_steps = max(1, int(lost_contact_s * self.control_hz))
         carry, self._carry = (self._carry if continue_contact else None), None
         if carry is not None:
             sid = self._probe_site
             R_now = self.data.site_xmat[sid].reshape(3, 3)
-            cos = (np.trace(R_now.T @ R_d[0]) - 1.0) / 2.0
+            turn = float(np.linalg.norm(_rotation_log(R_now.T @ R_d[0])))
             off = float(np.linalg.norm(self.data.site_xpos[sid][:2] - p_ref[0][:2]))
-            if np.arccos(np.clip(cos, -1.0, 1.0)) > CONTINUE_MAX_ANGLE_RAD or \
-                    off > CONTINUE_MAX_OFFSET_M:
+            if turn > CONTINUE_MAX_ANGLE_RAD or off > CONTINUE_MAX_OFFSET_M:
                 carry = None
         if carry is not None:
             st = replace(carry, force_n=force_n, force_limit_n=force_limit_n,
-                         threshold_n=contact_threshold_n,
-                         lost_steps=max(1, int(lost_contact_s * self.control_hz)),
+                         threshold_n=contact_threshold_n, lost_steps=lost_steps,
                          f_max=0.0, torque_ratio=0.0, steps=0, reason=None)
             return self._sweep(p_ref, R_d, v_d, seg, dense, dense_n, st, frame_rate_hz,
                                tracking_noise_m, tracking_noise_rad, rng, t_wall)
@@ -519,7 +518,7 @@ class RobotSim:
         mujoco.mj_forward(m, d)
         st = _LoopState(depth=-0.01, q_posture=q0.copy(), force_n=force_n,
                         force_limit_n=force_limit_n, threshold_n=contact_threshold_n,
-                        lost_steps=max(1, int(lost_contact_s * self.control_hz)))
+                        lost_steps=lost_steps)
 
         n_settle = int(settle_timeout_s * self.control_hz)
         hold = lambda a: np.broadcast_to(a[0], (n_settle,) + a.shape[1:])
