@@ -180,11 +180,10 @@ def main(argv: list[str] | None = None) -> dict:
     train_x, train_y = pad_to_multiple(train_x, train_y)
     env_sets = None
     if a.env_frames_per_patient:
-        env_x, env_y = pad_to_multiple(*load_set(range(a.train_patients), a,
-                                                 "train frames (env probe)", env=True))
+        env_sets = pad_to_multiple(*load_set(range(a.train_patients), a,
+                                             "train frames (env probe)", env=True))
         env_val = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
                            "held-out frames (env probe)", env=True)
-        env_sets = (env_x, env_y)
 
     model = UNet(base=a.base)
     init_from = None
