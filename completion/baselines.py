@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from completion.partial import fps
@@ -25,26 +26,66 @@ def partial_as_prediction(partial_m: np.ndarray) -> np.ndarray:
     return pts.copy()
 
 
+def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
+    """4x4 proper rigid transform minimising sum |R src + t - dst|^2 (no reflection)."""
+    cs, cd = src.mean(0), dst.mean(0)
+    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
+    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
+    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, cd - R @ cs
+    return T
+
+
+class NearestGrid:
+    """Approximate nearest neighbours of a fixed cloud by a voxel lookup table.
+
+    Every voxel of a ``voxel_m`` grid over the cloud's box (grown by ``margin_m``) holds
+    the index of the cloud point nearest to it (Euclidean distance transform), so a
+    query is one array lookup: about ten times faster than a k-d tree for the few
+    hundred points of an ICP iteration, exact to within about one voxel. Queries
+    outside the box take the nearest box voxel.
+    """
+
+    def __init__(self, points: np.ndarray, voxel_m: float = 1e-3, margin_m: float = 0.02):
+        self.points = np.asarray(points, dtype=np.float64)
+        self.voxel = float(voxel_m)
+        self.lo = self.points.min(0) - margin_m
+        shape = np.ceil((self.points.max(0) + margin_m - self.lo) / self.voxel).astype(int) + 1
+        ijk = np.floor((self.points - self.lo) / self.voxel).astype(np.int64)
+        owner = np.full(tuple(shape), -1, dtype=np.int32)
+        owner[tuple(ijk.T)] = np.arange(len(ijk), dtype=np.int32)
+        near = ndimage.distance_transform_edt(owner < 0, return_distances=False,
+                                              return_indices=True)
+        self.table = owner[tuple(near)]
+        self.hi = np.asarray(shape) - 1
+
+    def query(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distances (m), indices) of the (approximately) nearest points to ``x`` (N, 3)."""
+        ijk = np.clip(np.floor((x - self.lo) / self.voxel).astype(np.int64), 0, self.hi)
+        nn = self.table[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+        return np.linalg.norm(x - self.points[nn], axis=1), nn
+
+
 def _icp(source: np.ndarray, target: np.ndarray, iterations: int = 30,
-         keep: float = 1.0) -> np.ndarray:
+         keep: float = 1.0, tree: cKDTree | NearestGrid | None = None) -> np.ndarray:
     """4x4 rigid transform taking ``source`` onto ``target`` (point-to-point ICP).
 
     With ``keep < 1`` it is trimmed ICP: each iteration fits only the ``keep`` share of
     source points closest to the target, so points of other bones (the neighbour
-    context of a crop) do not drag the fit.
+    context of a crop) do not drag the fit. ``tree`` is a k-d tree of ``target`` when
+    the caller already has one.
     """
-    tree = cKDTree(target)
+    tree = cKDTree(target) if tree is None else tree
     T = np.eye(4)
     src = np.asarray(source, dtype=np.float64)
     n_keep = max(3, int(keep * len(src)))
     prev = np.inf
     for _ in range(iterations):
-        moved = trimesh.transform_points(src, T)
+        moved = src @ T[:3, :3].T + T[:3, 3]
         d, nn = tree.query(moved)
-        sel = np.argsort(d)[:n_keep]
-        step, _, _ = trimesh.registration.procrustes(moved[sel], target[nn[sel]],
-                                                     reflection=False, scale=False)
-        T = step @ T
+        sel = np.argpartition(d, n_keep - 1)[:n_keep] if n_keep < len(d) else slice(None)
+        T = _kabsch(moved[sel], target[nn[sel]]) @ T
         err = float(np.mean(d[sel]))
         if prev - err < 1e-7:
             break
@@ -84,22 +125,40 @@ class MeanShapeTemplate:
             out[level] = acc / len(items)
         return cls(out)
 
+    def _visible(self, level: str, cell_m: float, grid: bool = False):
+        """The template's view from the back (highest point per x-y cell) and a
+        nearest-neighbour index of it (a k-d tree, or a :class:`NearestGrid`)."""
+        key = (level, cell_m, grid)
+        cache = self.__dict__.setdefault("_visible_cache", {})
+        if key not in cache:
+            tpl = self.templates[level]
+            cells = np.floor(tpl[:, :2] / cell_m).astype(np.int64)
+            order = np.lexsort((-tpl[:, 2], cells[:, 1], cells[:, 0]))
+            _, first = np.unique(cells[order], axis=0, return_index=True)
+            seen = tpl[order[first]]
+            cache[key] = (seen, NearestGrid(seen) if grid else cKDTree(seen))
+        return cache[key]
+
     def fit_to(self, partial_m: np.ndarray, level: str, iterations: int = 40,
-               cell_m: float = 0.003) -> np.ndarray:
+               cell_m: float = 0.003, max_points: int | None = None,
+               grid: bool = False) -> np.ndarray:
         """(n, 3) world metres: the level's template fitted to ``partial_m`` by ICP.
 
         The partial is matched to the template's view from the back (the highest point
         of each ``cell_m`` x-y cell, what a probe on the skin sees first), starting with
         both centroids together; the transform then moves the whole template.
+        The fast path of the network: ``max_points`` fits an evenly strided subset of
+        about that many points, ``grid`` finds neighbours by a :class:`NearestGrid`.
         """
         if level not in self.templates:
             raise ValueError(f"no template for level {level!r}; have {sorted(self.templates)}")
         partial = partial_as_prediction(partial_m)
-        tpl = self.templates[level]
-        cells = np.floor(tpl[:, :2] / cell_m).astype(np.int64)
-        order = np.lexsort((-tpl[:, 2], cells[:, 1], cells[:, 0]))
-        _, first = np.unique(cells[order], axis=0, return_index=True)
-        seen = tpl[order[first]]
+        if max_points is not None and len(partial) > max_points:
+            partial = partial[:: int(np.ceil(len(partial) / max_points))]
+        seen, index = self._visible(level, cell_m, grid)
         shift = partial.mean(0) - seen.mean(0)
-        T = _icp(partial, seen + shift, iterations, keep=0.7)  # partial -> visible template
-        return trimesh.transform_points(tpl + shift, np.linalg.inv(T))
+        # partial -> visible template (shifted), i.e. (partial - shift) -> visible template
+        T = _icp(partial - shift, seen, iterations, keep=0.7, tree=index)
+        T[:3, 3] -= T[:3, :3] @ shift  # x -> R (x - shift) + t
+        Tinv = np.linalg.inv(T)
+        return self.templates[level] @ Tinv[:3, :3].T + Tinv[:3, 3]

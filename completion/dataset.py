@@ -141,10 +141,12 @@ def load_or_make(seed: int, views: int = 2, source: str = "auto", n_in: int = 20
 class PairDataset(Dataset):
     """Torch dataset of cached pairs over ``seeds`` (see :func:`load_or_make`).
 
-    Items: ``(partial (n_in, 3), complete (n_truth_sub, 3), level ())`` float32 / int64
-    tensors in units. ``truth_points`` draws a random subset of the truth per item
-    (fewer points make the training Chamfer cheaper); ``mirror`` flips world x at
-    random (the anatomy is left-right symmetric).
+    Items: ``(partial (n_in, 3), complete (n_truth_sub, 3), level (), template
+    (n_coarse, 3))`` float32 / int64 tensors in units; ``template`` is the level's mean
+    shape fitted to the partial (set by :meth:`attach_templates` before use).
+    ``truth_points`` draws a random subset of the truth per item (fewer points make the
+    training Chamfer cheaper); ``mirror`` flips world x at random (the anatomy is
+    left-right symmetric).
     """
 
     def __init__(self, seeds, views: int = 2, source: str = "auto", n_in: int = 2048,
@@ -178,21 +180,46 @@ class PairDataset(Dataset):
         self.mirror = mirror
         return self
 
+    def attach_templates(self, model) -> None:
+        """Fit ``model``'s mean shapes to every partial (``model.fit_templates_units``)."""
+        d = self.data
+        d["template"] = model.fit_templates_units(d["partial"], d["level"], d["center_m"],
+                                                  d["scale_per_m"])
+
+    def mean_shapes(self, max_spines: int = 20):
+        """:class:`MeanShapeTemplate` of the complete clouds of the first ``max_spines``
+        spines (one truth per spine and level, whatever the views)."""
+        from completion.baselines import MeanShapeTemplate
+
+        clouds: dict[str, list[np.ndarray]] = {lv: [] for lv in LEVELS}
+        seen: set[tuple[int, int]] = set()
+        spines = list(dict.fromkeys(int(s) for s in self.seed))[:max_spines]
+        for i in range(len(self)):
+            key = (int(self.seed[i]), int(self.data["level"][i]))
+            if key[0] in spines and key not in seen:
+                seen.add(key)
+                clouds[LEVELS[key[1]]].append(self.world(i, "complete"))
+        return MeanShapeTemplate.fit({k: v for k, v in clouds.items() if v})
+
     def __len__(self) -> int:
         return len(self.data["level"])
 
     def __getitem__(self, i: int):
+        if "template" not in self.data:
+            raise RuntimeError("call attach_templates(model) before reading items")
         partial = self.data["partial"][i]
         complete = self.data["complete"][i]
+        template = self.data["template"][i]
         if self.truth_points is not None and self.truth_points < len(complete):
             # torch's generator: seeded by torch.manual_seed and saved with a run.
             complete = complete[torch.randperm(len(complete))[: self.truth_points].numpy()]
         if self.mirror and float(torch.rand(())) < 0.5:
             flip = np.array([-1.0, 1.0, 1.0], dtype=np.float32)
-            partial, complete = partial * flip, complete * flip
+            partial, complete, template = partial * flip, complete * flip, template * flip
         return (torch.from_numpy(np.ascontiguousarray(partial, dtype=np.float32)),
                 torch.from_numpy(np.ascontiguousarray(complete, dtype=np.float32)),
-                torch.tensor(int(self.data["level"][i])))
+                torch.tensor(int(self.data["level"][i])),
+                torch.from_numpy(np.ascontiguousarray(template, dtype=np.float32)))
 
     def world(self, i: int, key: str = "complete") -> np.ndarray:
         """Cloud ``key`` of pair ``i`` back in world metres."""

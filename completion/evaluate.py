@@ -30,15 +30,8 @@ KEYS = ("cd", "emd", "f1", "cd_mm", "emd_mm", "f1_mm")
 
 def template_from_training(n_spines: int = 20, source: str = "auto") -> MeanShapeTemplate:
     """Mean shapes per level from the complete clouds of the first training spines."""
-    ds = PairDataset(range(TRAIN_SEED0, TRAIN_SEED0 + n_spines), source=source)
-    clouds: dict[str, list[np.ndarray]] = {lv: [] for lv in LEVELS}
-    seen = set()
-    for i in range(len(ds)):
-        key = (int(ds.seed[i]), int(ds.data["level"][i]))
-        if key not in seen:  # one truth per spine and level, whatever the views
-            seen.add(key)
-            clouds[LEVELS[key[1]]].append(ds.world(i, "complete"))
-    return MeanShapeTemplate.fit({k: v for k, v in clouds.items() if v})
+    return PairDataset(range(TRAIN_SEED0, TRAIN_SEED0 + n_spines), source=source
+                       ).mean_shapes(n_spines)
 
 
 def evaluate_dataset(model: ShapeCompleter, ds: PairDataset, template: MeanShapeTemplate | None,

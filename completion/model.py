@@ -6,7 +6,10 @@ Structure (Pan et al. 2021, scaled down to train on a 2-core CPU):
   one-hot level it parameterises the posterior ``q(z | partial)``;
 * in training only, a second encoder of the complete cloud gives the prior
   ``p(z | complete)``; the loss holds ``KL(q || p)`` (p held fixed) and ``KL(p || N(0, I))``;
-* a coarse decoder ``(z, f) -> M_COARSE`` points (used on both paths);
+* a coarse decoder that deforms the level's mean shape, first placed on the partial by
+  rigid ICP (the strong template baseline of :mod:`completion.baselines`), point by point
+  from ``(template point, z, f)``; its last layer starts at zero, so training starts
+  from the fitted template and learns what the template gets wrong (used on both paths);
 * a refinement stage that merges the coarse points with observed points (a 0/1 flag
   channel tells them apart), mixes per-point and pooled features and splits each point
   into ``UP`` offset copies -> ``N_OUT`` points, so observed detail is kept.
@@ -42,7 +45,10 @@ class CompleterConfig:
     """Sizes of the network (point counts and widths)."""
 
     n_in: int = 2048  #: partial points fed to the encoder
-    n_coarse: int = 512  #: coarse decoder points
+    n_coarse: int = 512  #: coarse decoder points (template points deformed)
+    n_template: int = 2048  #: points kept per level's mean shape (ICP target, metres)
+    icp_points: int = 1024  #: partial points the template is fitted to
+    icp_iterations: int = 30
     n_merge_input: int = 512  #: observed points merged with the coarse ones
     up: int = 4  #: offsets per merged point: n_out = up * (n_coarse + n_merge_input)
     feat: int = 256  #: global feature width
@@ -103,13 +109,16 @@ class ShapeCompleter(nn.Module):
         self.enc_complete = PointEncoder(c.feat, c.enc_hidden)
         self.posterior = Gaussian(cond, c.z_dim)
         self.prior = Gaussian(cond, c.z_dim)
-        # Per-level base shape the coarse decoder deforms (set from data by init_base):
-        # the network starts from a mean vertebra instead of a blob.
-        self.base = nn.Parameter(torch.zeros(c.n_levels, c.n_coarse, 3))
-        self.decoder = nn.Sequential(
-            nn.Linear(c.z_dim + cond, 512), nn.ReLU(inplace=True),
-            nn.Linear(512, 512), nn.ReLU(inplace=True),
-            nn.Linear(512, 3 * c.n_coarse))
+        # Per-level mean shapes (world metres, centred, world orientation; the first
+        # n_coarse points are a farthest-point subset), set from data by set_templates.
+        # Until then an ellipsoid shell of vertebra size keeps an untrained network defined.
+        self.register_buffer("templates", _ellipsoid(c.n_template)[None].repeat(
+            c.n_levels, 1, 1))
+        self.dec_cond = nn.Linear(c.z_dim + cond, 128)
+        self.decoder = _mlp1d([3 + 128, 256, 128, 3], last_act=False)
+        nn.init.zeros_(self.decoder[-1].weight)
+        nn.init.zeros_(self.decoder[-1].bias)
+        self._fitter = None
         self.ref_local = _mlp1d([4, 64, 128])
         self.ref_cond = nn.Linear(cond + c.z_dim, 64)
         self.ref_mix = _mlp1d([128 + 128 + 64, 128, 64])
@@ -121,19 +130,21 @@ class ShapeCompleter(nn.Module):
         onehot = nn.functional.one_hot(level_idx.long(), self.config.n_levels).to(feat.dtype)
         return torch.cat([feat, onehot], dim=1)
 
-    def decode_coarse(self, z: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
-        """(B, n_coarse, 3): the level's base shape deformed by the decoder."""
-        c = self.config
-        level_idx = cond[:, -c.n_levels:].argmax(dim=1)
-        return self.base[level_idx] + self.decoder(torch.cat([z, cond], dim=1)).view(
-            -1, c.n_coarse, 3)
+    def decode_coarse(self, z: torch.Tensor, cond: torch.Tensor,
+                      template: torch.Tensor) -> torch.Tensor:
+        """(B, n_coarse, 3): the fitted template (B, n_coarse, 3) deformed point by point."""
+        n = template.shape[1]
+        h = self.dec_cond(torch.cat([z, cond], dim=1))[:, :, None].expand(-1, -1, n)
+        off = self.decoder(torch.cat([template.transpose(1, 2), h], dim=1))
+        return template + off.transpose(1, 2)
 
-    def decode(self, z: torch.Tensor, cond: torch.Tensor,
-               partial: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(coarse (B, n_coarse, 3), fine (B, n_out, 3)) from z, condition and the partial."""
+    def decode(self, z: torch.Tensor, cond: torch.Tensor, partial: torch.Tensor,
+               template: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(coarse (B, n_coarse, 3), fine (B, n_out, 3)) from z, condition, the partial and
+        the fitted template."""
         c = self.config
-        coarse = self.decode_coarse(z, cond)
-        obs = partial[:, : c.n_merge_input]
+        coarse = self.decode_coarse(z, cond, template)
+        obs = _merge_subset(partial, c.n_merge_input)
         merged = torch.cat([coarse, obs], dim=1)
         flag = torch.cat([torch.zeros_like(coarse[..., :1]), torch.ones_like(obs[..., :1])], 1)
         x = self.ref_local(torch.cat([merged, flag], dim=2).transpose(1, 2))
@@ -149,13 +160,15 @@ class ShapeCompleter(nn.Module):
         fine = merged.repeat(1, c.up, 1) + off
         return coarse, fine
 
-    def forward(self, partial: torch.Tensor, level_idx: torch.Tensor,
+    def forward(self, partial: torch.Tensor, level_idx: torch.Tensor, template: torch.Tensor,
                 complete: torch.Tensor | None = None, sample: bool = False) -> dict:
         """Run the network on normalised clouds.
 
         Args:
-            partial: (B, n_in, 3) normalised units, FPS order (first points spread out).
+            partial: (B, n_in, 3) normalised units (an even farthest-point subset).
             level_idx: (B,) 0..4 for L1..L5.
+            template: (B, n_coarse, 3) the level's mean shape fitted to the partial, in
+                the partial's units (:meth:`fit_template`).
             complete: (B, M, 3) truth in the same units; adds the prior path and KL terms.
             sample: draw z from q instead of taking its mean (inference).
 
@@ -169,29 +182,64 @@ class ShapeCompleter(nn.Module):
             cond_c = self._cond(self.enc_complete(complete), level_idx)
             mu_p, lv_p = self.prior(cond_c)
             z_p = mu_p + torch.randn_like(mu_p) * (0.5 * lv_p).exp()
-            out["coarse_prior"] = self.decode_coarse(z_p, cond_c)
+            out["coarse_prior"] = self.decode_coarse(z_p, cond_c, template)
             out["kl_qp"] = _kl(mu_q, lv_q, mu_p.detach(), lv_p.detach())
             out["kl_p"] = _kl(mu_p, lv_p, torch.zeros_like(mu_p), torch.zeros_like(lv_p))
         use_sample = sample or (self.training and complete is not None)
         z = mu_q + torch.randn_like(mu_q) * (0.5 * lv_q).exp() if use_sample else mu_q
-        out["coarse"], out["fine"] = self.decode(z, cond, partial)
+        out["coarse"], out["fine"] = self.decode(z, cond, partial, template)
         return out
 
+    # ------------------------------------------------------------------ templates
     @torch.no_grad()
-    def init_base(self, clouds: dict[int, list[np.ndarray]]) -> None:
-        """Set each level's base shape to the mean of complete clouds (normalised units).
+    def set_templates(self, templates: dict[str, np.ndarray]) -> None:
+        """Set the per-level mean shapes ((n, 3) world metres, any centre, n >= n_template),
+        e.g. ``MeanShapeTemplate.fit(...).templates`` of training vertebrae."""
+        from completion.partial import fps
 
-        ``clouds``: level index -> complete clouds (M, 3) of training pairs.
-        """
+        c = self.config
+        for level, pts in templates.items():
+            if level not in LEVELS:
+                raise ValueError(f"template level must be one of {LEVELS}, got {level!r}")
+            pts = np.asarray(pts, dtype=np.float64)
+            if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < c.n_template:
+                raise ValueError(f"template of {level} must be (n >= {c.n_template}, 3), "
+                                 f"got {pts.shape}")
+            pts = fps(pts - pts.mean(0), c.n_template)
+            first = _fps_index(pts, c.n_coarse)
+            order = np.concatenate([first, np.setdiff1d(np.arange(len(pts)), first)])
+            self.templates[LEVELS.index(level)] = torch.as_tensor(pts[order],
+                                                                  dtype=self.templates.dtype)
+        self._fitter = None
+
+    def _load_from_state_dict(self, *args, **kwargs):
+        self._fitter = None  # the ICP targets follow the loaded templates
+        super()._load_from_state_dict(*args, **kwargs)
+
+    def fit_template(self, partial_m: np.ndarray, level: str) -> np.ndarray:
+        """(n_coarse, 3) world metres: ``level``'s mean shape fitted to the partial by
+        trimmed rigid ICP (:meth:`MeanShapeTemplate.fit_to`, fast path: a strided
+        subset of ``icp_points`` partial points, neighbours by a voxel table)."""
         from completion.baselines import MeanShapeTemplate
 
-        n = self.config.n_coarse
-        for level, items in clouds.items():
-            if not items:
-                continue
-            offset = np.mean([c.mean(0) for c in items], axis=0)
-            mean = MeanShapeTemplate.fit({"x": items}, n_points=n).templates["x"] + offset
-            self.base[int(level)] = torch.as_tensor(mean[:n], dtype=self.base.dtype)
+        c = self.config
+        if self._fitter is None:
+            self._fitter = MeanShapeTemplate({lv: self.templates[i].double().cpu().numpy()
+                                              for i, lv in enumerate(LEVELS)})
+        fitted = self._fitter.fit_to(partial_m, level, iterations=c.icp_iterations,
+                                     max_points=c.icp_points, grid=True)
+        return fitted[: c.n_coarse]
+
+    def fit_templates_units(self, partial: np.ndarray, level_idx: np.ndarray,
+                            center_m: np.ndarray, scale_per_m: np.ndarray) -> np.ndarray:
+        """(P, n_coarse, 3) fitted templates, in units, of normalised partials (P, N, 3)
+        with their normalisations (``center_m`` (P, 3), ``scale_per_m`` (P,))."""
+        out = np.empty((len(partial), self.config.n_coarse, 3), dtype=np.float32)
+        for i in range(len(partial)):
+            world = partial[i] / scale_per_m[i] + center_m[i]
+            fitted = self.fit_template(world, LEVELS[int(level_idx[i])])
+            out[i] = (fitted - center_m[i]) * scale_per_m[i]
+        return out
 
     # ------------------------------------------------------------------ world-metre API
     def _prepare(self, points_m: np.ndarray, level: str):
@@ -206,7 +254,8 @@ class ShapeCompleter(nn.Module):
             raise ValueError(f"the partial cloud of {level} contains NaN or infinite values")
         norm = Normalization.from_partial(pts)
         inp = resample(pts, self.config.n_in, warn=True)
-        return norm, norm.apply(inp).astype(np.float32), LEVELS.index(level)
+        tpl = norm.apply(self.fit_template(inp, level)).astype(np.float32)
+        return norm, norm.apply(inp).astype(np.float32), LEVELS.index(level), tpl
 
     def _batch(self, clouds: list[np.ndarray], levels: list[str]):
         if len(clouds) != len(levels) or not len(clouds):
@@ -216,7 +265,8 @@ class ShapeCompleter(nn.Module):
         dev = next(self.parameters()).device
         x = torch.from_numpy(np.stack([p[1] for p in prepared])).to(dev)
         idx = torch.tensor([p[2] for p in prepared], device=dev)
-        return [p[0] for p in prepared], x, idx
+        tpl = torch.from_numpy(np.stack([p[3] for p in prepared])).to(dev)
+        return [p[0] for p in prepared], x, idx, tpl
 
     @contextmanager
     def _inference(self):
@@ -232,8 +282,8 @@ class ShapeCompleter(nn.Module):
     def complete_many(self, clouds: list[np.ndarray], levels: list[str]) -> list[np.ndarray]:
         """Complete several vertebrae in one batch: lists of (N_i, 3) world metres."""
         with self._inference():
-            norms, x, idx = self._batch(list(clouds), list(levels))
-            fine = self(x, idx)["fine"].cpu().numpy().astype(np.float64)
+            norms, x, idx, tpl = self._batch(list(clouds), list(levels))
+            fine = self(x, idx, tpl)["fine"].cpu().numpy().astype(np.float64)
         return [n.invert(f) for n, f in zip(norms, fine, strict=True)]
 
     def complete(self, points: np.ndarray, level: str) -> np.ndarray:
@@ -256,12 +306,13 @@ class ShapeCompleter(nn.Module):
         """
         _check_draws(k)
         with self._inference():
-            norms, x, idx = self._batch(list(clouds), list(levels))
+            norms, x, idx, tpl = self._batch(list(clouds), list(levels))
             cond = self._cond(self.enc_partial(x), idx)
             mu, logvar = self.posterior(cond)
             std = (0.5 * logvar).exp()
             z = torch.cat([mu] + [mu + torch.randn_like(mu) * std for _ in range(k)])
-            _, fine = self.decode(z, cond.repeat(k + 1, 1), x.repeat(k + 1, 1, 1))
+            _, fine = self.decode(z, cond.repeat(k + 1, 1), x.repeat(k + 1, 1, 1),
+                                  tpl.repeat(k + 1, 1, 1))
         fine = fine.cpu().numpy().astype(np.float64).reshape(k + 1, len(x), -1, 3)
         means = [n.invert(fine[0, i]) for i, n in enumerate(norms)]
         draws = [n.invert(fine[1:, i]) for i, n in enumerate(norms)]
@@ -275,8 +326,9 @@ class ShapeCompleter(nn.Module):
         """
         _check_draws(k)
         with self._inference():
-            (norm,), x, idx = self._batch([points], [level])
-            out = self(x.expand(k, -1, -1), idx.expand(k), sample=True)["fine"]
+            (norm,), x, idx, tpl = self._batch([points], [level])
+            out = self(x.expand(k, -1, -1), idx.expand(k), tpl.expand(k, -1, -1),
+                       sample=True)["fine"]
         return norm.invert(out.cpu().numpy().astype(np.float64))
 
     # ------------------------------------------------------------------ weights
@@ -310,6 +362,31 @@ class ShapeCompleter(nn.Module):
         """Parameter count; ``inference_only`` leaves out the training-only prior path."""
         skip = ("enc_complete.", "prior.") if inference_only else ()
         return sum(p.numel() for n, p in self.named_parameters() if not n.startswith(skip))
+
+
+def _ellipsoid(n: int, semi_axes_m=(0.04, 0.03, 0.025)) -> torch.Tensor:
+    """(n, 3) evenly spread points of an ellipsoid surface (Fibonacci sphere, metres)."""
+    i = np.arange(n) + 0.5
+    phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i
+    unit = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+    return torch.as_tensor(unit * np.asarray(semi_axes_m), dtype=torch.float32)
+
+
+def _fps_index(points: np.ndarray, n: int) -> np.ndarray:
+    """Indices of a farthest-point subset of ``n`` of ``points`` (N, 3)."""
+    import fpsample
+
+    return np.asarray(fpsample.bucket_fps_kdline_sampling(
+        np.asarray(points, dtype=np.float32), n, h=5, start_idx=0), dtype=np.int64)
+
+
+def _merge_subset(partial: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, n, 3): an evenly strided subset of the partial (B, N, 3) for the merge.
+
+    The partial's points are an FPS subset in the source order, so its first points can
+    crowd one region; a stride spreads the merged points over the whole partial."""
+    step = max(1, partial.shape[1] // n)
+    return partial[:, ::step][:, :n]
 
 
 def _check_draws(k) -> None:

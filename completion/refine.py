@@ -91,14 +91,15 @@ def finetune_patient(model: ShapeCompleter, patient, epochs: int = 10, views: in
         pairs = make_pairs(meshes, landmarks, np.random.default_rng([seed, 11]), views,
                            model.config.n_in, back_surface=back, levels=levels)
     ds = PairDataset.from_arrays(pairs, truth_points=2048, mirror=False)
+    ds.attach_templates(model)
     gen = torch.Generator().manual_seed(seed)
     loader = DataLoader(ds, batch_size=min(batch, len(ds)), shuffle=True, generator=gen)
     refined = copy.deepcopy(model).train()
     opt = torch.optim.Adam(refined.parameters(), lr=lr)
     torch.manual_seed(seed)
     for _ in range(epochs):
-        for partial, complete, level in loader:
-            loss = loss_terms(refined, partial, complete, level, kl_weight)["loss"]
+        for partial, complete, level, template in loader:
+            loss = loss_terms(refined, partial, complete, level, template, kl_weight)["loss"]
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()

@@ -17,7 +17,6 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
@@ -44,6 +43,8 @@ class TrainArgs:
     out: Path = WEIGHTS_FILE
     fresh: bool = False
     manifest: bool = True
+    template_spines: int = 20
+    init: Path | None = None
 
 
 def parse(argv: list[str] | None = None) -> TrainArgs:
@@ -70,10 +71,16 @@ def parse(argv: list[str] | None = None) -> TrainArgs:
                    help="checkpoints and TensorBoard logs (resumed when present)")
     p.add_argument("--out", type=Path, default=d.out, help="best network for shipping")
     p.add_argument("--fresh", action="store_true", help="ignore an existing run in --run-dir")
+    p.add_argument("--template-spines", type=int, default=d.template_spines,
+                   help="training spines averaged into the per-level mean shapes")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from the tensors of this checkpoint whose names and shapes "
+                        "match (a fresh run only)")
     p.add_argument("--no-manifest", dest="manifest", action="store_false")
     a = p.parse_args(argv)
     args = TrainArgs(**vars(a))
-    for name in ("train_spines", "val_spines", "views", "epochs", "batch", "threads"):
+    for name in ("train_spines", "val_spines", "views", "epochs", "batch", "threads",
+                 "template_spines"):
         if getattr(args, name) < 1:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.val_spines > len(VAL_SEEDS):
@@ -83,11 +90,12 @@ def parse(argv: list[str] | None = None) -> TrainArgs:
     return args
 
 
-def loss_terms(model: ShapeCompleter, partial, complete, level, kl_weight: float) -> dict:
+def loss_terms(model: ShapeCompleter, partial, complete, level, template,
+               kl_weight: float) -> dict:
     """Scalar loss terms of one batch (``loss`` is the one to minimise)."""
     c = model.config
     prior_in = complete[:, torch.randperm(complete.shape[1])[: c.n_in]]
-    out = model(partial, level, prior_in)
+    out = model(partial, level, template, prior_in)
     terms = {
         "cd_prior": chamfer_loss(out["coarse_prior"], complete).mean(),
         "cd_coarse": chamfer_loss(out["coarse"], complete).mean(),
@@ -100,14 +108,17 @@ def loss_terms(model: ShapeCompleter, partial, complete, level, kl_weight: float
     return terms
 
 
-def base_clouds(ds: PairDataset, per_level: int = 16) -> dict[int, list]:
-    """Up to ``per_level`` complete clouds (units) per level for the base shapes."""
-    out: dict[int, list] = {}
-    for i in range(len(ds)):
-        lv = int(ds.data["level"][i])
-        if len(out.setdefault(lv, [])) < per_level:
-            out[lv].append(ds.data["complete"][i].astype(np.float64))
-    return out
+def init_from(model: ShapeCompleter, path: Path) -> str:
+    """Copy the tensors of checkpoint ``path`` whose names and shapes match ``model``'s
+    (the templates excepted); returns a one-line account."""
+    if not Path(path).exists():
+        raise ValueError(f"--init checkpoint {path} does not exist")
+    sd = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]
+    own = model.state_dict()
+    take = {k: v.float() for k, v in sd.items()
+            if k in own and k != "templates" and own[k].shape == v.shape}
+    model.load_state_dict({**own, **take})
+    return f"{len(take)} of {len(own)} tensors"
 
 
 @torch.no_grad()
@@ -115,8 +126,8 @@ def validate(model: ShapeCompleter, loader: DataLoader) -> dict[str, float]:
     """Mean paper CD (squared x 1e4) and cd_p of the fine output on ``loader``."""
     model.eval()
     cd, cdp = [], []
-    for partial, complete, level in loader:
-        fine = model(partial, level)["fine"]
+    for partial, complete, level, template in loader:
+        fine = model(partial, level, template)["fine"]
         cd.append(chamfer_loss(fine, complete, squared=True) * 1e4)
         cdp.append(chamfer_loss(fine, complete))
     model.train()
@@ -142,7 +153,11 @@ def main(argv: list[str] | None = None) -> dict:
     val_dl = DataLoader(val_ds, batch_size=args.batch)
 
     model = ShapeCompleter(CompleterConfig())
-    model.init_base(base_clouds(train_ds))
+    model.set_templates(train_ds.mean_shapes(args.template_spines).templates)
+    if args.init is not None:
+        print(f"initialised from {args.init}: " + init_from(model, args.init), file=sys.stderr)
+    for ds in (train_ds, val_ds):
+        ds.attach_templates(model)
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=args.epochs,
                                                        eta_min=args.lr * 0.05)
@@ -164,8 +179,8 @@ def main(argv: list[str] | None = None) -> dict:
     while state["epoch"] < args.epochs and not stop:
         model.train()
         bar = tqdm(train_dl, desc=f"epoch {state['epoch'] + 1}/{args.epochs}", unit="batch")
-        for partial, complete, level in bar:
-            terms = loss_terms(model, partial, complete, level, args.kl_weight)
+        for partial, complete, level, template in bar:
+            terms = loss_terms(model, partial, complete, level, template, args.kl_weight)
             opt.zero_grad(set_to_none=True)
             terms["loss"].backward()
             opt.step()
@@ -206,6 +221,8 @@ def main(argv: list[str] | None = None) -> dict:
         "epochs_run": state["epoch"], "best_epoch": state.get("best_epoch"),
         "train_pairs": len(train_ds), "train_time_s": round(state["train_s"], 1),
         "threads": args.threads, "seed": args.seed,
+        "template_spines": args.template_spines,
+        "init": None if args.init is None else str(args.init),
         "params_inference": best_model.n_parameters(),
         "params_total": best_model.n_parameters(inference_only=False),
         "val": best["val"],

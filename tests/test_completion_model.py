@@ -29,7 +29,8 @@ def _partial(n=400, seed=0):
 def test_forward_shapes(model):
     x = torch.randn(3, SMALL.n_in, 3) * 0.2
     lv = torch.tensor([0, 2, 4])
-    out = model(x, lv, complete=torch.randn(3, 100, 3) * 0.2)
+    tpl = torch.randn(3, SMALL.n_coarse, 3) * 0.2
+    out = model(x, lv, tpl, complete=torch.randn(3, 100, 3) * 0.2)
     assert out["coarse"].shape == (3, SMALL.n_coarse, 3)
     assert out["fine"].shape == (3, SMALL.n_out, 3)
     assert out["coarse_prior"].shape == (3, SMALL.n_coarse, 3)
@@ -107,10 +108,11 @@ def test_training_lowers_loss(one_torch_thread):
     partial = truth[:, : SMALL.n_in].clone()
     partial[..., 2] = partial[..., 2].abs()  # only the upper half is seen
     level = torch.tensor([0, 1, 2, 3])
+    template = truth[:, : SMALL.n_coarse].clone() * 1.3  # a template 30 % too large
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     losses = []
     for _ in range(30):
-        terms = loss_terms(model, partial, truth, level, kl_weight=1e-3)
+        terms = loss_terms(model, partial, truth, level, template, kl_weight=1e-3)
         opt.zero_grad()
         terms["loss"].backward()
         opt.step()
@@ -192,7 +194,11 @@ def test_pair_cache_outside_repo(tmp_path, monkeypatch):
     b = D.load_or_make(1000, views=1, source="toy", n_in=256, n_truth=512)
     assert all(np.array_equal(a[k], b[k]) for k in a)
     ds = D.PairDataset([1000], views=1, source="toy", n_in=256, n_truth=512, truth_points=100)
-    partial, complete, level = ds[0]
+    with pytest.raises(RuntimeError, match="attach_templates"):
+        ds[0]
+    ds.attach_templates(ShapeCompleter(SMALL))
+    partial, complete, level, template = ds[0]
+    assert template.shape == (SMALL.n_coarse, 3)
     assert partial.shape == (256, 3) and complete.shape == (100, 3) and 0 <= int(level) < 5
     # Back in world metres, the partial sits on the spine near the L3 origin.
     assert np.abs(ds.world(0, "partial")).max() < 0.3
@@ -200,16 +206,69 @@ def test_pair_cache_outside_repo(tmp_path, monkeypatch):
         D.spine_for_seed(1, source="ct")
 
 
-def test_init_base_sets_mean_shape():
+def _toy_templates(n=2048):
+    from completion.baselines import MeanShapeTemplate
+    from completion.partial import sample_complete
+    from completion.synthetic import toy_spine
+
+    spines = [toy_spine(s) for s in (1000, 1001)]
+    return MeanShapeTemplate.fit({lv: [sample_complete(s.meshes[lv], n, seed=0)
+                                       for s in spines] for lv in ("L2", "L3")}, n_points=n)
+
+
+def test_untrained_network_starts_from_the_fitted_template():
+    """The coarse decoder's last layer starts at zero: coarse == the ICP-fitted mean shape,
+    which is the template baseline (to within the fast fit's voxel lookup)."""
+    from completion.partial import raycast_partials
+    from completion.synthetic import toy_spine
+
+    tpl = _toy_templates()
     torch.manual_seed(0)
-    model = ShapeCompleter(SMALL)
+    model = ShapeCompleter(SMALL).eval()
+    model.set_templates(tpl.templates)
+    stored = model.templates[2].numpy()
+    assert stored.shape == (SMALL.n_template, 3)
+    assert np.allclose(stored.mean(0), 0, atol=2e-3)  # centred
+    # The first n_coarse points are spread over the whole shape, not one end of it.
+    assert np.ptp(stored[: SMALL.n_coarse], 0) == pytest.approx(np.ptp(stored, 0), rel=0.1)
+    test = toy_spine(5)
+    partial = raycast_partials(test.meshes, ["L3"], np.random.default_rng(0))["L3"]
+    fast = model.fit_template(partial, "L3")
+    slow = tpl.fit_to(partial, "L3")
+    assert fast.shape == (SMALL.n_coarse, 3)
+    from scipy.spatial import cKDTree
+
+    # Each fast-fit point lies where the full fit puts the template (one-sided, mm).
+    assert cKDTree(slow).query(fast)[0].mean() * 1e3 < 1.0
+    norm, x, idx, t = model._batch([partial], ["L3"])
+    with torch.no_grad():
+        coarse = model(x, idx, t)["coarse"][0].numpy()
+    from completion.partial import resample
+
+    want = model.fit_template(resample(partial, SMALL.n_in), "L3")  # fitted to the input
+    np.testing.assert_allclose(norm[0].invert(coarse), want, atol=1e-6)
+    with pytest.raises(ValueError, match="L7"):
+        model.set_templates({"L7": stored})
+    with pytest.raises(ValueError, match="n >= "):
+        model.set_templates({"L3": stored[:10]})
+
+
+def test_nearest_grid_matches_a_kd_tree():
+    from scipy.spatial import cKDTree
+
+    from completion.baselines import NearestGrid
+
     rng = np.random.default_rng(0)
-    shape = rng.normal(size=(200, 3)) * [0.3, 0.2, 0.1] + [0.0, 0.0, -0.2]
-    model.init_base({2: [shape, shape + 0.01]})
-    base = model.base[2].detach().numpy()
-    assert base.shape == (SMALL.n_coarse, 3)
-    assert np.allclose(base.mean(0), shape.mean(0) + 0.005, atol=0.05)
-    assert torch.all(model.base[0] == 0)
+    pts = rng.normal(size=(500, 3)) * [0.03, 0.02, 0.01]
+    grid = NearestGrid(pts, voxel_m=1e-3, margin_m=0.01)
+    q = rng.normal(size=(300, 3)) * [0.035, 0.025, 0.015]
+    d_grid, nn = grid.query(q)
+    d_true, _ = cKDTree(pts).query(q)
+    np.testing.assert_allclose(d_grid, np.linalg.norm(q - pts[nn], axis=1))
+    assert np.all(d_grid >= d_true - 1e-12)
+    inside = np.all((q > pts.min(0) - 0.01) & (q < pts.max(0) + 0.01), axis=1)
+    # Within the box the voxel answer is off by at most about one voxel diagonal.
+    assert np.all(d_grid[inside] - d_true[inside] < 2e-3)
 
 
 @pytest.mark.slow
