@@ -45,12 +45,12 @@ class CompleterConfig:
     """Sizes of the network (point counts and widths)."""
 
     n_in: int = 2048  #: partial points fed to the encoder
-    n_coarse: int = 512  #: coarse decoder points (template points deformed)
-    n_template: int = 2048  #: points kept per level's mean shape (ICP target, metres)
+    n_coarse: int = 1536  #: coarse decoder points (template points deformed)
+    n_template: int = 4096  #: points kept per level's mean shape (ICP target, metres)
     icp_points: int = 1024  #: partial points the template is fitted to
     icp_iterations: int = 30
     n_merge_input: int = 512  #: observed points merged with the coarse ones
-    up: int = 4  #: offsets per merged point: n_out = up * (n_coarse + n_merge_input)
+    up: int = 2  #: offsets per merged point: n_out = up * (n_coarse + n_merge_input)
     feat: int = 256  #: global feature width
     enc_hidden: int = 128  #: hidden width of the encoders' second stage (most of the cost)
     z_dim: int = 128  #: latent size
@@ -60,6 +60,20 @@ class CompleterConfig:
     @property
     def n_out(self) -> int:
         return self.up * (self.n_coarse + self.n_merge_input)
+
+
+def _mlp1d_const(mlp: nn.Sequential, x: torch.Tensor, const: torch.Tensor) -> torch.Tensor:
+    """``mlp(cat([x, const.expand(n)], dim=1))`` without expanding ``const``.
+
+    ``x`` (B, C, n) per-point features, ``const`` (B, K, 1) the same for every point of
+    a cloud: the first layer's K columns act on it once per cloud, as a bias, which
+    saves their cost at every point (same weights, same result)."""
+    first = mlp[0]
+    c = x.shape[1]
+    w = first.weight[:, :, 0]
+    bias = const[:, :, 0] @ w[:, c:].t() + first.bias  # (B, out)
+    y = torch.nn.functional.conv1d(x, first.weight[:, :c]) + bias[:, :, None]
+    return mlp[1:](y)
 
 
 def _mlp1d(sizes: list[int], last_act: bool = True) -> nn.Sequential:
@@ -81,8 +95,8 @@ class PointEncoder(nn.Module):
 
     def forward(self, pts: torch.Tensor) -> torch.Tensor:
         x = self.first(pts.transpose(1, 2))
-        g = x.max(dim=2, keepdim=True).values.expand_as(x)
-        return self.second(torch.cat([x, g], dim=1)).max(dim=2).values
+        g = x.max(dim=2, keepdim=True).values
+        return _mlp1d_const(self.second, x, g).max(dim=2).values
 
 
 class Gaussian(nn.Module):
@@ -114,8 +128,12 @@ class ShapeCompleter(nn.Module):
         # Until then an ellipsoid shell of vertebra size keeps an untrained network defined.
         self.register_buffer("templates", _ellipsoid(c.n_template)[None].repeat(
             c.n_levels, 1, 1))
+        # Deformation MLP per template point: (xyz, z, f) -> offset. Its first layer is
+        # split: the (z, f) part is the same for every point of a cloud, so it is applied
+        # once per cloud as a bias.
         self.dec_cond = nn.Linear(c.z_dim + cond, 128)
-        self.decoder = _mlp1d([3 + 128, 256, 128, 3], last_act=False)
+        self.dec_xyz = nn.Conv1d(3, 128, 1)
+        self.decoder = _mlp1d([128, 128, 3], last_act=False)
         nn.init.zeros_(self.decoder[-1].weight)
         nn.init.zeros_(self.decoder[-1].bias)
         self._fitter = None
@@ -133,10 +151,9 @@ class ShapeCompleter(nn.Module):
     def decode_coarse(self, z: torch.Tensor, cond: torch.Tensor,
                       template: torch.Tensor) -> torch.Tensor:
         """(B, n_coarse, 3): the fitted template (B, n_coarse, 3) deformed point by point."""
-        n = template.shape[1]
-        h = self.dec_cond(torch.cat([z, cond], dim=1))[:, :, None].expand(-1, -1, n)
-        off = self.decoder(torch.cat([template.transpose(1, 2), h], dim=1))
-        return template + off.transpose(1, 2)
+        h = self.dec_cond(torch.cat([z, cond], dim=1))[:, :, None]
+        x = torch.relu(self.dec_xyz(template.transpose(1, 2)) + h)
+        return template + self.decoder(x).transpose(1, 2)
 
     def decode(self, z: torch.Tensor, cond: torch.Tensor, partial: torch.Tensor,
                template: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -149,9 +166,9 @@ class ShapeCompleter(nn.Module):
         flag = torch.cat([torch.zeros_like(coarse[..., :1]), torch.ones_like(obs[..., :1])], 1)
         x = self.ref_local(torch.cat([merged, flag], dim=2).transpose(1, 2))
         n = x.shape[2]
-        g = x.max(dim=2, keepdim=True).values.expand(-1, -1, n)
-        h = self.ref_cond(torch.cat([cond, z], dim=1))[:, :, None].expand(-1, -1, n)
-        x = self.ref_mix(torch.cat([x, g, h], dim=1))  # (B, 64, n)
+        g = x.max(dim=2, keepdim=True).values
+        h = self.ref_cond(torch.cat([cond, z], dim=1))[:, :, None]
+        x = _mlp1d_const(self.ref_mix, x, torch.cat([g, h], dim=1))  # (B, 64, n)
         b = x.shape[0]
         code = self.up_code.t()[None, :, :, None].expand(b, -1, -1, n)  # (B, 8, up, n)
         x = x[:, :, None, :].expand(-1, -1, c.up, -1)

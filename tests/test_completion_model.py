@@ -11,7 +11,8 @@ from completion.model import CompleterConfig, ShapeCompleter, chamfer_loss
 from completion.train import loss_terms
 from envs.io_utils import WeightsError, save_weights
 
-SMALL = CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2, feat=64, z_dim=16)
+SMALL = CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2, feat=64, z_dim=16,
+                        n_template=1024)
 
 
 @pytest.fixture
@@ -288,3 +289,13 @@ def test_train_cli_writes_best_and_resumes(tmp_path, monkeypatch, one_torch_thre
     assert model.complete(_partial(n=3000), "L3").shape == (model.config.n_out, 3)
     with pytest.raises(ValueError, match="epochs"):
         train.parse(["--epochs", "0"])
+
+
+def test_constant_columns_folded_into_a_bias_give_the_same_layer():
+    from completion.model import _mlp1d, _mlp1d_const
+
+    torch.manual_seed(0)
+    mlp = _mlp1d([10, 8, 3])
+    x, const = torch.randn(2, 6, 50), torch.randn(2, 4, 1)
+    want = mlp(torch.cat([x, const.expand(-1, -1, 50)], dim=1))
+    torch.testing.assert_close(_mlp1d_const(mlp, x, const), want, atol=1e-6, rtol=1e-5)
