@@ -335,6 +335,45 @@ class ShapeCompleter(nn.Module):
         draws = [n.invert(fine[1:, i]) for i, n in enumerate(norms)]
         return means, draws
 
+    def complete_with_uncertainty(self, clouds: list[np.ndarray], levels: list[str], k: int
+                                  ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Posterior-mean completions of several vertebrae and a per-point uncertainty
+        from ``k`` posterior draws of the inferred shape, at about half the cost of
+        :meth:`complete_and_sample`.
+
+        The draws z ~ q(z | partial) go through the coarse decoder only (the deformed
+        template, the part of the output that is inferred); output point i of the
+        mean completion comes from merged point ``i mod (n_coarse + n_merge_input)``,
+        so it takes that coarse point's spread, and the points refined from observed
+        ones take none.
+
+        Returns:
+            (means, spreads): per cloud, the (n_out, 3) mean completion (as
+            :meth:`complete`) and (n_out,) spreads, metres (the norm of the per-axis
+            standard deviation over the draws).
+        """
+        _check_draws(k)
+        c = self.config
+        with self._inference():
+            norms, x, idx, tpl = self._batch(list(clouds), list(levels))
+            cond = self._cond(self.enc_partial(x), idx)
+            mu, logvar = self.posterior(cond)
+            _, fine = self.decode(mu, cond, x, tpl)
+            std = (0.5 * logvar).exp()
+            z = torch.cat([mu + torch.randn_like(mu) * std for _ in range(k)])
+            coarse = self.decode_coarse(z, cond.repeat(k, 1), tpl.repeat(k, 1, 1))
+        coarse = coarse.cpu().numpy().astype(np.float64).reshape(k, len(x), c.n_coarse, 3)
+        fine = fine.cpu().numpy().astype(np.float64)
+        n_merged = fine.shape[1] // c.up
+        means, spreads = [], []
+        for i, norm in enumerate(norms):
+            per_coarse = np.linalg.norm(coarse[:, i].std(axis=0), axis=1) / norm.scale_per_m
+            merged = np.zeros(n_merged)
+            merged[: c.n_coarse] = per_coarse
+            means.append(norm.invert(fine[i]))
+            spreads.append(np.tile(merged, c.up))
+        return means, spreads
+
     def sample(self, points: np.ndarray, k: int, level: str = "L3") -> np.ndarray:
         """(k, n_out, 3) completions in world metres drawn from q(z | partial).
 

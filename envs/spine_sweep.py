@@ -199,8 +199,9 @@ class LumbarSweepEnv(gym.Env):
     ``force_mean_n``, ``force_max_n``, ``force_min_n`` (last segment),
     ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``. The wall time per
     stage of the last step is ``env.unwrapped.timings`` (seconds; with a completer that
-    has ``complete_and_sample`` the uncertainty draws are timed under ``completion``
-    and ``uncertainty`` stays 0); it enters ``info``
+    has ``complete_with_uncertainty`` (the shipped one: posterior draws through its
+    coarse decoder) or ``complete_and_sample`` the uncertainty draws are timed under
+    ``completion`` and ``uncertainty`` stays 0); it enters ``info``
     as ``timings_s`` only with ``timings_in_info=True`` because it differs between
     identical runs.
 
@@ -223,7 +224,7 @@ class LumbarSweepEnv(gym.Env):
     | ``reward_metric`` | str | "cd" | "cd" or "f1" |
     | ``cd_scale_mm`` | float | 5.0 | CD scale of the "cd" quality |
     | ``n_surface_points`` | int | 4096 | surface points drawn from the volume |
-    | ``uncertainty_samples`` | int | 2 | completions sampled per changed level (0: none) |
+    | ``uncertainty_samples`` | int | 2 | posterior draws per changed level (0: none) |
     | ``recomplete_tol`` | float | 0.2 | relative point-count change re-completing a level |
     | ``map_shape`` | (int, int) | (96, 48) | map rows (y) and columns (x) |
     | ``compound_spacing_m`` | float | 0.001 | voxel size of the compounded volume (m) |
@@ -555,15 +556,23 @@ class LumbarSweepEnv(gym.Env):
         if len(sel) == 0:
             return 0
         t0 = time.perf_counter()
+        # Oracle perception reads the true masks: the B-mode pixels are then made only
+        # for the last frame (render_mode and last_image); pixels do not change masks.
+        oracle = self.perception == "oracle"
         res = simulate_bmode(self.patient.phantom, sweep.T_world_probe[sel], self.probe,
-                             seed=self.speckle_seed, device=self.device)
-        t1 = time.perf_counter()
+                             seed=self.speckle_seed, device=self.device, pixels=not oracle)
         keep = res.in_contact
         if not keep.any():
-            self.timings["bmode"] = t1 - t0
+            self.timings["bmode"] = time.perf_counter() - t0
             return 0
         images, T_img = res.images[keep], res.T_world_image[keep]
-        masks = (res.bone_masks[keep] if self.perception == "oracle"
+        if oracle:
+            last = sel[np.flatnonzero(keep)[-1]]
+            images[-1] = simulate_bmode(self.patient.phantom, sweep.T_world_probe[last],
+                                        self.probe, seed=self.speckle_seed,
+                                        device=self.device).images[0]
+        t1 = time.perf_counter()
+        masks = (res.bone_masks[keep] if oracle
                  else np.asarray(self.segmenter.predict(images), dtype=bool))
         t2 = time.perf_counter()
         self.compounder.add(masks, T_img)
@@ -625,7 +634,12 @@ class LumbarSweepEnv(gym.Env):
         k = self.uncertainty_samples
         t1 = None
         draws: list = [None] * len(changed)
-        if k and callable(getattr(self.completer, "complete_and_sample", None)):
+        spreads: list | None = None
+        if k and callable(getattr(self.completer, "complete_with_uncertainty", None)):
+            # One encoder pass; the draws through the coarse decoder only.
+            with self._seeded_torch():
+                outs, spreads = self.completer.complete_with_uncertainty(partials, names, k)
+        elif k and callable(getattr(self.completer, "complete_and_sample", None)):
             # One encoder pass and one decoder batch for means and draws.
             with self._seeded_torch():
                 outs, draws = self.completer.complete_and_sample(partials, names, k)
@@ -640,12 +654,13 @@ class LumbarSweepEnv(gym.Env):
                 with self._seeded_torch():
                     draws = [self.completer.sample(p, k, level=lv)
                              for p, lv in zip(partials, names, strict=True)]
-        spreads = []
-        for out, d in zip(outs, draws, strict=True):
-            d = None if d is None else np.asarray(d)
-            spreads.append(np.linalg.norm(d.std(axis=0), axis=1)
-                           if d is not None and d.shape[1:] == np.shape(out)
-                           else np.zeros(len(out)))
+        if spreads is None:
+            spreads = []
+            for out, d in zip(outs, draws, strict=True):
+                d = None if d is None else np.asarray(d)
+                spreads.append(np.linalg.norm(d.std(axis=0), axis=1)
+                               if d is not None and d.shape[1:] == np.shape(out)
+                               else np.zeros(len(out)))
         t1 = time.perf_counter() if t1 is None else t1
         t2 = time.perf_counter()
         for (name, partial, n_level), out, spread in zip(changed, outs, spreads, strict=True):

@@ -240,7 +240,7 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
                    min_coupled_fraction: float = 0.5,
                    tissues: dict[int, Tissue] | None = None,
                    noise_db: float | None = -55.0,
-                   chunk_frames: int = 8) -> BModeResult:
+                   chunk_frames: int = 8, pixels: bool = True) -> BModeResult:
     """Simulate B-mode frames of ``phantom`` at one or many probe poses.
 
     Args:
@@ -261,6 +261,10 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
             sample; the TGC scales it with depth, so it shows deep in shadows. The
             noise differs between poses and is fixed for a pose and seed. None: off.
         chunk_frames: frames processed together (bounds memory, keeps caches warm).
+        pixels: False skips the B-mode pixels (speckle, echoes, PSF, noise, log
+            compression): ``images`` come back black while the masks, contact flags
+            and bone depths are the same as with True, at a fraction of the cost (for
+            consumers of the true masks only, e.g. oracle perception).
 
     Returns:
         :class:`BModeResult`; frames out of contact are black with empty masks.
@@ -287,6 +291,8 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
         raise ValueError(f"min_coupled_fraction must be in [0, 1], got {min_coupled_fraction!r}")
     if int(chunk_frames) < 1:
         raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames!r}")
+    if return_envelope and not pixels:
+        raise ValueError("return_envelope needs pixels=True")
 
     dev = _resolve_device(device)
     vol = _prepared_volume(phantom, dev)
@@ -317,12 +323,36 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
             b = min(n, a + int(chunk_frames))
             out = _simulate_chunk(vol, probe, tab, texture, tex, T[a:b], gain_db,
                                   dynamic_range_db, return_envelope, nthick,
-                                  min_coupled_fraction, noise_amp, int(seed))
+                                  min_coupled_fraction, noise_amp, int(seed), pixels)
             images[a:b], masks[a:b], contact[a:b], depth[a:b] = out[:4]
             if return_envelope:
                 env_img[a:b], env_lines[a:b] = out[4], out[5]
     T_world_image = T @ probe.T_probe_image
     return BModeResult(images, masks, contact, T_world_image, depth, env_img, env_lines)
+
+
+def _bone_masks(tab, probe, B: int, after, before, lab0, line_id, si, first, coupled,
+                in_contact, nthick: int, dev):
+    """True bone masks (B, H, W) and first-bone depths (B * L,) of a chunk: the first
+    bone hit per line, if the beam gets there through no air, as a band ``nthick``
+    samples thick; frames out of contact get none."""
+    L, S = probe.n_lines, probe.n_samples
+    BL = B * L
+    into_bone = tab.is_bone[after] & ~tab.is_bone[before]
+    fb = _first_per_line(line_id[into_bone], si[into_bone], BL, S)
+    fb = torch.where(tab.is_bone[lab0], torch.zeros_like(fb), fb)
+    into_air = (after == lab.AIR) & (si > first[line_id])
+    fa = _first_per_line(line_id[into_air], si[into_air], BL, S)
+    reached = (fb < S) & coupled & (fb < fa)
+    band = torch.zeros((B, L * S + 1), dtype=torch.bool, device=dev)  # last: off-fan
+    rl = torch.nonzero(reached).view(-1)
+    cols = (fb[rl, None] + torch.arange(nthick, device=dev)).clamp_(max=S - 1)
+    band[(rl // L)[:, None], (rl % L)[:, None] * S + cols] = True
+    mimg = band.index_select(1, tab.nearest).view(B, *tab.fan.shape)
+    depth = torch.full((BL,), float("nan"), dtype=torch.float32, device=dev)
+    depth[rl] = tab.depths[fb[rl]]
+    mimg[~in_contact] = False
+    return mimg, depth
 
 
 def _axis_indices(origin: torch.Tensor, direction: torch.Tensor, r: torch.Tensor,
@@ -366,7 +396,8 @@ def _first_per_line(line_id: torch.Tensor, s: torch.Tensor, n_lines: int,
 def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
                     texture: SpeckleTexture, tex: torch.Tensor, T: np.ndarray,
                     gain_db: float, dr_db: float, want_env: bool, nthick: int,
-                    min_coupled: float, noise_amp: torch.Tensor | None, seed: int):
+                    min_coupled: float, noise_amp: torch.Tensor | None, seed: int,
+                    pixels: bool = True):
     dev = vol.flat.device
     B, L, S = len(T), probe.n_lines, probe.n_samples
     BL = B * L
@@ -394,6 +425,12 @@ def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
     air_first = _first_per_line(line_id[before == lab.AIR], si[before == lab.AIR], BL, S)
     first = torch.where(lab0 != lab.AIR, torch.zeros_like(air_first), air_first)
     coupled = (first < S) & (first <= tab.max_gap_samples.repeat(B))
+    in_contact = coupled.view(B, L).to(torch.float32).mean(-1) >= min_coupled
+    if not pixels:
+        mimg, depth = _bone_masks(tab, probe, B, after, before, lab0, line_id, si, first,
+                                  coupled, in_contact, nthick, dev)
+        return [np.zeros((B, *tab.fan.shape), np.uint8), mimg.cpu().numpy(),
+                in_contact.cpu().numpy(), depth.view(B, L).cpu().numpy()]
     # Air between the face and the skin is gel (the tissue conforms to the face).
     at_contact = coupled[line_id] & (si == first[line_id])
     z_after = tab.impedance[after]
@@ -470,27 +507,13 @@ def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
         (gain_db + dr_db - 20.0 * math.log10(REFERENCE_AMPLITUDE)) * scale).clamp_(0.0, 255.0)
     grid = tab.scan_grid.expand(B, -1, -1, -1)
     img = F.grid_sample(grey[:, None], grid, mode="bilinear", align_corners=True)[:, 0]
-    in_contact = coupled.view(B, L).to(torch.float32).mean(-1) >= min_coupled
     # Values are >= 0, so adding 0.5 and truncating rounds; outside the fan gives 0.
     img = img.mul_(tab.fan_f).add_(tab.fan_half).to(torch.uint8)
 
-    # True bone mask: first bone hit per line, if the beam gets there through no air.
-    into_bone = tab.is_bone[after] & ~tab.is_bone[before]
-    fb = _first_per_line(line_id[into_bone], si[into_bone], BL, S)
-    fb = torch.where(tab.is_bone[lab0], torch.zeros_like(fb), fb)
-    into_air = (after == lab.AIR) & (si > first[line_id])
-    fa = _first_per_line(line_id[into_air], si[into_air], BL, S)
-    reached = (fb < S) & coupled & (fb < fa)
-    band = torch.zeros((B, L * S + 1), dtype=torch.bool, device=dev)  # last: off-fan
-    rl = torch.nonzero(reached).view(-1)
-    cols = (fb[rl, None] + torch.arange(nthick, device=dev)).clamp_(max=S - 1)
-    band[(rl // L)[:, None], (rl % L)[:, None] * S + cols] = True
-    mimg = band.index_select(1, tab.nearest).view(B, *tab.fan.shape)
-    depth = torch.full((BL,), float("nan"), **f32)
-    depth[rl] = tab.depths[fb[rl]]
+    mimg, depth = _bone_masks(tab, probe, B, after, before, lab0, line_id, si, first,
+                              coupled, in_contact, nthick, dev)
     off = ~in_contact
     img[off] = 0
-    mimg[off] = False
     out = [img.cpu().numpy(), mimg.cpu().numpy(), in_contact.cpu().numpy(),
            depth.view(B, L).cpu().numpy()]
     if want_env:

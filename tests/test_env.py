@@ -245,6 +245,15 @@ def test_render_shows_bmode_and_scene():
     before = env.render()
     env.step(np.array([0.0, -1.0, -1.0, -1.0], dtype=np.float32))
     after = env.render()
+    # Oracle mode makes pixels for the last frame only: the same image as a full
+    # simulation at that pose.
+    from envs.ultrasound import simulate_bmode
+
+    u = env.unwrapped
+    T_probe = u.last_T_world_image @ np.linalg.inv(u.probe.T_probe_image)
+    again = simulate_bmode(u.patient.phantom, T_probe, u.probe, seed=u.speckle_seed,
+                           device=u.device).images[0]
+    np.testing.assert_array_equal(u.last_image, again)
     env.close()
     assert before.shape == after.shape == (64, 128, 3) and after.dtype == np.uint8
     assert before[:, :64].max() == 0 and after[:, :64].max() > 0  # a B-mode appeared

@@ -255,6 +255,20 @@ def test_batch_matches_single_frames_and_is_deterministic(plate):
     assert simulate_bmode(plate, np.zeros((0, 4, 4))).images.shape == (0, 256, 256)
 
 
+def test_masks_without_pixels_are_the_same_masks(plate):
+    """pixels=False (oracle perception's path) skips the image but not the geometry."""
+    poses = np.stack([down(0.0), down(0.004, 0.002, 0.2), down(lift=0.01)])
+    full = simulate_bmode(plate, poses, seed=3)
+    fast = simulate_bmode(plate, poses, seed=3, pixels=False)
+    np.testing.assert_array_equal(fast.bone_masks, full.bone_masks)
+    np.testing.assert_array_equal(fast.in_contact, full.in_contact)
+    np.testing.assert_array_equal(fast.bone_depth_m, full.bone_depth_m)
+    assert fast.bone_masks[0].any() and fast.images.shape == full.images.shape
+    assert fast.images.max() == 0
+    with pytest.raises(ValueError, match="pixels"):
+        simulate_bmode(plate, poses, pixels=False, return_envelope=True)
+
+
 # --- bad input --------------------------------------------------------------------------
 @pytest.mark.parametrize("kwargs, name", [({"depth_m": 0.0}, "depth_m"),
                                           ({"depth_m": -0.1}, "depth_m"),
