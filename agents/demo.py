@@ -41,8 +41,10 @@ from envs.io_utils import atomic_path, write_json_atomic, write_text_atomic
 
 COMPLETIONS = ("network", "truth", "untrained")
 PERCEPTIONS = ("learned", "oracle")
-#: Atlas spine whose landmarks are carried onto the completed shapes (not a patient).
-ATLAS_SEED = 7
+#: Atlas spines whose landmarks are carried onto the completed shapes, each landmark
+#: from the one that fits the seen bone around it best (anatomy seeds; no patient
+#: source draws them: held-out patients start at 300000).
+ATLAS_SEEDS = (7, *range(1001, 1025))
 PANEL_PX = 360
 
 
@@ -175,7 +177,7 @@ def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.nda
     if record.completion_source.startswith("truth"):
         planned_lm = truth_lm
     else:
-        planned_lm = transfer_landmarks(record.shapes, [_atlas()], observed=record.partial,
+        planned_lm = transfer_landmarks(record.shapes, _atlases(), observed=record.partial,
                                         observed_local=record.crops or None)
     out = []
     for spec in targets:
@@ -187,11 +189,12 @@ def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.nda
 
 
 @functools.lru_cache(maxsize=1)
-def _atlas():
+def _atlases() -> list:
+    """``(points, landmarks)`` of the atlas spines (1 mm meshes, about 0.6 s each)."""
     from envs.anatomy import sample_spine
     from envs.navigation import atlas_from_spine
 
-    return atlas_from_spine(sample_spine(ATLAS_SEED, spacing_m=1e-3))
+    return [atlas_from_spine(sample_spine(s, spacing_m=1e-3)) for s in ATLAS_SEEDS]
 
 
 def navigate_all(patient, planned, start_m: np.ndarray) -> list:

@@ -151,13 +151,17 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
                        max_points: int = 3000, local_radius_m: float | None = 0.015,
                        observed: dict[str, np.ndarray] | None = None,
                        weak_fraction: float = 0.5,
-                       observed_local: dict[str, np.ndarray] | None = None
+                       observed_local: dict[str, np.ndarray] | None = None,
+                       select_radius_m: float | None = 0.02
                        ) -> dict[str, np.ndarray]:
     """Landmarks of completed shapes, carried over from one or more atlas spines.
 
     Each atlas level is aligned to the shape by :func:`similarity_icp` and its
-    landmarks are mapped along; with several atlases the coordinate-wise median is
-    taken (one atlas's odd process shape does not decide alone).
+    landmarks are mapped along. With several atlases, each landmark is taken from the
+    atlas whose aligned surface fits the seen bone around it best (local atlas
+    selection, as in multi-atlas segmentation: the mean distance of the observed
+    points within ``select_radius_m`` of its estimate to that atlas's surface), so a patient's long spinous process is matched by an atlas with a long
+    one; without observed points there, the coordinate-wise median over the atlases.
 
     Args:
         shapes: level -> (N, 3) world metres (completed clouds, or mesh vertices).
@@ -179,6 +183,7 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
         observed_local: level -> seen points for the local refinements only (e.g. the
             level's crop with its neighbours' points near the joints); default
             ``observed``.
+        select_radius_m: radius of the local atlas selection (None: always the median).
 
     Returns:
         ``"Lk/name"`` -> (3,) world metres for every level in ``shapes`` and an atlas.
@@ -192,6 +197,7 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
     counts = {lv: len(obs_of.get(lv, ())) for lv in shapes}
     typical = float(np.median(list(counts.values()))) if counts else 0.0
     votes: dict[str, list[np.ndarray]] = {}
+    fit_of: dict[str, list[float]] = {}  # per landmark and atlas: local fit residual (m)
     for atlas_points, atlas_landmarks in atlases:
         fits: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         for level, pts in shapes.items():
@@ -225,24 +231,61 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
         for level, (src, pts, T) in fits.items():
             obs = local_of.get(level, np.zeros((0, 3)))
             moved = _apply(T, src)
+            surface = cKDTree(moved) if select_radius_m is not None and len(atlases) > 1 \
+                else None
             for name, p in atlas_landmarks.items():
                 if name.split("/", 1)[0] != level:
                     continue
                 p = np.asarray(p, dtype=np.float64)
                 q = _apply(T, p)
-                if local_radius_m is None:
-                    votes.setdefault(name, []).append(q)
-                    continue
-                near_obs = obs[np.linalg.norm(obs - q, axis=1) <= local_radius_m]
-                near_src = moved[np.linalg.norm(moved - q, axis=1) <= 1.5 * local_radius_m]
-                if len(near_obs) >= 32 and len(near_src) >= 32:
-                    q = _apply(_observed_fit(near_obs, near_src), q)
-                elif level not in borrowed:  # nothing seen here: the completion decides
-                    near = np.linalg.norm(src - p, axis=1) <= local_radius_m
-                    if near.sum() >= 32:
-                        q = _apply(similarity_icp(moved[near], pts, init="identity"), q)
+                if local_radius_m is not None:
+                    q = _refine_locally(q, p, obs, src, moved, pts, local_radius_m,
+                                        level not in borrowed)
                 votes.setdefault(name, []).append(q)
-    return {k: np.median(np.stack(v), axis=0) for k, v in votes.items()}
+                fit_of.setdefault(name, []).append(_local_residual(obs, q, surface,
+                                                                   select_radius_m))
+    return {name: _pick(v, fit_of[name]) for name, v in votes.items()}
+
+
+def _refine_locally(q: np.ndarray, p: np.ndarray, obs: np.ndarray, src: np.ndarray,
+                    moved: np.ndarray, shape: np.ndarray, radius_m: float,
+                    use_shape: bool) -> np.ndarray:
+    """Landmark ``q`` (atlas landmark ``p`` moved with the level) refined by a rigid fit
+    of the seen points within ``radius_m`` onto the moved atlas ``moved`` (atlas
+    points ``src``); where too little was seen, and ``use_shape``, by a fit of the
+    atlas patch onto the completed ``shape``."""
+    near_obs = obs[np.linalg.norm(obs - q, axis=1) <= radius_m]
+    near_src = moved[np.linalg.norm(moved - q, axis=1) <= 1.5 * radius_m]
+    if len(near_obs) >= 32 and len(near_src) >= 32:
+        return _apply(_observed_fit(near_obs, near_src), q)
+    if use_shape:  # nothing seen here: the completion decides
+        near = np.linalg.norm(src - p, axis=1) <= radius_m
+        if near.sum() >= 32:
+            return _apply(similarity_icp(moved[near], shape, init="identity"), q)
+    return q
+
+
+def _pick(estimates: list[np.ndarray], residuals: list[float], best: int = 1) -> np.ndarray:
+    """The coordinate-wise median of the ``best`` estimates with the lowest finite
+    local residuals, or of all of them when none has one."""
+    res = np.asarray(residuals, dtype=np.float64)
+    if not np.isfinite(res).any():
+        return np.median(np.stack(estimates), axis=0)
+    order = [i for i in np.argsort(np.where(np.isfinite(res), res, np.inf))[:best]
+             if np.isfinite(res[i])]
+    return np.median(np.stack([estimates[i] for i in order]), axis=0)
+
+
+def _local_residual(obs: np.ndarray, q: np.ndarray, surface: cKDTree | None,
+                    radius_m: float | None, min_points: int = 20) -> float:
+    """Mean distance (m) of the observed points within ``radius_m`` of ``q`` to an
+    aligned atlas surface; NaN without a surface or with too few points."""
+    if surface is None or radius_m is None or not len(obs):
+        return float("nan")
+    near = obs[np.linalg.norm(obs - q, axis=1) < radius_m]
+    if len(near) < min_points:
+        return float("nan")
+    return float(surface.query(near)[0].mean())
 
 
 def atlas_from_spine(spine) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:

@@ -109,6 +109,31 @@ def test_observed_points_correct_a_misplaced_completion():
     np.testing.assert_allclose(few["L3/spinous_tip"], off, atol=1e-9)
 
 
+def test_each_landmark_comes_from_the_atlas_that_fits_the_seen_bone_around_it():
+    """Two atlases differ in the length of a process; the patient has the long one.
+    Local atlas selection takes the tip from the long-process atlas, the median of the
+    two would sit halfway."""
+    body = trimesh.creation.box([0.04, 0.02, 0.012])
+
+    def spine(length):
+        proc = trimesh.creation.box([0.006, length, 0.008]).apply_translation(
+            [0.0, -0.01 - length / 2, 0.01])
+        pts = np.concatenate([trimesh.sample.sample_surface(m, 3000, seed=i)[0]
+                              for i, m in enumerate((body, proc))])
+        return {"L3": pts}, {"L3/spinous_tip": np.array([0.0, -0.01 - length, 0.01])}
+
+    short, long_ = spine(0.01), spine(0.02)
+    patient_pts, patient_lm = spine(0.02)
+    seen = {"L3": patient_pts["L3"][patient_pts["L3"][:, 2] > 0.004]}
+    want = patient_lm["L3/spinous_tip"]
+    picked = transfer_landmarks(patient_pts, [short, long_], observed=seen,
+                                local_radius_m=None)["L3/spinous_tip"]
+    median = transfer_landmarks(patient_pts, [short, long_], observed=seen,
+                                local_radius_m=None, select_radius_m=None)["L3/spinous_tip"]
+    assert np.linalg.norm(picked - want) < 1e-3
+    assert np.linalg.norm(median - want) > 3e-3
+
+
 def test_a_barely_seen_level_takes_the_pose_of_its_well_seen_neighbour():
     box = trimesh.creation.box([0.04, 0.02, 0.012])
     l2 = trimesh.sample.sample_surface(box, 3000, seed=0)[0]
