@@ -160,8 +160,9 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
     landmarks are mapped along. With several atlases, each landmark is taken from the
     atlas whose aligned surface fits the seen bone around it best (local atlas
     selection, as in multi-atlas segmentation: the mean distance of the observed
-    points within ``select_radius_m`` of its estimate to that atlas's surface), so a patient's long spinous process is matched by an atlas with a long
-    one; without observed points there, the coordinate-wise median over the atlases.
+    points within ``select_radius_m`` of its estimate to that atlas's surface), so a
+    patient's long spinous process is matched by an atlas with a long one; without
+    observed points there, the coordinate-wise median over the atlases.
 
     Args:
         shapes: level -> (N, 3) world metres (completed clouds, or mesh vertices).
