@@ -388,7 +388,7 @@ class NavigationResult:
 
 def navigate(sim, target_m, start_m, *, true_target_m=None, name: str = "point",
              orientation: str = "transverse", speed_m_s: float = 0.02, force_n: float = 5.0,
-             frame_rate_hz: float = 100.0, corrections: int = 3,
+             frame_rate_hz: float = 100.0, corrections: int = 8,
              tolerance_m: float = 2e-4) -> NavigationResult:
     """Slide the probe under force control from ``start_m`` to put ``target_m`` on the
     image centre line, and measure where the (true) target ends up.
