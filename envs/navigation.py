@@ -404,9 +404,9 @@ def navigate(sim, target_m, start_m, *, true_target_m=None, name: str = "point",
         frame_rate_hz: pose recording rate; the final pose is the last one recorded.
         corrections: at most this many corrective moves when the planned target
             misses the tracked centre line by more than ``tolerance_m`` (the skin
-            under 5 N and the controller's settling leave sub-millimetre residuals;
-            the aim point is shifted by the measured miss, closed-loop on the
-            tracked pose only).
+            under 5 N and the controller's settling leave residuals; the aim point is
+            shifted to cancel the measured miss through a Broyden secant model of miss
+            against shift, closed-loop on the tracked pose only).
         tolerance_m: centre-line miss (m) accepted without a correction.
 
     Raises:
@@ -423,6 +423,7 @@ def navigate(sim, target_m, start_m, *, true_target_m=None, name: str = "point",
                          f"{tolerance_m}")
     aim = t.copy()
     heading = None
+    B, last = np.eye(2), None  # secant model: miss change per aim shift (probe x, y)
     for attempt in range(int(corrections) + 1):
         skin, _ = contact_for_target(sim.heightmap, aim)
         if heading is None:
@@ -445,8 +446,24 @@ def navigate(sim, target_m, start_m, *, true_target_m=None, name: str = "point",
         off = centre_line_offset(T, t)
         if np.hypot(*off[:2]) <= tolerance_m or attempt == int(corrections):
             break
-        # Shift the aim by the miss across the beam, in world coordinates.
-        aim = aim + T[:3, :3] @ np.array([off[0], off[1], 0.0])
+        # Shift the aim across the beam (probe x, y) to cancel the miss. Under sloping
+        # skin a shift moves the centre line at depth by more than itself (the probe
+        # tilts with the skin normal), so the step comes from a Broyden secant model of
+        # miss change per shift, started at the identity (a full step) and updated from
+        # each move's outcome.
+        miss = np.asarray(off[:2], dtype=np.float64)
+        if last is not None:
+            step_prev, miss_prev = last
+            B = B + np.outer((miss_prev - miss) - B @ step_prev, step_prev) / float(
+                step_prev @ step_prev)
+        try:
+            step = np.linalg.solve(B, miss)
+        except np.linalg.LinAlgError:
+            step = miss
+        if np.linalg.norm(step) > 2.0 * np.linalg.norm(miss):  # a doubtful model: full step
+            step, B = miss, np.eye(2)
+        aim = aim + T[:3, :2] @ step
+        last = (step, miss)
     toff = None if truth is None else centre_line_offset(T, truth)
     return NavigationResult(
         name=name, planned_m=t, true_m=truth, skin_point_m=skin, T_world_probe=T,
