@@ -16,6 +16,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from completion.partial import fps
+from envs.navigation import umeyama
 
 
 def partial_as_prediction(partial_m: np.ndarray) -> np.ndarray:
@@ -24,17 +25,6 @@ def partial_as_prediction(partial_m: np.ndarray) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise ValueError(f"partial_m must be a non-empty (N, 3) array, got {pts.shape}")
     return pts.copy()
-
-
-def _kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
-    """4x4 proper rigid transform minimising sum |R src + t - dst|^2 (no reflection)."""
-    cs, cd = src.mean(0), dst.mean(0)
-    u, _, vt = np.linalg.svd((src - cs).T @ (dst - cd))
-    d = np.sign(np.linalg.det(vt.T @ u.T)) or 1.0
-    R = vt.T @ np.diag([1.0, 1.0, d]) @ u.T
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, cd - R @ cs
-    return T
 
 
 class NearestGrid:
@@ -85,7 +75,7 @@ def _icp(source: np.ndarray, target: np.ndarray, iterations: int = 30,
         moved = src @ T[:3, :3].T + T[:3, 3]
         d, nn = tree.query(moved)
         sel = np.argpartition(d, n_keep - 1)[:n_keep] if n_keep < len(d) else slice(None)
-        T = _kabsch(moved[sel], target[nn[sel]]) @ T
+        T = umeyama(moved[sel], target[nn[sel]], scale=False) @ T
         err = float(np.mean(d[sel]))
         if prev - err < 1e-7:
             break
@@ -100,6 +90,7 @@ class MeanShapeTemplate:
         if not templates:
             raise ValueError("templates is empty")
         self.templates = {k: np.asarray(v, dtype=np.float64) for k, v in templates.items()}
+        self._visible_cache: dict = {}  # (level, cell, grid) -> (visible points, index)
 
     @classmethod
     def fit(cls, clouds: dict[str, list[np.ndarray]], n_points: int = 4096,
@@ -129,7 +120,7 @@ class MeanShapeTemplate:
         """The template's view from the back (highest point per x-y cell) and a
         nearest-neighbour index of it (a k-d tree, or a :class:`NearestGrid`)."""
         key = (level, cell_m, grid)
-        cache = self.__dict__.setdefault("_visible_cache", {})
+        cache = self._visible_cache
         if key not in cache:
             tpl = self.templates[level]
             cells = np.floor(tpl[:, :2] / cell_m).astype(np.int64)

@@ -105,7 +105,7 @@ def similarity_icp(source: np.ndarray, target: np.ndarray, iters: int = 40,
         moved = _apply(T, src)
         dist, idx = tree.query(moved)
         keep = dist <= np.quantile(dist, trim)
-        T_new = _umeyama(src[keep], dst[idx[keep]], scale)
+        T_new = umeyama(src[keep], dst[idx[keep]], scale)
         if np.abs(T_new - T).max() < 1e-7:
             T = T_new
             break
@@ -118,7 +118,7 @@ def _apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     return points @ T[:3, :3].T + T[:3, 3]
 
 
-def _umeyama(a: np.ndarray, b: np.ndarray, scale: bool = True) -> np.ndarray:
+def umeyama(a: np.ndarray, b: np.ndarray, scale: bool = True) -> np.ndarray:
     """Least-squares similarity (scale, rotation, translation) with b ~ s R a + t;
     s = 1 when not ``scale``."""
     ma, mb = a.mean(0), b.mean(0)
@@ -266,15 +266,13 @@ def _refine_locally(q: np.ndarray, p: np.ndarray, obs: np.ndarray, src: np.ndarr
     return q
 
 
-def _pick(estimates: list[np.ndarray], residuals: list[float], best: int = 1) -> np.ndarray:
-    """The coordinate-wise median of the ``best`` estimates with the lowest finite
-    local residuals, or of all of them when none has one."""
+def _pick(estimates: list[np.ndarray], residuals: list[float]) -> np.ndarray:
+    """The estimate with the lowest finite local residual, or the coordinate-wise
+    median of all of them when none has one."""
     res = np.asarray(residuals, dtype=np.float64)
     if not np.isfinite(res).any():
         return np.median(np.stack(estimates), axis=0)
-    order = [i for i in np.argsort(np.where(np.isfinite(res), res, np.inf))[:best]
-             if np.isfinite(res[i])]
-    return np.median(np.stack([estimates[i] for i in order]), axis=0)
+    return estimates[int(np.nanargmin(res))]
 
 
 def _local_residual(obs: np.ndarray, q: np.ndarray, surface: cKDTree | None,
