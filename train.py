@@ -32,15 +32,19 @@ class TrainConfig:
     perception: str = opt("oracle", "training fidelity: 'oracle' (true masks, levels) or 'learned'")
     eval_perception: str = opt("learned", "the evaluation always uses the learned chain")
     eval_every: int = opt(2048, "timesteps between evaluations on held-out patients")
-    eval_patients: int = opt(4, "held-out patients per periodic evaluation")
+    eval_patients: int = opt(6, "validation patients per periodic evaluation (best.zip)")
     start_protocol: str = opt("linear", "whose operator points start each episode")
+    actions: str = opt("menu", "'menu': pick one of agents.segments.MENU's segments or stop; "
+                               "'box': the env's 4 continuous numbers")
     path_cost_per_m: float = opt(0.5, "reward cost per metre of probe path")
+    protocol_budget: float = opt(1.0, "path budget per episode, as a multiple of the start "
+                                      "protocol's planned path (0: the env's fixed budget)")
     learning_rate: float = opt(3e-4, "Adam learning rate")
     n_steps: int = opt(128, "rollout length per env")
     batch_size: int = opt(64, "PPO minibatch size")
     n_epochs: int = opt(5, "PPO epochs per rollout")
     gamma: float = opt(0.95, "discount factor")
-    ent_coef: float = opt(0.0, "entropy bonus")
+    ent_coef: float = opt(0.01, "entropy bonus")
     checkpoint_every: int = opt(512, "timesteps between checkpoints (checkpoints/last.zip)")
     torch_threads: int = opt(1, "torch threads of the learner process")
     out: Path = opt(Path("runs/ppo"), "run folder: checkpoints, TensorBoard logs, curve, table")
@@ -79,10 +83,14 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
                          f"got {getattr(cfg, name)!r}")
     from agents.scripted import PROTOCOLS
 
+    if cfg.actions not in ("menu", "box"):
+        parser.error(f"--actions must be 'menu' or 'box', got {cfg.actions!r}")
     if cfg.start_protocol not in PROTOCOLS:
         parser.error(f"--start-protocol must be one of {PROTOCOLS}, got {cfg.start_protocol!r}")
     if cfg.resume is not None and not cfg.resume.is_file():
         parser.error(f"--resume: no checkpoint at {cfg.resume}")
+    if not 0 <= cfg.protocol_budget <= 10:
+        parser.error(f"--protocol-budget must be in [0, 10], got {cfg.protocol_budget}")
     for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs",
                  "eval_every", "eval_patients", "checkpoint_every", "torch_threads"):
         if getattr(cfg, name) < 1:

@@ -39,6 +39,9 @@ from envs.labels import LUMBAR
 
 #: First seed of the held-out evaluation patients.
 EVAL_SEED0 = 300_000
+#: First seed of the validation patients on which training keeps its best policy (no
+#: network is trained on them, and they are not the evaluation patients).
+VAL_SEED0 = 250_000
 #: Seeds of the PPO training patients.
 TRAIN_SEEDS = tuple(range(2000, 2016))
 #: The shipped policy.
@@ -49,8 +52,10 @@ NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "
 
 
 def load_policy(path: Path | str):
-    """``(model, meta)``: the stable-baselines3 PPO at ``path`` and its sidecar JSON
-    (``<path>.json``: env settings and start protocol of its training).
+    """``(policy, meta)``: the stable-baselines3 PPO at ``path`` and its sidecar JSON
+    (``<path>.json``: env settings, start protocol and action set of its training). A
+    policy trained on the segment menu (``meta["actions"] == "menu"``) comes wrapped in
+    :class:`agents.segments.MenuPolicy`, so that it drives the env's own actions.
 
     Raises:
         FileNotFoundError: naming the file and the command that makes it.
@@ -64,7 +69,12 @@ def load_policy(path: Path | str):
                                 f"{POLICY_FILE})")
     meta_path = path.with_suffix(".json")
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
-    return PPO.load(path, device="cpu"), meta
+    model = PPO.load(path, device="cpu")
+    if meta.get("actions") == "menu":
+        from agents.segments import MenuPolicy, max_step_of
+
+        return MenuPolicy(model, max_step_of(meta.get("env_kwargs", {}))), meta
+    return model, meta
 
 
 def check_protocols(names) -> tuple[str, ...]:

@@ -3,10 +3,13 @@
 ``run_training(cfg)`` trains ``MultiInputPolicy`` with the :class:`agents.features.SweepFeatures`
 extractor on ``cfg.n_envs`` :class:`envs.spine_sweep.LumbarSweepEnv` workers in
 subprocesses (``SubprocVecEnv``), each with its own slice of the training patients
-(:data:`agents.evaluate.TRAIN_SEEDS`, kept built in the worker). Every
-``cfg.eval_every`` steps the deterministic policy runs on ``cfg.eval_patients``
-held-out patients through ``cfg.eval_perception`` (the learned chain by default); the
-best of those evaluations is kept. Written under ``cfg.out``:
+(:data:`agents.evaluate.TRAIN_SEEDS`, kept built in the worker). With
+``cfg.actions="menu"`` (the default) the policy picks one of the segments of
+:data:`agents.segments.MENU` or stops. Every ``cfg.eval_every`` steps the deterministic
+policy runs on ``cfg.eval_patients`` validation patients (seeds from
+:data:`agents.evaluate.VAL_SEED0`, neither trained on nor among the evaluation patients)
+through ``cfg.eval_perception`` (the learned chain by default); the best of those
+evaluations is kept. Written under ``cfg.out``:
 
 - ``checkpoints/last.zip`` (every ``cfg.checkpoint_every`` steps and at the end, written
   atomically) and ``best.zip``, each with a ``.json`` sidecar (env settings, start
@@ -29,14 +32,16 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.evaluate import EVAL_SEED0, POLICY_FILE, TRAIN_SEEDS
+from agents.evaluate import POLICY_FILE, TRAIN_SEEDS, VAL_SEED0
 
 #: Columns of ``eval.csv`` after ``timesteps``: means over the held-out patients.
 EVAL_COLUMNS = ("cd", "emd", "f1", "path_m", "quality", "levels_unseen")
 
 
-def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int):
-    """Factory of one training env (runs in the worker process)."""
+def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
+              actions: str = "menu"):
+    """Factory of one training env (runs in the worker process); ``actions="menu"``
+    wraps it in :class:`agents.segments.SegmentActions`."""
     def thunk():
         import torch
 
@@ -48,6 +53,10 @@ def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int):
 
         env = gym.make("RoboUS/LumbarSweep-v0", patients=SyntheticPatients(seeds),
                        perception=perception, **env_kwargs)
+        if actions == "menu":
+            from agents.segments import SegmentActions
+
+            env = SegmentActions(env)
         env.reset(seed=rank)
         return env
 
@@ -105,13 +114,13 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
             return True
 
     class HeldOutEval(BaseCallback):
-        """The deterministic policy on held-out patients every ``cfg.eval_every`` steps;
+        """The deterministic policy on the validation patients every ``cfg.eval_every`` steps;
         logs ``eval/*`` to TensorBoard, appends ``eval.csv``, keeps ``best.zip`` (highest
         mean quality ``Q``, the reward's measure, defined even when a scan sees no level)."""
 
         def __init__(self) -> None:
             super().__init__()
-            self.source = SyntheticPatients([EVAL_SEED0 + i for i in range(cfg.eval_patients)])
+            self.source = SyntheticPatients([VAL_SEED0 + i for i in range(cfg.eval_patients)])
             self.env = None
             self.last = -1
             past = _read_eval_csv(cfg.out / "eval.csv") if cfg.resume else []
@@ -131,7 +140,12 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
             if self.env is None:
                 self.env = make_env(self.source, cfg.eval_perception, env_kwargs)
             t0 = time.perf_counter()
-            rows = [run_episode(self.env, self.model, patient=k, seed=cfg.seed,
+            policy = self.model
+            if cfg.actions == "menu":
+                from agents.segments import MenuPolicy
+
+                policy = MenuPolicy(self.model, self.env.unwrapped.max_step_m)
+            rows = [run_episode(self.env, policy, patient=k, seed=cfg.seed,
                                 start_protocol=cfg.start_protocol) for k in self.source.keys()]
             # NaN only when no scan saw any level
             score = {k: finite_stats([r[k] for r in rows])[0] for k in EVAL_COLUMNS}
@@ -237,12 +251,15 @@ def run_training(cfg) -> dict:
         raise FileNotFoundError(f"--resume: no checkpoint at {cfg.resume}")
     torch.set_num_threads(max(1, cfg.torch_threads))
     env_kwargs = {"protocol": cfg.start_protocol, "path_cost_per_m": cfg.path_cost_per_m}
+    if cfg.protocol_budget > 0:
+        env_kwargs["protocol_budget"] = cfg.protocol_budget
     config = {k: (str(v) if isinstance(v, Path) else v)
               for k, v in dataclasses.asdict(cfg).items()}
     meta = {"command": "python train.py " + " ".join(cfg.argv), "seed": cfg.seed,
             "config": config, "env_kwargs": env_kwargs, "start_protocol": cfg.start_protocol,
-            "train_seeds": list(TRAIN_SEEDS), "perception": cfg.perception}
-    fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i)
+            "train_seeds": list(TRAIN_SEEDS), "perception": cfg.perception,
+            "actions": cfg.actions}
+    fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i, cfg.actions)
            for i, s in enumerate(worker_seeds(cfg.n_envs))]
     venv = (SubprocVecEnv(fns, start_method="forkserver") if cfg.n_envs > 1
             else DummyVecEnv(fns))
@@ -264,10 +281,14 @@ def run_training(cfg) -> dict:
                     policy_kwargs={"features_extractor_class": SweepFeatures,
                                    "net_arch": {"pi": [64, 64], "vf": [64, 64]}},
                     tensorboard_log=str(cfg.out / "tb"), device="cpu", verbose=0)
-        # Start from a policy that seldom stops (mean of the stop action -1, P(stop) 16 %),
-        # so that early episodes explore more than one segment.
+        # Start from a policy that seldom stops, so that early episodes explore more than
+        # one segment: menu, stop logit -2 (P(stop) 2.6 % among 6 choices); box, mean of
+        # the stop action -1 (P(stop) 16 %).
         with torch.no_grad():
-            model.policy.action_net.bias[3] = -1.0
+            if cfg.actions == "menu":
+                model.policy.action_net.bias[-1] = -2.0
+            else:
+                model.policy.action_net.bias[3] = -1.0
     remaining = cfg.total_timesteps - model.num_timesteps
     ckpt, held_out = _callbacks(cfg, env_kwargs, meta)
     try:

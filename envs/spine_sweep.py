@@ -158,7 +158,7 @@ class LumbarSweepEnv(gym.Env):
       | 0-1   | probe x, y                                   | region mapped to [-1, 1]     |
       | 2     | orientation                                  | -1 transverse, +1 sagittal   |
       | 3     | mean measured force on the last segment      | / ``force_limit_n``          |
-      | 4-5   | path used, path left                         | / ``path_budget_m``          |
+      | 4-5   | path used, path left                         | / the episode's path budget  |
       | 6     | steps used                                   | / ``max_steps``              |
       | 7-10  | operator's start and end points (x, y)       | region mapped to [-1, 1]     |
       | 11-15 | observed points per level L1..L5             | / ``n_surface_points``       |
@@ -188,7 +188,10 @@ class LumbarSweepEnv(gym.Env):
     Termination: the stop action; a fault of the force-controlled sweep
     (``"force_limit"``, ``"contact_lost"``, ``"unreachable"``); leaving the scan region
     (``"left_region"``). Truncation: path budget (``"path_budget"``) or step budget
-    (``"step_budget"``) spent. ``info["end_reason"]`` says which.
+    (``"step_budget"``) spent. ``info["end_reason"]`` says which. The path budget is
+    ``path_budget_m``, or with ``protocol_budget`` that multiple of the path the
+    episode's protocol plans between its operator points (``info["path_budget_m"]``), so
+    that a policy can be held to the path of the scan it is compared with.
 
     ## Info
     ``levels`` (per level: ``cd``, ``emd``, ``f1`` in the paper's units, ``cd_mm``,
@@ -215,6 +218,7 @@ class LumbarSweepEnv(gym.Env):
     | ``max_step_m`` | float | 0.04 | largest displacement per axis and step (m) |
     | ``max_steps`` | int | 50 | step budget |
     | ``path_budget_m`` | float | 1.0 | path budget (m) |
+    | ``protocol_budget`` | float | None | budget: this x the protocol's planned path |
     | ``speed_m_s`` | float | 0.03 | probe speed along the skin (m/s) |
     | ``accel_m_s2`` | float | 0.1 | acceleration at segment ends (m/s^2) |
     | ``frame_spacing_m`` | float | 0.002 | distance between acquired frames (m) |
@@ -247,6 +251,7 @@ class LumbarSweepEnv(gym.Env):
     def __init__(self, patients: PatientSource | str | list = "synthetic",
                  perception: str = "learned", protocol: str = "zigzag", probe=None,
                  max_step_m: float = 0.04, max_steps: int = 50, path_budget_m: float = 1.0,
+                 protocol_budget: float | None = None,
                  speed_m_s: float = 0.03, accel_m_s2: float = 0.1,
                  frame_spacing_m: float = 2e-3,
                  force_n: float = 5.0, force_limit_n: float = 15.0,
@@ -282,6 +287,12 @@ class LumbarSweepEnv(gym.Env):
                                   ("compound_spacing_m", compound_spacing_m, 0.0, 0.005)):
             if not (np.isfinite(val) and lo < val <= hi):
                 raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
+        if protocol_budget is not None and not (
+                isinstance(protocol_budget, (int, float, np.floating))
+                and not isinstance(protocol_budget, bool) and np.isfinite(protocol_budget)
+                and 0 < protocol_budget <= 10):
+            raise ValueError(f"protocol_budget must be None or in (0, 10], got "
+                             f"{protocol_budget!r}")
         if not (np.isfinite(force_limit_n) and force_limit_n > force_n):
             raise ValueError(f"force_limit_n ({force_limit_n}) must exceed force_n ({force_n})")
         for name, val in (("quality_weight", quality_weight),
@@ -312,6 +323,8 @@ class LumbarSweepEnv(gym.Env):
         self.perception, self.protocol, self.probe = perception, protocol, probe
         self.max_step_m, self.max_steps = float(max_step_m), int(max_steps)
         self.path_budget_m, self.speed_m_s = float(path_budget_m), float(speed_m_s)
+        self.protocol_budget = None if protocol_budget is None else float(protocol_budget)
+        self.budget_m = self.path_budget_m
         self.accel_m_s2 = float(accel_m_s2)
         self.frame_spacing_m = float(frame_spacing_m)
         self.force_n, self.force_limit_n = float(force_n), float(force_limit_n)
@@ -406,6 +419,12 @@ class LumbarSweepEnv(gym.Env):
         self.start_xy = np.clip(start[:2], region[0], region[1])
         self.end_xy = np.clip(end[:2], region[0], region[1])
         self.xy = self.start_xy.copy()
+        self.budget_m = self.path_budget_m
+        if self.protocol_budget is not None:
+            from agents.scripted import make
+
+            planned = make(protocol, [*self.start_xy, 0.0], [*self.end_xy, 0.0]).length_m
+            self.budget_m = min(self.path_budget_m, self.protocol_budget * planned)
         self.orientation = "transverse"
         sweep = self._settle()
         self.z_ref_m = float(sweep.T_world_probe[-1, 2, 3])
@@ -479,7 +498,7 @@ class LumbarSweepEnv(gym.Env):
         r_path = -self.path_cost_per_m * step_path
         truncated = False
         if reason is None:
-            if self.path_budget_m - self.path_m <= 1e-6:
+            if self.budget_m - self.path_m <= 1e-6:
                 reason, truncated = "path_budget", True
             elif self.steps >= self.max_steps:
                 reason, truncated = "step_budget", True
@@ -507,7 +526,7 @@ class LumbarSweepEnv(gym.Env):
         reason = "left_region" if np.linalg.norm(clipped - target) > 1e-9 else None
         d = clipped - self.xy
         length = float(np.linalg.norm(d))
-        left = self.path_budget_m - self.path_m
+        left = self.budget_m - self.path_m
         if length > left:
             d *= left / length
             length = left
@@ -713,8 +732,8 @@ class LumbarSweepEnv(gym.Env):
                   else 1.0 for lv in LUMBAR]
         f_mean, f_max, _ = (0.0 if not np.isfinite(v) else v for v in self.last_force)
         vec = np.array([*self._norm_xy(self.xy), 1.0 if self.orientation == "sagittal" else -1.0,
-                        f_mean / lim, self.path_m / self.path_budget_m,
-                        (self.path_budget_m - self.path_m) / self.path_budget_m,
+                        f_mean / lim, self.path_m / self.budget_m,
+                        (self.budget_m - self.path_m) / self.budget_m,
                         self.steps / self.max_steps, *self._norm_xy(self.start_xy),
                         *self._norm_xy(self.end_xy), *counts, *spread, f_max / lim])
         vec = np.clip(np.nan_to_num(vec, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
@@ -736,7 +755,8 @@ class LumbarSweepEnv(gym.Env):
         info = {
             "levels": levels, "quality": float(self.quality),
             "reward_quality": float(r_quality), "reward_path": float(r_path),
-            "path_m": float(self.path_m), "path_left_m": float(self.path_budget_m - self.path_m),
+            "path_m": float(self.path_m), "path_left_m": float(self.budget_m - self.path_m),
+            "path_budget_m": float(self.budget_m),
             "scan_time_s": float(self.scan_time_s),
             "step_path_m": float(step_path), "steps": int(self.steps),
             "frames": int(self.frames), "frames_step": int(frames),

@@ -156,3 +156,40 @@ def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread
     assert "| L3 |" in md and "Linear" in md and "U-shape" in md and "PPO" not in md
     rows = (out / "agents.csv").read_text().splitlines()
     assert len(rows) == 3 and rows[0].startswith("patient,")
+
+
+def test_segment_menu_maps_indices_to_env_actions():
+    from gymnasium import spaces
+
+    from agents.segments import MENU, MenuPolicy, SegmentActions, menu_actions
+
+    table = menu_actions(0.04)
+    assert table.shape == (len(MENU) + 1, 4)
+    np.testing.assert_allclose(table[0], [0, -1, -1, -1])      # 40 mm caudal, transverse
+    np.testing.assert_allclose(table[3], [0, 0.25, -1, -1])    # 10 mm cranial
+    np.testing.assert_allclose(table[-1], [0, 0, 0, 1])        # stop
+    assert (np.abs(table) <= 1).all()
+    with pytest.raises(ValueError, match="exceeds max_step_m"):
+        menu_actions(0.01)
+    with pytest.raises(ValueError, match="orientation"):
+        menu_actions(0.04, [(0.0, 0.01, "oblique")])
+
+    import gymnasium as gym
+
+    class StubEnv(gym.Env):  # what the wrapper reads of a LumbarSweepEnv
+        max_step_m = 0.04
+        action_space = spaces.Box(-1, 1, (4,), np.float32)
+        observation_space = spaces.Box(0, 1, (1,))
+
+    w = SegmentActions(StubEnv())
+    assert w.action_space == spaces.Discrete(len(MENU) + 1)
+    np.testing.assert_allclose(w.action(np.int64(1)), table[1])
+    with pytest.raises(ValueError, match="menu action"):
+        w.action(len(MENU) + 1)
+
+    class Fixed:
+        def predict(self, obs, deterministic=True):
+            return np.int64(2), None
+
+    action, _ = MenuPolicy(Fixed(), 0.04).predict({})
+    np.testing.assert_allclose(action, table[2])

@@ -171,6 +171,24 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
     assert info["episode_force_max_n"] <= oracle_env.force_limit_n
 
 
+def test_protocol_budget_holds_the_scan_to_the_protocols_path():
+    env = LumbarSweepEnv(**make_kwargs("oracle", protocol_budget=0.5))
+    _, info = env.reset(seed=1, options={"protocol": "linear"})
+    planned = float(np.linalg.norm(env.end_xy - env.start_xy))
+    assert info["path_budget_m"] == pytest.approx(0.5 * planned)
+    env.max_steps = 50
+    for a in env.scripted_actions():
+        _, _, term, trunc, info = env.step(a)
+        if term or trunc:
+            break
+    assert trunc and info["end_reason"] == "path_budget"
+    assert info["path_m"] == pytest.approx(0.5 * planned, rel=1e-6)
+    env.close()
+    for bad in (0.0, -1.0, float("nan"), 11.0, True):
+        with pytest.raises(ValueError, match="protocol_budget"):
+            LumbarSweepEnv(perception="oracle", protocol_budget=bad, **_components("oracle"))
+
+
 # ---------------------------------------------------------------------- bad input
 def test_bad_actions(oracle_env):
     oracle_env.reset(seed=0)
