@@ -432,6 +432,8 @@ class LumbarSweepEnv(gym.Env):
         self.compounder = Compounder(spacing_m=self.compound_spacing_m,
                                      slice_thickness_m=self.frame_spacing_m)
         self.points_m = np.zeros((0, 3))
+        self._crops: dict[str, Any] = {}  # level name -> LevelCrop of the last surface
+        self._surface_version = 0  # surfaces extracted this episode
         self.levels_state: dict[str, dict[str, Any]] = {}
         self.quality = 0.0
         self.path_m, self.steps, self.frames = 0.0, 0, 0
@@ -493,15 +495,17 @@ class LumbarSweepEnv(gym.Env):
             step_path, frames_step, reason = self._sweep_segment(a)
             if frames_step:
                 self._update_shape()
-        q_prev, self.quality = self.quality, self._total_quality()
-        r_quality = self.quality_weight * (self.quality - q_prev)
-        r_path = -self.path_cost_per_m * step_path
         truncated = False
         if reason is None:
             if self.budget_m - self.path_m <= 1e-6:
                 reason, truncated = "path_budget", True
             elif self.steps >= self.max_steps:
                 reason, truncated = "step_budget", True
+        if reason is not None:
+            self._recomplete(final=True)
+        q_prev, self.quality = self.quality, self._total_quality()
+        r_quality = self.quality_weight * (self.quality - q_prev)
+        r_path = -self.path_cost_per_m * step_path
         terminated = reason is not None and not truncated
         self.end_reason = reason
         info = self._info(r_quality, r_path, step_path, frames_step)
@@ -606,7 +610,8 @@ class LumbarSweepEnv(gym.Env):
 
     # ------------------------------------------------------------------ perception
     def _update_shape(self) -> None:
-        """Surface points, levels, and completion of the levels whose partial changed."""
+        """Surface points, levels, and completion of the levels whose partial changed by
+        more than ``recomplete_tol`` of its points."""
         from perception.levels import level_crops
         from perception.surface import extract_surface_points
 
@@ -619,26 +624,35 @@ class LumbarSweepEnv(gym.Env):
             return
         labels = (self.patient.nearest_levels(pts) if self.perception == "oracle"
                   else np.asarray(self.level_classifier.predict(pts), dtype=np.int64))
-        crops = level_crops(pts, labels)
+        self._crops = {LUMBAR[k - 1]: crop for k, crop in level_crops(pts, labels).items()
+                       if LUMBAR[k - 1] in self.patient.truth_m}
+        self._surface_version += 1
         self.timings["levels"] = time.perf_counter() - t1
-        changed: list[tuple[str, np.ndarray, int]] = []
-        for k, crop in crops.items():
-            name = LUMBAR[k - 1]
-            if name not in self.patient.truth_m:
-                continue
-            prev = self.levels_state.get(name)
-            if prev is None or abs(crop.n_level - prev["n_points"]) > \
-                    self.recomplete_tol * max(prev["n_points"], 1):
-                changed.append((name, pts[crop.indices], crop.n_level))
-        if changed:
-            self._complete(changed)
+        self._recomplete(final=False)
         t2 = time.perf_counter()
-        if self.levels_state:
-            done = list(self.levels_state.values())
-            self.maps.set_completion(np.concatenate([s["completion"] for s in done]),
-                                     np.concatenate([s["spread"] for s in done]))
         self.maps.set_surface(pts)
         self.timings["maps"] += time.perf_counter() - t2
+
+    def _recomplete(self, final: bool) -> None:
+        """Complete the levels of the last surface whose partial changed by more than
+        ``recomplete_tol`` of its points, or with ``final`` every level completed from
+        an earlier surface (the episode's final shapes use all the data)."""
+        changed: list[tuple[str, np.ndarray, int]] = []
+        for name, crop in self._crops.items():
+            prev = self.levels_state.get(name)
+            stale = prev is None or (prev["surface_version"] != self._surface_version if final
+                                     else abs(crop.n_level - prev["n_points"])
+                                     > self.recomplete_tol * max(prev["n_points"], 1))
+            if stale:
+                changed.append((name, self.points_m[crop.indices], crop.n_level))
+        if not changed:
+            return
+        self._complete(changed)
+        t0 = time.perf_counter()
+        done = list(self.levels_state.values())
+        self.maps.set_completion(np.concatenate([s["completion"] for s in done]),
+                                 np.concatenate([s["spread"] for s in done]))
+        self.timings["maps"] += time.perf_counter() - t0
 
     def _complete(self, changed: list[tuple[str, np.ndarray, int]]) -> None:
 
@@ -691,10 +705,12 @@ class LumbarSweepEnv(gym.Env):
                               self.emd_points, truth_tree=self.patient.truth_tree[name])
             self.levels_state[name] = {
                 "n_points": int(n_level), "completion": out, "spread": spread,
+                "surface_version": self._surface_version,
                 "metrics": {k: float(v) for k, v in m.items()},
                 "uncertainty_mm": float(spread.mean() * 1e3)}
-        self.timings.update(completion=t1 - t0, uncertainty=t2 - t1,
-                            metrics=time.perf_counter() - t2)
+        for stage, dt in (("completion", t1 - t0), ("uncertainty", t2 - t1),
+                          ("metrics", time.perf_counter() - t2)):
+            self.timings[stage] += dt
 
     @contextmanager
     def _seeded_torch(self):

@@ -168,6 +168,11 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
         assert np.isfinite([m["cd"], m["emd"], m["f1"], m["cd_mm"]]).all() and m["n_points"] > 0
     assert 0 < info["quality"] <= 1
     assert total == pytest.approx(info["quality"] - oracle_env.path_cost_per_m * info["path_m"])
+    # the final shapes come from the last surface, whatever recomplete_tol skipped before
+    for lv, crop in oracle_env._crops.items():
+        state = oracle_env.levels_state[lv]
+        assert state["surface_version"] == oracle_env._surface_version
+        assert state["n_points"] == crop.n_level == info["levels"][lv]["n_points"]
     assert info["episode_force_max_n"] <= oracle_env.force_limit_n
 
 
