@@ -175,9 +175,10 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
     return Checkpoint(), HeldOutEval()
 
 
-def plot_curve(out: Path) -> Path | None:
-    """``curve.png``: training episode return (``monitor_*.csv``, one per start) and
-    held-out CD (``eval.csv``) against environment steps."""
+def plot_curve(out: Path, perception: str = "oracle") -> Path | None:
+    """``curve.png``: training episode return (``monitor_*.csv``, one per start; the
+    training env's ``perception``) and the validation patients' CD (``eval.csv``) against
+    environment steps."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -199,13 +200,14 @@ def plot_curve(out: Path) -> Path | None:
     smooth = np.convolve(ret, np.ones(k) / k, mode="valid")
     ax[0].plot(steps, ret, ".", ms=2, alpha=0.3, label="episode")
     ax[0].plot(steps[k - 1:], smooth, label=f"mean of {k}")
-    ax[0].set(xlabel="environment steps", ylabel="return", title="training (oracle perception)")
+    ax[0].set(xlabel="environment steps", ylabel="return",
+              title=f"training ({perception} perception)")
     ax[0].legend(fontsize=8)
     evals = _read_eval_csv(out / "eval.csv")
     if evals:
         ax[1].plot([r["timesteps"] for r in evals], [r["cd"] for r in evals], "o-")
     ax[1].set(xlabel="environment steps", ylabel="mean CD (paper units)", yscale="log",
-              title="held-out patients (deterministic policy)")
+              title="validation patients (deterministic policy)")
     fig.tight_layout()
     path = out / "curve.png"
     save_figure(fig, path, dpi=90)
@@ -303,7 +305,7 @@ def run_training(cfg) -> dict:
             held_out.run()
     finally:
         venv.close()
-    plot_curve(cfg.out)
+    plot_curve(cfg.out, cfg.perception)
     best = cfg.out / "best.zip"
     table = final_table(cfg, env_kwargs, best) if cfg.final_eval else None
     result = {"num_timesteps": int(model.num_timesteps), "best": str(best),

@@ -187,9 +187,9 @@ class LumbarSweepEnv(gym.Env):
     ## Episode End
     Termination: the stop action; a fault of the force-controlled sweep
     (``"force_limit"``, ``"contact_lost"``, ``"unreachable"``); leaving the scan region
-    (``"left_region"``). Truncation: path budget (``"path_budget"``) or step budget
-    (``"step_budget"``) spent. ``info["end_reason"]`` says which. The path budget is
-    ``path_budget_m``, or with ``protocol_budget`` that multiple of the path the
+    (``"left_region"``). Truncation: path budget (``"path_budget"``: less than 1 mm
+    left) or step budget (``"step_budget"``) spent. ``info["end_reason"]`` says which.
+    The path budget is ``path_budget_m``, or with ``protocol_budget`` that multiple of the path the
     episode's protocol plans between its operator points (``info["path_budget_m"]``), so
     that a policy can be held to the path of the scan it is compared with.
 
@@ -497,7 +497,7 @@ class LumbarSweepEnv(gym.Env):
                 self._update_shape()
         truncated = False
         if reason is None:
-            if self.budget_m - self.path_m <= 1e-6:
+            if self.budget_m - self.path_m < MIN_MOVE_M:  # no move can be made any more
                 reason, truncated = "path_budget", True
             elif self.steps >= self.max_steps:
                 reason, truncated = "step_budget", True
