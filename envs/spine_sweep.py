@@ -189,9 +189,11 @@ class LumbarSweepEnv(gym.Env):
     (``"force_limit"``, ``"contact_lost"``, ``"unreachable"``); leaving the scan region
     (``"left_region"``). Truncation: path budget (``"path_budget"``: less than 1 mm
     left) or step budget (``"step_budget"``) spent. ``info["end_reason"]`` says which.
-    The path budget is ``path_budget_m``, or with ``protocol_budget`` that multiple of the path the
-    episode's protocol plans between its operator points (``info["path_budget_m"]``), so
-    that a policy can be held to the path of the scan it is compared with.
+    The path budget is ``path_budget_m``, or with ``protocol_budget`` that multiple of
+    the path the episode's protocol plans between its operator points
+    (``info["path_budget_m"]``), so that a policy can be held to the path of the scan it
+    is compared with. When the episode ends, every level completed from an earlier
+    surface is completed again from the last one, so the final shapes use all the data.
 
     ## Info
     ``levels`` (per level: ``cd``, ``emd``, ``f1`` in the paper's units, ``cd_mm``,
