@@ -69,7 +69,7 @@ def trajectory_to_actions(trajectory, max_step_m: float = 0.04, stop: bool = Tru
 
 
 def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int = 256,
-                  truth_tree=None) -> dict[str, float]:
+                  truth_tree=None, emd: bool = True) -> dict[str, float | None]:
     """The figures of :func:`completion.metrics.all_metrics` from one pair of k-d tree
     queries and one matching.
 
@@ -82,6 +82,7 @@ def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int
         norm: the :class:`completion.metrics.Normalization` of the level's partial.
         emd_points: points per cloud of the exact EMD matching.
         truth_tree: a ``scipy.spatial.cKDTree`` of ``truth_m``, when already built.
+        emd: compute the EMD (the costliest figure: an exact matching); None without.
 
     Returns:
         ``cd``, ``emd``, ``f1`` (paper units) and ``cd_mm``, ``emd_mm``, ``f1_mm``.
@@ -99,9 +100,10 @@ def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int
         p, r = float(np.mean(d1 < thr_m)), float(np.mean(d2 < thr_m))
         return 0.0 if p + r == 0 else 2 * p * r / (p + r)
 
-    matched = float(matched_distances(pred_m, truth_m, emd_points).mean())
-    return {"cd": sq * s * s * 1e4, "emd": matched * s, "f1": f1(math.sqrt(F1_THRESHOLD_SQ) / s),
-            "cd_mm": math.sqrt(0.5 * sq) * 1e3, "emd_mm": matched * 1e3, "f1_mm": f1(1e-3)}
+    matched = float(matched_distances(pred_m, truth_m, emd_points).mean()) if emd else None
+    return {"cd": sq * s * s * 1e4, "emd": None if matched is None else matched * s,
+            "f1": f1(math.sqrt(F1_THRESHOLD_SQ) / s), "cd_mm": math.sqrt(0.5 * sq) * 1e3,
+            "emd_mm": None if matched is None else matched * 1e3, "f1_mm": f1(1e-3)}
 
 
 class LumbarSweepEnv(gym.Env):
@@ -198,10 +200,11 @@ class LumbarSweepEnv(gym.Env):
     ## Info
     ``levels`` (per level: ``cd``, ``emd``, ``f1`` in the paper's units, ``cd_mm``,
     ``emd_mm``, ``f1_mm``, ``quality``, ``n_points``, ``uncertainty_mm``, ``seen``;
-    metrics ``None`` while unseen), ``quality``, ``reward_quality``, ``reward_path``,
-    ``path_m``, ``path_left_m``, ``scan_time_s`` (simulated time of the motion along the
-    segments, s), ``step_path_m``, ``steps``, ``frames``, ``frames_step``,
-    ``force_mean_n``, ``force_max_n``, ``force_min_n`` (last segment),
+    metrics ``None`` while unseen; ``emd`` and ``emd_mm``, an exact matching and the
+    costliest figure, only once the episode has ended), ``quality``, ``reward_quality``,
+    ``reward_path``, ``path_m``, ``path_left_m``, ``path_budget_m``, ``scan_time_s``
+    (simulated time of the motion along the segments, s), ``step_path_m``, ``steps``,
+    ``frames``, ``frames_step``, ``force_mean_n``, ``force_max_n``, ``force_min_n`` (last segment),
     ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``. The wall time per
     stage of the last step is ``env.unwrapped.timings`` (seconds; with a completer that
     has ``complete_with_uncertainty`` (the shipped one: posterior draws through its
@@ -505,6 +508,7 @@ class LumbarSweepEnv(gym.Env):
                 reason, truncated = "step_budget", True
         if reason is not None:
             self._recomplete(final=True)
+            self._final_emd()
         q_prev, self.quality = self.quality, self._total_quality()
         r_quality = self.quality_weight * (self.quality - q_prev)
         r_path = -self.path_cost_per_m * step_path
@@ -635,6 +639,21 @@ class LumbarSweepEnv(gym.Env):
         self.maps.set_surface(pts)
         self.timings["maps"] += time.perf_counter() - t2
 
+    def _final_emd(self) -> None:
+        """The EMD of every level's final shape (left out during the episode: the reward
+        does not use it, and its exact matching is the costliest figure)."""
+        from completion.metrics import matched_distances
+
+        t0 = time.perf_counter()
+        for name, state in self.levels_state.items():
+            m = state["metrics"]
+            if m["emd"] is None:
+                matched = float(matched_distances(state["completion"],
+                                                  self.patient.truth_m[name],
+                                                  self.emd_points).mean())
+                m["emd"], m["emd_mm"] = matched * state["scale_per_m"], matched * 1e3
+        self.timings["metrics"] += time.perf_counter() - t0
+
     def _recomplete(self, final: bool) -> None:
         """Complete the levels of the last surface whose partial changed by more than
         ``recomplete_tol`` of its points, or with ``final`` every level completed from
@@ -649,15 +668,19 @@ class LumbarSweepEnv(gym.Env):
                 changed.append((name, self.points_m[crop.indices], crop.n_level))
         if not changed:
             return
-        self._complete(changed)
+        self._complete(changed, sample=not final)
         t0 = time.perf_counter()
         done = list(self.levels_state.values())
         self.maps.set_completion(np.concatenate([s["completion"] for s in done]),
                                  np.concatenate([s["spread"] for s in done]))
         self.timings["maps"] += time.perf_counter() - t0
 
-    def _complete(self, changed: list[tuple[str, np.ndarray, int]]) -> None:
-
+    def _complete(self, changed: list[tuple[str, np.ndarray, int]], sample: bool = True
+                  ) -> None:
+        """Complete the ``changed`` levels ((name, partial world m, own points)) and score
+        them; without ``sample`` no posterior draws are made and each level keeps the
+        spread of its previous completion (the final pass of an episode, whose
+        observation no action follows)."""
         from completion.metrics import Normalization
         from completion.partial import resample
 
@@ -666,7 +689,7 @@ class LumbarSweepEnv(gym.Env):
         partials = [p if n_in is None else resample(p, n_in, np.random.default_rng(0))
                     for _, p, _ in changed]
         names = [c[0] for c in changed]
-        k = self.uncertainty_samples
+        k = self.uncertainty_samples if sample else 0
         t1 = None
         draws: list = [None] * len(changed)
         spreads: list | None = None
@@ -696,6 +719,11 @@ class LumbarSweepEnv(gym.Env):
                 spreads.append(np.linalg.norm(d.std(axis=0), axis=1)
                                if d is not None and d.shape[1:] == np.shape(out)
                                else np.zeros(len(out)))
+            if not sample:
+                for i, (name, _, _) in enumerate(changed):
+                    prev = self.levels_state.get(name)
+                    if prev is not None and len(prev["spread"]) == len(spreads[i]):
+                        spreads[i] = prev["spread"]
         t1 = time.perf_counter() if t1 is None else t1
         t2 = time.perf_counter()
         for (name, partial, n_level), out, spread in zip(changed, outs, spreads, strict=True):
@@ -703,12 +731,14 @@ class LumbarSweepEnv(gym.Env):
             if out.ndim != 2 or out.shape[1] != 3 or not np.isfinite(out).all() or not len(out):
                 raise RuntimeError(f"the completer returned an invalid cloud for {name}: "
                                    f"shape {out.shape}")
-            m = level_metrics(out, self.patient.truth_m[name], Normalization.from_partial(partial),
-                              self.emd_points, truth_tree=self.patient.truth_tree[name])
+            norm = Normalization.from_partial(partial)
+            m = level_metrics(out, self.patient.truth_m[name], norm, self.emd_points,
+                              truth_tree=self.patient.truth_tree[name], emd=False)
             self.levels_state[name] = {
                 "n_points": int(n_level), "completion": out, "spread": spread,
                 "surface_version": self._surface_version,
-                "metrics": {k: float(v) for k, v in m.items()},
+                "scale_per_m": float(norm.scale_per_m),
+                "metrics": {k: None if v is None else float(v) for k, v in m.items()},
                 "uncertainty_mm": float(spread.mean() * 1e3)}
         for stage, dt in (("completion", t1 - t0), ("uncertainty", t2 - t1),
                           ("metrics", time.perf_counter() - t2)):

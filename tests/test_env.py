@@ -155,6 +155,8 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
             total += r
             if term or trunc:
                 break
+            seen_now = [m for m in info["levels"].values() if m["seen"]]
+            assert all(m["emd"] is None and m["cd"] is not None for m in seen_now)
     finally:
         oracle_env.max_steps = FAST["max_steps"]
     assert info["end_reason"] == "stop"
@@ -168,7 +170,8 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
         assert np.isfinite([m["cd"], m["emd"], m["f1"], m["cd_mm"]]).all() and m["n_points"] > 0
     assert 0 < info["quality"] <= 1
     assert total == pytest.approx(info["quality"] - oracle_env.path_cost_per_m * info["path_m"])
-    # the final shapes come from the last surface, whatever recomplete_tol skipped before
+    # the EMD is computed once the episode has ended; the final shapes come from the
+    # last surface, whatever recomplete_tol skipped before
     for lv, crop in oracle_env._crops.items():
         state = oracle_env.levels_state[lv]
         assert state["surface_version"] == oracle_env._surface_version
