@@ -251,6 +251,14 @@ def run_training(cfg) -> dict:
     cfg.out.mkdir(parents=True, exist_ok=True)
     if cfg.resume is not None and not Path(cfg.resume).is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {cfg.resume}")
+    if cfg.resume is not None:
+        # A run continues with the action set it was trained on (sidecars before the menu
+        # have no "actions": they are the env's box actions).
+        side = Path(cfg.resume).with_suffix(".json")
+        trained = json.loads(side.read_text()).get("actions", "box") if side.is_file() else None
+        if trained is not None and trained != cfg.actions:
+            print(f"resuming a run trained with --actions {trained}; using it")
+            cfg = dataclasses.replace(cfg, actions=trained)
     torch.set_num_threads(max(1, cfg.torch_threads))
     env_kwargs = {"protocol": cfg.start_protocol, "path_cost_per_m": cfg.path_cost_per_m}
     if cfg.protocol_budget > 0:

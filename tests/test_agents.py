@@ -136,9 +136,11 @@ def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
     assert train.main(["--total-timesteps", "8", *common]) == 0
     last = out / "checkpoints" / "last.zip"
     assert json.loads(last.with_suffix(".json").read_text())["num_timesteps"] == 8
-    assert train.main(["--total-timesteps", "16", "--resume", str(last), *common]) == 0
+    # the resume keeps the checkpoint's action set whatever --actions says
+    assert train.main(["--total-timesteps", "16", "--resume", str(last), "--actions", "box",
+                       *common]) == 0
     meta = json.loads(last.with_suffix(".json").read_text())
-    assert meta["num_timesteps"] == 16
+    assert meta["num_timesteps"] == 16 and meta["actions"] == "menu"
     assert len(list(out.glob("monitor_*.monitor.csv"))) == 2
     assert (out / "best.zip").is_file() and (out / "curve.png").is_file()
     assert len((out / "eval.csv").read_text().splitlines()) >= 3  # header, start, end
