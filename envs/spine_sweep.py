@@ -89,7 +89,7 @@ def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int
     """
     from scipy.spatial import cKDTree
 
-    from completion.metrics import F1_THRESHOLD_SQ, matched_distances
+    from completion.metrics import F1_THRESHOLD_SQ
 
     d1 = (truth_tree if truth_tree is not None else cKDTree(truth_m)).query(pred_m)[0]
     d2 = cKDTree(pred_m).query(truth_m)[0]
@@ -100,10 +100,21 @@ def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int
         p, r = float(np.mean(d1 < thr_m)), float(np.mean(d2 < thr_m))
         return 0.0 if p + r == 0 else 2 * p * r / (p + r)
 
-    matched = float(matched_distances(pred_m, truth_m, emd_points).mean()) if emd else None
-    return {"cd": sq * s * s * 1e4, "emd": None if matched is None else matched * s,
-            "f1": f1(math.sqrt(F1_THRESHOLD_SQ) / s), "cd_mm": math.sqrt(0.5 * sq) * 1e3,
-            "emd_mm": None if matched is None else matched * 1e3, "f1_mm": f1(1e-3)}
+    out = {"cd": sq * s * s * 1e4, "emd": None, "f1": f1(math.sqrt(F1_THRESHOLD_SQ) / s),
+           "cd_mm": math.sqrt(0.5 * sq) * 1e3, "emd_mm": None, "f1_mm": f1(1e-3)}
+    if emd:
+        out.update(level_emd(pred_m, truth_m, s, emd_points))
+    return out
+
+
+def level_emd(pred_m: np.ndarray, truth_m: np.ndarray, scale_per_m: float,
+              emd_points: int = 256) -> dict[str, float]:
+    """``emd`` (paper units, ``scale_per_m`` of the level's normalisation) and ``emd_mm``
+    of one exact matching of ``emd_points`` points per cloud (world metres in)."""
+    from completion.metrics import matched_distances
+
+    matched = float(matched_distances(pred_m, truth_m, emd_points).mean())
+    return {"emd": matched * float(scale_per_m), "emd_mm": matched * 1e3}
 
 
 class LumbarSweepEnv(gym.Env):
@@ -642,16 +653,11 @@ class LumbarSweepEnv(gym.Env):
     def _final_emd(self) -> None:
         """The EMD of every level's final shape (left out during the episode: the reward
         does not use it, and its exact matching is the costliest figure)."""
-        from completion.metrics import matched_distances
-
         t0 = time.perf_counter()
         for name, state in self.levels_state.items():
-            m = state["metrics"]
-            if m["emd"] is None:
-                matched = float(matched_distances(state["completion"],
-                                                  self.patient.truth_m[name],
-                                                  self.emd_points).mean())
-                m["emd"], m["emd_mm"] = matched * state["scale_per_m"], matched * 1e3
+            if state["metrics"]["emd"] is None:
+                state["metrics"].update(level_emd(state["completion"], self.patient.truth_m[name],
+                                                  state["scale_per_m"], self.emd_points))
         self.timings["metrics"] += time.perf_counter() - t0
 
     def _recomplete(self, final: bool) -> None:
