@@ -71,9 +71,9 @@ def load_policy(path: Path | str):
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
     model = PPO.load(path, device="cpu")
     if meta.get("actions") == "menu":
-        from agents.segments import MenuPolicy, max_step_of
+        from agents.segments import MenuPolicy, env_scale_of
 
-        return MenuPolicy(model, max_step_of(meta.get("env_kwargs", {}))), meta
+        return MenuPolicy(model, *env_scale_of(meta.get("env_kwargs", {}))), meta
     return model, meta
 
 

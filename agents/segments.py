@@ -1,20 +1,23 @@
 """A menu of sweep segments for the PPO agent: discrete choices over the env's actions.
 
-:class:`envs.spine_sweep.LumbarSweepEnv` takes any straight segment (``Box(-1, 1, (4,))``:
-dx, dy in units of ``max_step_m``, orientation, stop). A policy that picks the next
+:class:`envs.spine_sweep.LumbarSweepEnv` takes any straight segment, with an optional
+fan in place before it (``Box(-1, 1, (5,))``: dx, dy in units of ``max_step_m``,
+orientation, stop, tilt in units of ``max_tilt_rad``). A policy that picks the next
 segment from a short menu explores the scan far better in the few thousand episodes a
-CPU affords than one that samples four continuous numbers: one action in six stops,
-the rest are whole segments along the spine. The default menu holds the probe
-transverse (as the operator does) and moves it along the spine (world y: + cranial):
+CPU affords than one that samples five continuous numbers. The default menu holds the
+probe transverse (as the operator does), moves it along the spine (world y: +
+cranial) or fans it in place:
 
-| Index | Segment                    |
-|-------|----------------------------|
-| 0     | 40 mm caudal               |
-| 1     | 20 mm caudal               |
-| 2     | 10 mm caudal               |
-| 3     | 10 mm cranial              |
-| 4     | 20 mm cranial              |
-| 5     | stop                       |
+| Index | Segment                                  |
+|-------|------------------------------------------|
+| 0     | 40 mm caudal                             |
+| 1     | 20 mm caudal                             |
+| 2     | 10 mm caudal                             |
+| 3     | 10 mm cranial                            |
+| 4     | 20 mm cranial                            |
+| 5     | fan in place, beam tilted 30 deg cranial |
+| 6     | fan in place, beam tilted 30 deg caudal  |
+| 7     | stop                                     |
 
 :class:`SegmentActions` wraps an env so that it takes menu indices (training);
 :class:`MenuPolicy` wraps a policy trained on it so that its ``predict`` returns the
@@ -28,51 +31,72 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-#: The default menu: (dx m, dy m, orientation "transverse" | "sagittal") per move, and
-#: a final stop.
-MENU: tuple[tuple[float, float, str], ...] = (
-    (0.0, -0.04, "transverse"), (0.0, -0.02, "transverse"), (0.0, -0.01, "transverse"),
-    (0.0, 0.01, "transverse"), (0.0, 0.02, "transverse"))
+#: The default menu: (dx m, dy m, orientation "transverse" | "sagittal", fan tilt deg)
+#: per entry, and a final stop.
+MENU: tuple[tuple[float, float, str, float], ...] = (
+    (0.0, -0.04, "transverse", 0.0), (0.0, -0.02, "transverse", 0.0),
+    (0.0, -0.01, "transverse", 0.0), (0.0, 0.01, "transverse", 0.0),
+    (0.0, 0.02, "transverse", 0.0), (0.0, 0.0, "transverse", 30.0),
+    (0.0, 0.0, "transverse", -30.0))
+#: The menu of the policies trained before the env could fan (moves only).
+MOVES_ONLY: tuple[tuple[float, float, str, float], ...] = MENU[:5]
 
 
-def menu_actions(max_step_m: float, menu: Sequence[tuple[float, float, str]] = MENU
-                 ) -> np.ndarray:
-    """(len(menu) + 1, 4) float32 env actions, one per menu entry, the stop last.
+def menu_actions(max_step_m: float, max_tilt_rad: float = float(np.deg2rad(30.0)),
+                 menu: Sequence[tuple[float, float, str, float]] = MENU) -> np.ndarray:
+    """(len(menu) + 1, 5) float32 env actions, one per menu entry, the stop last.
 
     Raises:
-        ValueError: for a move longer than ``max_step_m`` along x or y, or an unknown
-            orientation.
+        ValueError: for a move longer than ``max_step_m`` along x or y, a tilt larger
+            than ``max_tilt_rad``, or an unknown orientation.
     """
-    if not (np.isfinite(max_step_m) and max_step_m > 0):
-        raise ValueError(f"max_step_m must be positive, got {max_step_m}")
+    for name, val in (("max_step_m", max_step_m), ("max_tilt_rad", max_tilt_rad)):
+        if not (np.isfinite(val) and val > 0):
+            raise ValueError(f"{name} must be positive, got {val}")
     rows = []
-    for dx, dy, ori in menu:
+    for dx, dy, ori, tilt_deg in menu:
         if ori not in ("transverse", "sagittal"):
             raise ValueError(f"menu orientation must be 'transverse' or 'sagittal', got {ori!r}")
         if max(abs(dx), abs(dy)) > max_step_m + 1e-12:
             raise ValueError(f"menu move ({dx}, {dy}) m exceeds max_step_m {max_step_m} m")
-        rows.append([dx / max_step_m, dy / max_step_m, 1.0 if ori == "sagittal" else -1.0, -1.0])
-    rows.append([0.0, 0.0, 0.0, 1.0])
+        tilt = float(np.deg2rad(tilt_deg))
+        if abs(tilt) > max_tilt_rad + 1e-9:
+            raise ValueError(f"menu tilt {tilt_deg} deg exceeds max_tilt_rad {max_tilt_rad} rad")
+        rows.append([dx / max_step_m, dy / max_step_m, 1.0 if ori == "sagittal" else -1.0,
+                     -1.0, tilt / max_tilt_rad])
+    rows.append([0.0, 0.0, 0.0, 1.0, 0.0])
     return np.asarray(rows, dtype=np.float32)
 
 
-def max_step_of(env_kwargs: dict) -> float:
-    """The ``max_step_m`` (m) of a ``LumbarSweepEnv`` made with ``env_kwargs``."""
+def menu_for(n_actions: int) -> tuple[tuple[float, float, str, float], ...]:
+    """The menu of a policy with ``n_actions`` discrete actions (:data:`MENU`, or
+    :data:`MOVES_ONLY` for policies trained before the fan)."""
+    for menu in (MENU, MOVES_ONLY):
+        if n_actions == len(menu) + 1:
+            return menu
+    raise ValueError(f"no segment menu has {n_actions} actions (known: {len(MENU) + 1}, "
+                     f"{len(MOVES_ONLY) + 1})")
+
+
+def env_scale_of(env_kwargs: dict) -> tuple[float, float]:
+    """``(max_step_m, max_tilt_rad)`` of a ``LumbarSweepEnv`` made with ``env_kwargs``."""
     import inspect
 
     from envs.spine_sweep import LumbarSweepEnv
 
-    default = inspect.signature(LumbarSweepEnv).parameters["max_step_m"].default
-    return float(env_kwargs.get("max_step_m", default))
+    params = inspect.signature(LumbarSweepEnv).parameters
+    return tuple(float(env_kwargs.get(k, params[k].default))
+                 for k in ("max_step_m", "max_tilt_rad"))
 
 
 class SegmentActions(gym.ActionWrapper):
     """``Discrete(len(menu) + 1)`` actions over a ``LumbarSweepEnv``: index i sweeps
     menu entry i, the last index stops."""
 
-    def __init__(self, env: gym.Env, menu: Sequence[tuple[float, float, str]] = MENU) -> None:
+    def __init__(self, env: gym.Env, menu: Sequence[tuple[float, float, str, float]] = MENU
+                 ) -> None:
         super().__init__(env)
-        self.table = menu_actions(env.unwrapped.max_step_m, menu)
+        self.table = menu_actions(env.unwrapped.max_step_m, env.unwrapped.max_tilt_rad, menu)
         self.action_space = gym.spaces.Discrete(len(self.table))
 
     def action(self, action) -> np.ndarray:
@@ -84,12 +108,14 @@ class SegmentActions(gym.ActionWrapper):
 
 class MenuPolicy:
     """A policy trained on :class:`SegmentActions` whose ``predict`` returns the env's
-    (4,) actions (stable-baselines3's ``predict`` signature)."""
+    (5,) actions (stable-baselines3's ``predict`` signature); the menu follows from the
+    model's number of actions (:func:`menu_for`)."""
 
     def __init__(self, model, max_step_m: float,
-                 menu: Sequence[tuple[float, float, str]] = MENU) -> None:
+                 max_tilt_rad: float = float(np.deg2rad(30.0))) -> None:
         self.model = model
-        self.table = menu_actions(max_step_m, menu)
+        self.table = menu_actions(max_step_m, max_tilt_rad,
+                                  menu_for(int(model.action_space.n)))
 
     def predict(self, observation, deterministic: bool = True):
         idx, state = self.model.predict(observation, deterministic=deterministic)

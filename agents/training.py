@@ -48,10 +48,10 @@ def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
         torch.set_num_threads(1)
         import gymnasium as gym
 
-        import envs  # noqa: F401  (registers RoboUS/LumbarSweep-v0)
+        import envs  # noqa: F401  (registers RoboUS/LumbarSweep-v1)
         from envs.patients import SyntheticPatients
 
-        env = gym.make("RoboUS/LumbarSweep-v0", patients=SyntheticPatients(seeds),
+        env = gym.make("RoboUS/LumbarSweep-v1", patients=SyntheticPatients(seeds),
                        perception=perception, **env_kwargs)
         if actions == "menu":
             from agents.segments import SegmentActions
@@ -144,7 +144,8 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
             if cfg.actions == "menu":
                 from agents.segments import MenuPolicy
 
-                policy = MenuPolicy(self.model, self.env.unwrapped.max_step_m)
+                policy = MenuPolicy(self.model, self.env.unwrapped.max_step_m,
+                                    self.env.unwrapped.max_tilt_rad)
             rows = [run_episode(self.env, policy, patient=k, seed=cfg.seed,
                                 start_protocol=cfg.start_protocol) for k in self.source.keys()]
             # NaN only when no scan saw any level
@@ -292,7 +293,7 @@ def run_training(cfg) -> dict:
                                    "net_arch": {"pi": [64, 64], "vf": [64, 64]}},
                     tensorboard_log=str(cfg.out / "tb"), device="cpu", verbose=0)
         # Start from a policy that seldom stops, so that early episodes explore more than
-        # one segment: menu, stop logit -2 (P(stop) 2.6 % among 6 choices); box, mean of
+        # one segment: menu, stop logit -2 (P(stop) 1.9 % among 8 choices); box, mean of
         # the stop action -1 (P(stop) 16 %).
         with torch.no_grad():
             if cfg.actions == "menu":

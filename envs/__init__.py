@@ -1,7 +1,7 @@
 """envs: the simulated world (anatomy, phantom, ultrasound, robot) and the Gymnasium env.
 
-``import envs`` registers ``RoboUS/LumbarSweep-v0`` with Gymnasium, so that
-``gymnasium.make("RoboUS/LumbarSweep-v0", ...)`` finds :class:`envs.spine_sweep.LumbarSweepEnv`
+``import envs`` registers ``RoboUS/LumbarSweep-v1`` with Gymnasium, so that
+``gymnasium.make("RoboUS/LumbarSweep-v1", ...)`` finds :class:`envs.spine_sweep.LumbarSweepEnv`
 (the entry point is imported only when an env is made, keeping this import light).
 """
 
@@ -14,7 +14,7 @@ from typing import Any
 if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"
 
-ENV_ID = "RoboUS/LumbarSweep-v0"
+ENV_ID = "RoboUS/LumbarSweep-v1"
 
 
 def _register() -> None:

@@ -22,7 +22,7 @@ MANIFEST = WEIGHTS_DIR / "manifest.json"
 
 #: Version of what the generators (anatomy, phantom, ultrasound) produce. Bump it when
 #: their output changes, so cached training data of an older version is never reused.
-DATA_VERSION = 2  # 2: TGC preset per phantom kind (gel frames no longer saturate)
+DATA_VERSION = 3  # 2: TGC preset per phantom kind; 3: skin level above L1
 
 
 def cache_dir(sub: str) -> Path:

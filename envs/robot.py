@@ -289,6 +289,7 @@ class RobotSim:
         # Controller state after the last sweep that ended in steady contact (see
         # ``follow(continue_contact=True)``); None when the robot must start afresh.
         self._carry: _LoopState | None = None
+        self._carry_ref: tuple[np.ndarray, np.ndarray] | None = None  # its last reference
 
     @property
     def tissue_stiffness_n_m(self) -> float:
@@ -529,6 +530,68 @@ class RobotSim:
         return self._sweep(p_ref, R_d, v_d, seg, dense, dense_n, st, frame_rate_hz,
                            tracking_noise_m, tracking_noise_rad, rng, t_wall)
 
+    def tilt_sweep(self, tilt_rad: float, frame_rate_hz: float = 20.0, *,
+                   rate_rad_s: float = 0.6, tracking_noise_m: float = 0.0,
+                   tracking_noise_rad: float = 0.0,
+                   rng: np.random.Generator | int | None = None) -> Sweep:
+        """Tilt the probe in place about its array axis (probe x) by ``tilt_rad`` and back.
+
+        The sonographer's fan: the probe stays where the last sweep left it, in contact
+        under force control, and rocks about the transducer's array axis so that the
+        image plane sweeps the tissue beyond the probe's position, at no distance
+        across the skin. With the probe transverse, a positive tilt points the beam
+        cranially (world +y); sagittal, towards the patient's right (world -x). The
+        angle follows ``tilt_rad * (1 - cos(2 pi t / T)) / 2`` (at rest at both ends),
+        with ``T`` set so that the fastest rate is ``rate_rad_s``.
+
+        It continues the previous :meth:`follow` (which must have ended in steady
+        contact) and leaves the robot where it can go on with
+        ``follow(continue_contact=True)``.
+
+        Args:
+            tilt_rad: largest tilt (rad), 0 < ``|tilt_rad|`` <= :data:`MAX_TILT_RAD`.
+            frame_rate_hz: rate of the recorded frames (Hz), in (0, control_hz].
+            rate_rad_s: fastest angular rate (rad/s), in (0, 5].
+            tracking_noise_m, tracking_noise_rad, rng: as in :meth:`follow`.
+
+        Raises:
+            ValueError: bad arguments, a tilt out of reach, or no steady contact to
+                continue from.
+        """
+        t_wall = time.perf_counter()
+        for name, val, lo, hi in (("abs(tilt_rad)", abs(tilt_rad), 0.0, MAX_TILT_RAD),
+                                  ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
+                                  ("rate_rad_s", rate_rad_s, 0.0, 5.0)):
+            if not (np.isfinite(val) and lo < val <= hi):
+                raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
+        if self._carry is None or self._carry_ref is None:
+            raise ValueError("tilt_sweep needs the probe in steady contact: call follow() "
+                             "first (it must end without a fault)")
+        st, (p0, R0) = self._carry, self._carry_ref
+        self._carry = None
+        dt = 1.0 / self.control_hz
+        period = np.pi * abs(tilt_rad) / rate_rad_s
+        t = np.arange(int(np.ceil(period / dt)) + 1) * dt
+        angle = 0.5 * tilt_rad * (1.0 - np.cos(2.0 * np.pi * np.minimum(t / period, 1.0)))
+        c, s = np.cos(angle), np.sin(angle)
+        Rx = np.zeros((len(t), 3, 3))
+        Rx[:, 0, 0] = 1.0
+        Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = c, -s, s, c
+        R_d = R0 @ Rx
+        # The probe sits a steady distance ``a`` along its axis from the reference (the
+        # force loop's push less the impedance's give): swing the reference against the
+        # tilt so that the probe pivots where it stands instead of sliding on the skin.
+        p_now = self.data.site_xpos[self._probe_site].copy()
+        a = float((p_now - p0) @ R0[:, 2])
+        p_ref = p_now - a * R_d[:, :, 2]
+        seg = np.zeros(len(t), dtype=np.int64)
+        self._check_reachable(p_ref[[0, len(t) // 2]], R_d[[0, len(t) // 2]], seg[:2])
+        dense = np.stack([p0, p0 + 1e-9])
+        dense_n = np.repeat(-R0[None, :, 2], 2, axis=0)
+        st = replace(st, f_max=0.0, torque_ratio=0.0, steps=0, reason=None)
+        return self._sweep(p_ref, R_d, np.zeros_like(p_ref), seg, dense, dense_n, st,
+                           frame_rate_hz, tracking_noise_m, tracking_noise_rad, rng, t_wall)
+
     def _sweep(self, p_ref, R_d, v_d, seg, dense, dense_n, st: _LoopState,
                frame_rate_hz: float, tracking_noise_m: float, tracking_noise_rad: float,
                rng, t_wall: float) -> Sweep:
@@ -544,7 +607,7 @@ class RobotSim:
             n_rec = self._loop(p_ref, R_d, v_d, st, rec=(rec_q, rec_f, rec_i, steps_per_frame))
             reason = st.reason
             if reason is None:
-                self._carry = st
+                self._carry, self._carry_ref = st, (p_ref[-1].copy(), R_d[-1].copy())
         return self._finish(rec_q[:n_rec], rec_f[:n_rec], rec_i[:n_rec], p_ref, R_d, seg,
                             dense, dense_n, st, reason, tracking_noise_m, tracking_noise_rad,
                             rng, t_wall)
@@ -715,6 +778,8 @@ class RobotSim:
 #: the previous sweep at which ``follow(continue_contact=True)`` goes on in contact.
 CONTINUE_MAX_OFFSET_M = 2e-3
 CONTINUE_MAX_ANGLE_RAD = 0.05
+#: Largest tilt (rad) of :meth:`RobotSim.tilt_sweep` (35 deg).
+MAX_TILT_RAD = float(np.deg2rad(35.0))
 
 
 @dataclass

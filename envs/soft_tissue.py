@@ -229,11 +229,17 @@ def add_ligaments(labels, landmarks: dict, origin, spacing, value,
 
 
 def midline_envelope(bone: np.ndarray, origin, spacing, half_width_m: float = 0.015,
-                     bridge_m: float = 0.03, smooth_m: float = 0.006) -> np.ndarray:
+                     bridge_m: float = 0.03, smooth_m: float = 0.006,
+                     top_window_m: float = 0.05) -> np.ndarray:
     """(ny,) world z (m) of a smooth skin-side envelope over the midline bones:
     the most posterior bone within ``half_width_m`` of the volume's centre line per
     row, bridged across the interspinous gaps and smoothed (the skin drapes over the
-    spinous tips)."""
+    spinous tips).
+
+    Cranial of the top level's highest midline point (searched within ``top_window_m``
+    of the top bone row: its spinous process) the envelope stays at that height: the
+    torso goes on above the modelled bones (T12 and the thoracic spine), so the skin
+    does not fall away to the top vertebra's deep body and articular processes."""
     nx, ny, nz = bone.shape
     xs = origin[0] + spacing * np.arange(nx)
     band = np.abs(xs - xs.mean()) <= half_width_m
@@ -247,6 +253,10 @@ def midline_envelope(bone: np.ndarray, origin, spacing, half_width_m: float = 0.
         raise ValueError("no bone near the midline: cannot place the skin")
     idx = np.arange(ny)
     ztop = np.interp(idx, idx[has], ztop[has])
+    k_last = int(idx[has][-1])
+    k0 = max(0, k_last - int(round(top_window_m / spacing)))
+    k_peak = k0 + int(np.argmax(ztop[k0:k_last + 1]))
+    ztop[k_peak:] = ztop[k_peak]
     ztop = ndimage.maximum_filter1d(ztop, max(int(round(bridge_m / spacing)), 1), mode="nearest")
     return ndimage.gaussian_filter1d(ztop, smooth_m / spacing, mode="nearest")
 

@@ -1,5 +1,5 @@
 """LumbarSweepEnv: a force-controlled robotic ultrasound sweep with perception and shape
-completion inside, as a Gymnasium environment (``RoboUS/LumbarSweep-v0``).
+completion inside, as a Gymnasium environment (``RoboUS/LumbarSweep-v1``).
 
 World frame (DESIGN.md), metres: patient prone on a table whose top is z = 0, x to the
 patient's left, y cranial, z up (posterior); the L3 body centre at x = y = 0.
@@ -30,6 +30,11 @@ VECTOR_FIELDS = (
 )
 #: Displacements shorter than this (m) move nothing: the step only sets the orientation.
 MIN_MOVE_M = 1e-3
+#: Tilts smaller than this (rad) do not fan.
+MIN_TILT_RAD = float(np.deg2rad(1.0))
+#: Depth (m) below the face at which a fan's image plane moves at the probe speed and
+#: frames are taken ``frame_spacing_m`` apart.
+TILT_DEPTH_M = 0.04
 #: Length (m) of the gliding approach that makes contact at the start point on reset.
 SETTLE_GLIDE_M = 2e-3
 _STAGES = ("robot", "bmode", "segmentation", "compounding", "surface", "levels", "completion",
@@ -42,13 +47,14 @@ def trajectory_to_actions(trajectory, max_step_m: float = 0.04, stop: bool = Tru
 
     Each segment is split into the fewest equal pieces whose x and y displacement are
     both within ``max_step_m``; a piece becomes the action
-    ``(dx / max_step_m, dy / max_step_m, +1 sagittal | -1 transverse, -1)``. With
-    ``stop``, a final stop action ``(0, 0, 0, 1)`` ends the episode. The env must start
+    ``(dx / max_step_m, dy / max_step_m, +1 sagittal | -1 transverse, -1, 0)`` (no
+    tilt). With
+    ``stop``, a final stop action ``(0, 0, 0, 1, 0)`` ends the episode. The env must start
     at ``trajectory.points_m[0]`` (true after ``reset`` for the protocols of
     :mod:`agents.scripted` built from the episode's operator points).
 
     Returns:
-        (n, 4) float32 actions in [-1, 1].
+        (n, 5) float32 actions in [-1, 1].
     """
     from envs.robot import Trajectory
 
@@ -62,9 +68,9 @@ def trajectory_to_actions(trajectory, max_step_m: float = 0.04, stop: bool = Tru
         n = max(1, math.ceil(float(np.abs(vec).max()) / max_step_m - 1e-9))
         piece = vec / n / max_step_m
         rot = 1.0 if ori == "sagittal" else -1.0
-        rows.extend([[piece[0], piece[1], rot, -1.0]] * n)
+        rows.extend([[piece[0], piece[1], rot, -1.0, 0.0]] * n)
     if stop:
-        rows.append([0.0, 0.0, 0.0, 1.0])
+        rows.append([0.0, 0.0, 0.0, 1.0, 0.0])
     return np.clip(np.asarray(rows, dtype=np.float32), -1.0, 1.0)
 
 
@@ -134,7 +140,7 @@ class LumbarSweepEnv(gym.Env):
     how much the completed shapes of L1-L5 improve per metre of probe path.
 
     ## Action Space
-    ``Box(-1, 1, (4,), float32)``; values outside [-1, 1] are clipped, NaN or inf
+    ``Box(-1, 1, (5,), float32)``; values outside [-1, 1] are clipped, NaN or inf
     raise ``ValueError``.
 
     | Num | Action                                    | Min | Max | Unit                 |
@@ -143,6 +149,14 @@ class LumbarSweepEnv(gym.Env):
     | 1   | displacement along world y (cranial)      | -1  | 1   | x ``max_step_m`` (m) |
     | 2   | probe orientation: > 0 sagittal, else transverse | -1 | 1 | -              |
     | 3   | stop: > 0 ends the episode without moving | -1  | 1   | -                    |
+    | 4   | tilt before the segment (fan in place)    | -1  | 1   | x ``max_tilt_rad``   |
+
+    A tilt of 1 deg or more first rocks the probe in place about its array axis to
+    that angle and back (:meth:`envs.robot.RobotSim.tilt_sweep`, the sonographer's
+    fan), acquiring frames as the image plane sweeps the tissue beyond the probe: with
+    the probe transverse, positive tilts the beam cranially, negative caudally. The
+    probe pivots where it stands; twice the farthest its face slides across the skin
+    meanwhile (a few millimetres) counts as path.
 
     A displacement shorter than 1 mm moves nothing (the step only sets the
     orientation). A segment that would leave the scan region is cut at its edge and
@@ -232,6 +246,7 @@ class LumbarSweepEnv(gym.Env):
     | ``protocol`` | str | "zigzag" | whose operator points start the episode |
     | ``probe`` | CurvilinearProbe | 64 lines, 128 x 128 | probe and image size |
     | ``max_step_m`` | float | 0.04 | largest displacement per axis and step (m) |
+    | ``max_tilt_rad`` | float | 0.52 | largest tilt of a fan (rad, 30 deg) |
     | ``max_steps`` | int | 50 | step budget |
     | ``path_budget_m`` | float | 1.0 | path budget (m) |
     | ``protocol_budget`` | float | None | budget: this x the protocol's planned path |
@@ -260,13 +275,16 @@ class LumbarSweepEnv(gym.Env):
 
     ## Version History
     - v0: first version.
+    - v1: a fifth action, the tilt of a fan in place before the segment; the skin stays
+      level cranial of L1 (the torso goes on above the modelled bones).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
     def __init__(self, patients: PatientSource | str | list = "synthetic",
                  perception: str = "learned", protocol: str = "zigzag", probe=None,
-                 max_step_m: float = 0.04, max_steps: int = 50, path_budget_m: float = 1.0,
+                 max_step_m: float = 0.04, max_tilt_rad: float = float(np.deg2rad(30.0)),
+                 max_steps: int = 50, path_budget_m: float = 1.0,
                  protocol_budget: float | None = None,
                  speed_m_s: float = 0.03, accel_m_s2: float = 0.1,
                  frame_spacing_m: float = 2e-3,
@@ -281,6 +299,7 @@ class LumbarSweepEnv(gym.Env):
                  render_size: int = 256, timings_in_info: bool = False,
                  emd_points: int = 256, speckle_seed: int = 0) -> None:
         from agents.scripted import PROTOCOLS
+        from envs.robot import MAX_TILT_RAD
         from envs.ultrasound import CurvilinearProbe, env_probe
 
         if perception not in PERCEPTION_MODES:
@@ -294,6 +313,7 @@ class LumbarSweepEnv(gym.Env):
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
         for name, val, lo, hi in (("max_step_m", max_step_m, 0.0, 0.2),
+                                  ("max_tilt_rad", max_tilt_rad, 0.0, MAX_TILT_RAD),
                                   ("path_budget_m", path_budget_m, 0.0, 20.0),
                                   ("speed_m_s", speed_m_s, 0.0, 0.1),
                                   ("accel_m_s2", accel_m_s2, 0.0, 10.0),
@@ -338,6 +358,7 @@ class LumbarSweepEnv(gym.Env):
         self.source = make_source(patients)
         self.perception, self.protocol, self.probe = perception, protocol, probe
         self.max_step_m, self.max_steps = float(max_step_m), int(max_steps)
+        self.max_tilt_rad = float(max_tilt_rad)
         self.path_budget_m, self.speed_m_s = float(path_budget_m), float(speed_m_s)
         self.protocol_budget = None if protocol_budget is None else float(protocol_budget)
         self.budget_m = self.path_budget_m
@@ -358,7 +379,7 @@ class LumbarSweepEnv(gym.Env):
         self.segmenter, self.level_classifier, self.completer = self._components(
             segmenter, level_classifier, completer)
 
-        self.action_space = spaces.Box(-1.0, 1.0, shape=(4,), dtype=np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(5,), dtype=np.float32)
         self.observation_space = spaces.Dict({
             "maps": spaces.Box(0, 255, shape=(len(CHANNELS), *map_shape), dtype=np.uint8),
             "vector": spaces.Box(-1.0, 1.0, shape=(len(VECTOR_FIELDS),), dtype=np.float32),
@@ -508,7 +529,10 @@ class LumbarSweepEnv(gym.Env):
         if a[3] > 0:
             reason = "stop"
         else:
-            step_path, frames_step, reason = self._sweep_segment(a)
+            step_path, frames_step, reason = self._tilt(a[4] * self.max_tilt_rad)
+            if reason is None:
+                path, frames, reason = self._sweep_segment(a)
+                step_path, frames_step = step_path + path, frames_step + frames
             if frames_step:
                 self._update_shape()
         truncated = False
@@ -530,11 +554,49 @@ class LumbarSweepEnv(gym.Env):
 
     def _check_action(self, action) -> np.ndarray:
         a = np.asarray(action, dtype=np.float64)
-        if a.shape != (4,):
-            raise ValueError(f"action must have shape (4,), got {a.shape}")
+        if a.shape != (5,):
+            raise ValueError(f"action must have shape (5,), got {a.shape}")
         if not np.isfinite(a).all():
             raise ValueError(f"action must be finite, got {a.tolist()}")
         return np.clip(a, -1.0, 1.0)
+
+    def _tilt(self, angle_rad: float) -> tuple[float, int, str | None]:
+        """Fan in place by ``angle_rad`` (nothing below :data:`MIN_TILT_RAD`); returns
+        (path m the face rolled, frames, end reason)."""
+        if abs(angle_rad) < MIN_TILT_RAD:
+            return 0.0, 0, None
+        robot = self.patient.robot
+        rate = min(robot.control_hz, 2.0 * self.speed_m_s / self.frame_spacing_m)
+        t0 = time.perf_counter()
+        try:
+            sweep = robot.tilt_sweep(angle_rad, frame_rate_hz=rate,
+                                     rate_rad_s=self.speed_m_s / TILT_DEPTH_M,
+                                     tracking_noise_m=self.tracking_noise_m,
+                                     rng=int(self.np_random.integers(2**31)))
+        except ValueError:
+            self.timings["robot"] += time.perf_counter() - t0
+            return 0.0, 0, "unreachable"
+        self.timings["robot"] += time.perf_counter() - t0
+        reason = self._record_forces(sweep)
+        if sweep.n_frames == 0:
+            return 0.0, 0, reason
+        pos = sweep.T_world_probe[:, :3, 3]
+        # The face slides out and back while it rocks: count twice its farthest excursion
+        # across the skin (the control loop's sub-millimetre jitter is not travel).
+        moved = 2.0 * float(np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1).max())
+        self.path_m += moved
+        self.scan_time_s += float(sweep.times_s[-1])
+        # Frames one frame_spacing_m apart where the image plane moves: at TILT_DEPTH_M.
+        deep = pos + TILT_DEPTH_M * sweep.T_world_probe[:, :3, 2]
+        return moved, self._acquire(sweep, deep), reason
+
+    def _record_forces(self, sweep) -> str | None:
+        """Keep the sweep's force figures and last posture; its fault, if any."""
+        self.last_force = (sweep.force_mean_n, sweep.force_max_n, sweep.force_min_n)
+        if sweep.n_frames:
+            self.episode_force_max_n = max(self.episode_force_max_n, float(sweep.force_max_n))
+            self.last_qpos = sweep.qpos[-1].copy()
+        return sweep.stopped_reason
 
     def _sweep_segment(self, a: np.ndarray) -> tuple[float, int, str | None]:
         """Move along the commanded segment; returns (path m, frames, end reason)."""
@@ -561,11 +623,8 @@ class LumbarSweepEnv(gym.Env):
         except ValueError:
             self.timings["robot"] = time.perf_counter() - t0
             return 0.0, 0, "unreachable"
-        self.timings["robot"] = time.perf_counter() - t0
-        self.last_force = (sweep.force_mean_n, sweep.force_max_n, sweep.force_min_n)
-        if sweep.n_frames:
-            self.episode_force_max_n = max(self.episode_force_max_n, float(sweep.force_max_n))
-            self.last_qpos = sweep.qpos[-1].copy()
+        self.timings["robot"] += time.perf_counter() - t0
+        self._record_forces(sweep)
         if sweep.stopped_reason is None:
             moved, self.xy = length, target
         else:
@@ -582,13 +641,14 @@ class LumbarSweepEnv(gym.Env):
         frames = self._acquire(sweep)
         return moved, frames, reason
 
-    def _acquire(self, sweep) -> int:
-        """Simulate, segment and compound the frames one ``frame_spacing_m`` apart."""
+    def _acquire(self, sweep, along: np.ndarray | None = None) -> int:
+        """Simulate, segment and compound the frames one ``frame_spacing_m`` apart along
+        ``along`` ((N, 3) world points per recorded frame; default the probe origin)."""
         from envs.ultrasound import simulate_bmode
 
         if sweep.n_frames == 0:
             return 0
-        pos = sweep.T_world_probe[:, :3, 3]
+        pos = sweep.T_world_probe[:, :3, 3] if along is None else along
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
         bins = np.floor(s / self.frame_spacing_m)
         sel = np.flatnonzero(np.diff(np.concatenate([[-1.0], bins])) > 0)
@@ -603,7 +663,7 @@ class LumbarSweepEnv(gym.Env):
                              seed=self.speckle_seed, device=self.device, pixels=not oracle)
         keep = res.in_contact
         if not keep.any():
-            self.timings["bmode"] = time.perf_counter() - t0
+            self.timings["bmode"] += time.perf_counter() - t0
             return 0
         images, T_img = res.images[keep], res.T_world_image[keep]
         if oracle:
@@ -619,8 +679,9 @@ class LumbarSweepEnv(gym.Env):
         t3 = time.perf_counter()
         foot = np.einsum("nij,jp->npi", T_img[:, :3], self._fan_px)
         self.maps.add_coverage(foot[..., :2].reshape(-1, 2))
-        self.timings.update(bmode=t1 - t0, segmentation=t2 - t1, compounding=t3 - t2,
-                            maps=time.perf_counter() - t3)
+        for stage, dt in (("bmode", t1 - t0), ("segmentation", t2 - t1),
+                          ("compounding", t3 - t2), ("maps", time.perf_counter() - t3)):
+            self.timings[stage] += dt
         self.last_image, self.last_T_world_image = images[-1].copy(), T_img[-1].copy()
         self.frames += int(keep.sum())
         return int(keep.sum())
@@ -826,7 +887,7 @@ class LumbarSweepEnv(gym.Env):
         return info
 
     def scripted_actions(self, protocol: str | None = None, stop: bool = True) -> np.ndarray:
-        """(n, 4) actions that run ``protocol`` (default: the episode's) from the
+        """(n, 5) actions that run ``protocol`` (default: the episode's) from the
         episode's operator points (see :func:`trajectory_to_actions`)."""
         from agents.scripted import make
 

@@ -163,24 +163,40 @@ def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread
 def test_segment_menu_maps_indices_to_env_actions():
     from gymnasium import spaces
 
-    from agents.segments import MENU, MenuPolicy, SegmentActions, menu_actions
+    from agents.segments import (
+        MENU,
+        MOVES_ONLY,
+        MenuPolicy,
+        SegmentActions,
+        menu_actions,
+        menu_for,
+    )
 
-    table = menu_actions(0.04)
-    assert table.shape == (len(MENU) + 1, 4)
-    np.testing.assert_allclose(table[0], [0, -1, -1, -1])      # 40 mm caudal, transverse
-    np.testing.assert_allclose(table[3], [0, 0.25, -1, -1])    # 10 mm cranial
-    np.testing.assert_allclose(table[-1], [0, 0, 0, 1])        # stop
+    table = menu_actions(0.04, np.deg2rad(30.0))
+    assert table.shape == (len(MENU) + 1, 5)
+    np.testing.assert_allclose(table[0], [0, -1, -1, -1, 0])      # 40 mm caudal, transverse
+    np.testing.assert_allclose(table[3], [0, 0.25, -1, -1, 0])    # 10 mm cranial
+    np.testing.assert_allclose(table[5], [0, 0, -1, -1, 1])       # fan 30 deg cranial
+    np.testing.assert_allclose(table[6], [0, 0, -1, -1, -1])      # fan 30 deg caudal
+    np.testing.assert_allclose(table[-1], [0, 0, 0, 1, 0])        # stop
+    np.testing.assert_allclose(menu_actions(0.04, np.deg2rad(60.0))[5, 4], 0.5)
     assert (np.abs(table) <= 1).all()
     with pytest.raises(ValueError, match="exceeds max_step_m"):
         menu_actions(0.01)
+    with pytest.raises(ValueError, match="exceeds max_tilt_rad"):
+        menu_actions(0.04, np.deg2rad(20.0))
     with pytest.raises(ValueError, match="orientation"):
-        menu_actions(0.04, [(0.0, 0.01, "oblique")])
+        menu_actions(0.04, menu=[(0.0, 0.01, "oblique", 0.0)])
+    assert menu_for(len(MENU) + 1) == MENU and menu_for(6) == MOVES_ONLY
+    with pytest.raises(ValueError, match="no segment menu has 3 actions"):
+        menu_for(3)
 
     import gymnasium as gym
 
     class StubEnv(gym.Env):  # what the wrapper reads of a LumbarSweepEnv
         max_step_m = 0.04
-        action_space = spaces.Box(-1, 1, (4,), np.float32)
+        max_tilt_rad = float(np.deg2rad(30.0))
+        action_space = spaces.Box(-1, 1, (5,), np.float32)
         observation_space = spaces.Box(0, 1, (1,))
 
     w = SegmentActions(StubEnv())
@@ -190,8 +206,13 @@ def test_segment_menu_maps_indices_to_env_actions():
         w.action(len(MENU) + 1)
 
     class Fixed:
-        def predict(self, obs, deterministic=True):
-            return np.int64(2), None
+        def __init__(self, n):
+            self.action_space = spaces.Discrete(n)
 
-    action, _ = MenuPolicy(Fixed(), 0.04).predict({})
-    np.testing.assert_allclose(action, table[2])
+        def predict(self, obs, deterministic=True):
+            return np.int64(5), None
+
+    action, _ = MenuPolicy(Fixed(len(MENU) + 1), 0.04).predict({})
+    np.testing.assert_allclose(action, table[5])
+    action, _ = MenuPolicy(Fixed(6), 0.04).predict({})     # a policy from before the fan
+    np.testing.assert_allclose(action, table[-1])            # index 5 was its stop

@@ -327,3 +327,48 @@ def test_continued_segments_stay_in_contact_without_a_new_approach(patient_sim):
     c = patient_sim.follow(turned, speed_m_s=0.02, continue_contact=True)
     check_sweep_quality(c)
     assert c.sim_time_s == pytest.approx(patient_sim.follow(turned, speed_m_s=0.02).sim_time_s)
+
+
+@pytest.mark.parametrize("tilt_deg", [25.0, -30.0])
+def test_tilt_sweep_fans_in_place_under_force(patient_sim, tilt_deg):
+    """A fan rocks the probe about its array axis to the asked angle and back, in
+    contact at about 5 N, without sliding across the skin, and can be continued."""
+    from envs.robot import Trajectory
+
+    seg = Trajectory(np.array([[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
+    before = patient_sim.follow(seg, speed_m_s=0.02)
+    fan = patient_sim.tilt_sweep(np.deg2rad(tilt_deg), frame_rate_hz=30.0)
+    assert fan.stopped_reason is None and fan.in_contact.all()
+    assert 4.0 < fan.force_min_n and fan.force_max_n < 6.5
+    R0 = before.T_world_probe[-1, :3, :3]
+    # angle about the probe's array axis (x), relative to the pose before the fan
+    rel = np.einsum("ji,njk->nik", R0, fan.T_world_probe[:, :3, :3])
+    about_x = np.degrees(np.arctan2(rel[:, 2, 1], rel[:, 1, 1]))
+    peak = about_x[np.argmax(np.abs(about_x))]
+    assert peak == pytest.approx(tilt_deg, abs=1.5)
+    assert abs(about_x[-1]) < 1.5 and np.abs(rel[:, 0, 0] - 1).max() < 2e-3  # x stays put
+    # transverse probe: a positive tilt points the beam cranially (world +y)
+    dz_y = fan.T_world_probe[:, 1, 2] - R0[1, 2]
+    assert np.sign(dz_y[np.argmax(np.abs(dz_y))]) == np.sign(tilt_deg)
+    slide = np.linalg.norm(fan.T_world_probe[:, :2, 3] - before.T_world_probe[-1, :2, 3], axis=1)
+    assert slide.max() < 3e-3
+    after = patient_sim.follow(Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, -0.02, 0.0]]),
+                                          ("transverse",)), speed_m_s=0.02,
+                               continue_contact=True)
+    check_sweep_quality(after)
+    assert after.sim_time_s < 1.5  # went on in contact, no new approach
+
+
+def test_tilt_sweep_rejects_bad_input(patient_sim, gel_sim):
+    from envs.robot import MAX_TILT_RAD, Trajectory
+
+    seg = Trajectory(np.array([[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
+    patient_sim.follow(seg, speed_m_s=0.02)
+    for bad in (0.0, MAX_TILT_RAD + 0.01, float("nan")):
+        with pytest.raises(ValueError, match="tilt_rad"):
+            patient_sim.tilt_sweep(bad)
+    with pytest.raises(ValueError, match="rate_rad_s"):
+        patient_sim.tilt_sweep(0.3, rate_rad_s=0.0)
+    fresh = RobotSim(gel_sim.phantom, T_probe_image=np.eye(4))
+    with pytest.raises(ValueError, match="steady contact"):
+        fresh.tilt_sweep(0.3)
