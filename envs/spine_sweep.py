@@ -35,6 +35,8 @@ MIN_TILT_RAD = float(np.deg2rad(1.0))
 #: Depth (m) below the face at which a fan's image plane moves at the probe speed and
 #: frames are taken ``frame_spacing_m`` apart.
 TILT_DEPTH_M = 0.04
+#: Path budget (m) a fan needs left (the most its face slides), else it is skipped.
+TILT_MIN_BUDGET_M = 0.012
 #: Length (m) of the gliding approach that makes contact at the start point on reset.
 SETTLE_GLIDE_M = 2e-3
 _STAGES = ("robot", "bmode", "segmentation", "compounding", "surface", "levels", "completion",
@@ -156,7 +158,8 @@ class LumbarSweepEnv(gym.Env):
     fan), acquiring frames as the image plane sweeps the tissue beyond the probe: with
     the probe transverse, positive tilts the beam cranially, negative caudally. The
     probe pivots where it stands; twice the farthest its face slides across the skin
-    meanwhile (a few millimetres) counts as path.
+    meanwhile (a few millimetres) counts as path, and with less than 12 mm of path
+    left the fan is skipped.
 
     A displacement shorter than 1 mm moves nothing (the step only sets the
     orientation). A segment that would leave the scan region is cut at its edge and
@@ -563,7 +566,7 @@ class LumbarSweepEnv(gym.Env):
     def _tilt(self, angle_rad: float) -> tuple[float, int, str | None]:
         """Fan in place by ``angle_rad`` (nothing below :data:`MIN_TILT_RAD`); returns
         (path m the face rolled, frames, end reason)."""
-        if abs(angle_rad) < MIN_TILT_RAD:
+        if abs(angle_rad) < MIN_TILT_RAD or self.budget_m - self.path_m < TILT_MIN_BUDGET_M:
             return 0.0, 0, None
         robot = self.patient.robot
         rate = min(robot.control_hz, 2.0 * self.speed_m_s / self.frame_spacing_m)
@@ -611,8 +614,8 @@ class LumbarSweepEnv(gym.Env):
         length = float(np.linalg.norm(d))
         left = self.budget_m - self.path_m
         if length > left:
-            d *= left / length
-            length = left
+            length = max(left, 0.0)
+            d *= length / max(float(np.linalg.norm(d)), 1e-12)
         if length < MIN_MOVE_M:
             return 0.0, 0, reason
         target = self.xy + d

@@ -449,3 +449,20 @@ def test_skin_stays_level_cranial_of_the_top_level():
     top = (grid["y"] >= tip_y) & (grid["y"] <= patient.region_m[1, 1])
     z = grid["z"][i, top]
     assert z.min() > z[0] - 0.004
+
+
+def test_fan_needs_path_left():
+    """A fan with less than TILT_MIN_BUDGET_M of path left is skipped, so fans never
+    overrun the path budget; a fan-only step never divides by a zero move."""
+    from envs.spine_sweep import TILT_MIN_BUDGET_M
+
+    env = LumbarSweepEnv(**make_kwargs("oracle", path_budget_m=TILT_MIN_BUDGET_M + 0.002))
+    env.reset(seed=0, options={"protocol": "linear"})
+    _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, -1.0, 1.0]))
+    assert info["frames_step"] > 0 and info["path_m"] <= info["path_budget_m"]
+    for _ in range(3):
+        if info["end_reason"] is not None:
+            break
+        _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, -1.0, 1.0]))
+        assert info["path_m"] <= info["path_budget_m"] + 1e-9
+    env.close()
