@@ -35,7 +35,7 @@ class TrainConfig:
     eval_patients: int = opt(6, "validation patients per periodic evaluation (best.zip)")
     start_protocol: str = opt("linear", "whose operator points start each episode")
     actions: str = opt("menu", "'menu': pick one of agents.segments.MENU's segments or stop; "
-                               "'box': the env's 4 continuous numbers")
+                               "'box': the env's 5 continuous numbers")
     path_cost_per_m: float = opt(0.5, "reward cost per metre of probe path")
     protocol_budget: float = opt(1.0, "path budget per episode, as a multiple of the start "
                                       "protocol's planned path (0: the env's fixed budget)")

@@ -6,7 +6,7 @@ orientation, stop, tilt in units of ``max_tilt_rad``). A policy that picks the n
 segment from a short menu explores the scan far better in the few thousand episodes a
 CPU affords than one that samples five continuous numbers. The default menu holds the
 probe transverse (as the operator does), moves it along the spine (world y: +
-cranial) or fans it in place:
+cranial) or fans it:
 
 | Index | Segment                                  |
 |-------|------------------------------------------|
@@ -15,9 +15,15 @@ cranial) or fans it in place:
 | 2     | 10 mm caudal                             |
 | 3     | 10 mm cranial                            |
 | 4     | 20 mm cranial                            |
-| 5     | fan in place, beam tilted 30 deg cranial |
-| 6     | fan in place, beam tilted 30 deg caudal  |
+| 5     | fan 30 deg cranially, then 40 mm caudal  |
+| 6     | fan 30 deg caudally in place             |
 | 7     | stop                                     |
+
+A fan rocks the probe in place about its array axis (the env's fifth action): over the
+start point a cranial fan images the top of L1, which a transverse sweep starting there
+never reaches; near the sacrum a caudal fan images below the probe. Entry 5 fans and
+then sweeps on, so that "fan first" and "sweep at once" are one choice apart at every
+step.
 
 :class:`SegmentActions` wraps an env so that it takes menu indices (training);
 :class:`MenuPolicy` wraps a policy trained on it so that its ``predict`` returns the
@@ -36,7 +42,7 @@ import numpy as np
 MENU: tuple[tuple[float, float, str, float], ...] = (
     (0.0, -0.04, "transverse", 0.0), (0.0, -0.02, "transverse", 0.0),
     (0.0, -0.01, "transverse", 0.0), (0.0, 0.01, "transverse", 0.0),
-    (0.0, 0.02, "transverse", 0.0), (0.0, 0.0, "transverse", 30.0),
+    (0.0, 0.02, "transverse", 0.0), (0.0, -0.04, "transverse", 30.0),
     (0.0, 0.0, "transverse", -30.0))
 #: The menu of the policies trained before the env could fan (moves only).
 MOVES_ONLY: tuple[tuple[float, float, str, float], ...] = MENU[:5]

@@ -176,7 +176,7 @@ def test_segment_menu_maps_indices_to_env_actions():
     assert table.shape == (len(MENU) + 1, 5)
     np.testing.assert_allclose(table[0], [0, -1, -1, -1, 0])      # 40 mm caudal, transverse
     np.testing.assert_allclose(table[3], [0, 0.25, -1, -1, 0])    # 10 mm cranial
-    np.testing.assert_allclose(table[5], [0, 0, -1, -1, 1])       # fan 30 deg cranial
+    np.testing.assert_allclose(table[5], [0, -1, -1, -1, 1])      # fan 30 deg cranial, 40 mm
     np.testing.assert_allclose(table[6], [0, 0, -1, -1, -1])      # fan 30 deg caudal
     np.testing.assert_allclose(table[-1], [0, 0, 0, 1, 0])        # stop
     np.testing.assert_allclose(menu_actions(0.04, np.deg2rad(60.0))[5, 4], 0.5)
