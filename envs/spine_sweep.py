@@ -155,8 +155,9 @@ class LumbarSweepEnv(gym.Env):
 
     A tilt of 1 deg or more first rocks the probe in place about its array axis to
     that angle and back (:meth:`envs.robot.RobotSim.tilt_sweep`, the sonographer's
-    fan), acquiring frames as the image plane sweeps the tissue beyond the probe: with
-    the probe transverse, positive tilts the beam cranially, negative caudally. The
+    fan), in the orientation the probe has before the step, acquiring frames as the
+    image plane sweeps the tissue beyond the probe: with the probe transverse, positive
+    tilts the beam cranially, negative caudally. The
     probe pivots where it stands; twice the farthest its face slides across the skin
     meanwhile (a few millimetres) counts as path, and with less than 12 mm of path
     left the fan is skipped.
