@@ -48,7 +48,7 @@ TRAIN_SEEDS = tuple(range(2000, 2016))
 POLICY_FILE = Path(__file__).resolve().parents[1] / "weights" / "ppo_sweep.zip"
 #: Column names of the tables (``us`` / ``ref``: Table II's population and refined network).
 NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "PPO",
-         "us": "US", "ref": "Ref."}
+         "linear_fan": "Linear+fan", "us": "US", "ref": "Ref."}
 
 
 def load_policy(path: Path | str):
@@ -271,6 +271,9 @@ def main(argv: list[str] | None = None) -> dict:
                         help="also scan the gel phantom (Table I)")
     parser.add_argument("--refine-patients", type=int, default=3,
                         help="held-out patients of Table II (0: skip)")
+    parser.add_argument("--fan-reference", action=argparse.BooleanOptionalAction,
+                        default=True, help="also run Linear with a cranial fan first "
+                        "(agents.scripted.FanFirst), a reference beside the paper's protocols")
     parser.add_argument("--seed", type=int, default=0, help="reset seed of every episode")
     parser.add_argument("--out", type=Path, default=Path("results/agents"))
     args = parser.parse_args(argv)
@@ -299,6 +302,10 @@ def main(argv: list[str] | None = None) -> dict:
     start = meta.get("start_protocol", "linear")
     source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)])
     env = make_env(source, args.perception, env_kwargs)
+    if args.fan_reference:
+        from agents.scripted import FanFirst
+
+        policies["linear_fan"] = FanFirst(env)
     rows = evaluate(env, policies, source.keys(), args.seed, start)
     names = list(policies)
     best = best_protocol(rows, protocols) if protocols else None
@@ -320,6 +327,12 @@ def main(argv: list[str] | None = None) -> dict:
                f"p = {t['p_value']:.3g} over {t['n']} patients; path "
                f"{report[f'ppo_vs_{best}_path_m']['mean_a']:.3f} vs "
                f"{report[f'ppo_vs_{best}_path_m']['mean_b']:.3f} m.", ""]
+    if "ppo" in policies and "linear_fan" in policies:
+        t = report["ppo_vs_linear_fan_cd"] = paired_test(rows, "ppo", "linear_fan")
+        md += ["### PPO against Linear with a fan first (scripted reference)", "",
+               f"PPO mean CD {t['mean_a']:.2f} vs {t['mean_b']:.2f} "
+               f"({100 * t['relative_change']:+.1f} %), Wilcoxon one-sided p = "
+               f"{t['p_value']:.3g} over {t['n']} patients.", ""]
     args.out.mkdir(parents=True, exist_ok=True)
     write_csv(rows, args.out / "agents.csv")
     bar_chart(rows, names, args.out / "agents.png")

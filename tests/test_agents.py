@@ -156,8 +156,27 @@ def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread
         assert (out / name).is_file() and (out / name).stat().st_size > 0
     md = (out / "agents.md").read_text()
     assert "| L3 |" in md and "Linear" in md and "U-shape" in md and "PPO" not in md
-    rows = (out / "agents.csv").read_text().splitlines()
-    assert len(rows) == 3 and rows[0].startswith("patient,")
+    assert "Linear+fan" in md
+    import csv
+
+    rows = {r["policy"]: r for r in csv.DictReader((out / "agents.csv").open())}
+    assert set(rows) == {"linear", "u_shape", "linear_fan"}
+    # the fan reference is Linear with a cranial fan first: more frames, same budget
+    lin, fan = rows["linear"], rows["linear_fan"]
+    assert int(fan["frames"]) > int(lin["frames"]) and int(fan["steps"]) == int(lin["steps"])
+    assert float(fan["path_m"]) <= float(lin["path_m"]) + 0.012
+
+
+def test_fan_first_rejects_bad_input():
+    from agents.scripted import FanFirst
+
+    class Env:
+        unwrapped = None
+
+    with pytest.raises(ValueError, match="protocol"):
+        FanFirst(Env(), "spiral")
+    with pytest.raises(ValueError, match="tilt"):
+        FanFirst(Env(), "linear", tilt=0.0)
 
 
 def test_segment_menu_maps_indices_to_env_actions():
