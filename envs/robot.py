@@ -289,7 +289,6 @@ class RobotSim:
         # Controller state after the last sweep that ended in steady contact (see
         # ``follow(continue_contact=True)``); None when the robot must start afresh.
         self._carry: _LoopState | None = None
-        self._carry_ref: tuple[np.ndarray, np.ndarray] | None = None  # its last reference
 
     @property
     def tissue_stiffness_n_m(self) -> float:
@@ -564,20 +563,16 @@ class RobotSim:
                                   ("rate_rad_s", rate_rad_s, 0.0, 5.0)):
             if not (np.isfinite(val) and lo < val <= hi):
                 raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
-        if self._carry is None or self._carry_ref is None:
+        if self._carry is None:
             raise ValueError("tilt_sweep needs the probe in steady contact: call follow() "
                              "first (it must end without a fault)")
-        st, (p0, R0) = self._carry, self._carry_ref
-        self._carry = None
+        st, self._carry = self._carry, None
+        p0, R0 = st.p_ref_last, st.R_ref_last
         dt = 1.0 / self.control_hz
         period = np.pi * abs(tilt_rad) / rate_rad_s
         t = np.arange(int(np.ceil(period / dt)) + 1) * dt
         angle = 0.5 * tilt_rad * (1.0 - np.cos(2.0 * np.pi * np.minimum(t / period, 1.0)))
-        c, s = np.cos(angle), np.sin(angle)
-        Rx = np.zeros((len(t), 3, 3))
-        Rx[:, 0, 0] = 1.0
-        Rx[:, 1, 1], Rx[:, 1, 2], Rx[:, 2, 1], Rx[:, 2, 2] = c, -s, s, c
-        R_d = R0 @ Rx
+        R_d = R0 @ _rotvec_to_matrix(angle[:, None] * np.array([1.0, 0.0, 0.0]))
         # The probe sits a steady distance ``a`` along its axis from the reference (the
         # force loop's push less the impedance's give): swing the reference against the
         # tilt so that the probe pivots where it stands instead of sliding on the skin.
@@ -586,8 +581,7 @@ class RobotSim:
         p_ref = p_now - a * R_d[:, :, 2]
         seg = np.zeros(len(t), dtype=np.int64)
         self._check_reachable(p_ref[[0, len(t) // 2]], R_d[[0, len(t) // 2]], seg[:2])
-        dense = np.stack([p0, p0 + 1e-9])
-        dense_n = np.repeat(-R0[None, :, 2], 2, axis=0)
+        dense, dense_n = p0[None], -R0[None, :, 2]
         st = replace(st, f_max=0.0, torque_ratio=0.0, steps=0, reason=None)
         return self._sweep(p_ref, R_d, np.zeros_like(p_ref), seg, dense, dense_n, st,
                            frame_rate_hz, tracking_noise_m, tracking_noise_rad, rng, t_wall)
@@ -607,7 +601,8 @@ class RobotSim:
             n_rec = self._loop(p_ref, R_d, v_d, st, rec=(rec_q, rec_f, rec_i, steps_per_frame))
             reason = st.reason
             if reason is None:
-                self._carry, self._carry_ref = st, (p_ref[-1].copy(), R_d[-1].copy())
+                st.p_ref_last, st.R_ref_last = p_ref[-1].copy(), R_d[-1].copy()
+                self._carry = st
         return self._finish(rec_q[:n_rec], rec_f[:n_rec], rec_i[:n_rec], p_ref, R_d, seg,
                             dense, dense_n, st, reason, tracking_noise_m, tracking_noise_rad,
                             rng, t_wall)
@@ -799,6 +794,9 @@ class _LoopState:
     settled: bool = False
     steps: int = 0
     reason: str | None = None
+    # the last commanded reference (m, rotation) of the sweep, where a fan goes on from
+    p_ref_last: np.ndarray | None = None
+    R_ref_last: np.ndarray | None = None
 
 
 def _trapezoid(length: float, speed: float, accel: float, dt: float) -> np.ndarray:
