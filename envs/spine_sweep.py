@@ -513,12 +513,17 @@ class LumbarSweepEnv(gym.Env):
         """Sweep ``traj``; with ``continue_contact`` the robot goes on from the contact
         of the previous segment (no lift-off between segments) when the segment starts
         where that one ended in the same orientation."""
-        rate = min(self.patient.robot.control_hz, 2.0 * self.speed_m_s / self.frame_spacing_m)
         return self.patient.robot.follow(
-            traj, speed_m_s=self.speed_m_s, frame_rate_hz=rate, accel_m_s2=self.accel_m_s2,
+            traj, speed_m_s=self.speed_m_s, frame_rate_hz=self._frame_rate_hz(),
+            accel_m_s2=self.accel_m_s2,
             force_n=self.force_n,
             force_limit_n=self.force_limit_n, tracking_noise_m=self.tracking_noise_m,
             rng=int(self.np_random.integers(2**31)), continue_contact=continue_contact)
+
+    def _frame_rate_hz(self) -> float:
+        """Rate (Hz) at which the robot records poses: two per ``frame_spacing_m`` at the
+        probe speed, so that :meth:`_acquire` finds a frame in every spacing."""
+        return min(self.patient.robot.control_hz, 2.0 * self.speed_m_s / self.frame_spacing_m)
 
     # ------------------------------------------------------------------ step
     def step(self, action):
@@ -569,14 +574,12 @@ class LumbarSweepEnv(gym.Env):
         (path m the face rolled, frames, end reason)."""
         if abs(angle_rad) < MIN_TILT_RAD or self.budget_m - self.path_m < TILT_MIN_BUDGET_M:
             return 0.0, 0, None
-        robot = self.patient.robot
-        rate = min(robot.control_hz, 2.0 * self.speed_m_s / self.frame_spacing_m)
         t0 = time.perf_counter()
         try:
-            sweep = robot.tilt_sweep(angle_rad, frame_rate_hz=rate,
-                                     rate_rad_s=self.speed_m_s / TILT_DEPTH_M,
-                                     tracking_noise_m=self.tracking_noise_m,
-                                     rng=int(self.np_random.integers(2**31)))
+            sweep = self.patient.robot.tilt_sweep(
+                angle_rad, frame_rate_hz=self._frame_rate_hz(),
+                rate_rad_s=self.speed_m_s / TILT_DEPTH_M, tracking_noise_m=self.tracking_noise_m,
+                rng=int(self.np_random.integers(2**31)))
         except ValueError:
             self.timings["robot"] += time.perf_counter() - t0
             return 0.0, 0, "unreachable"
@@ -625,7 +628,7 @@ class LumbarSweepEnv(gym.Env):
         try:
             sweep = self._follow(traj, continue_contact=True)
         except ValueError:
-            self.timings["robot"] = time.perf_counter() - t0
+            self.timings["robot"] += time.perf_counter() - t0
             return 0.0, 0, "unreachable"
         self.timings["robot"] += time.perf_counter() - t0
         self._record_forces(sweep)
