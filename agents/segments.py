@@ -37,6 +37,8 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
+from envs.spine_sweep import DEFAULT_MAX_TILT_RAD
+
 #: The default menu: (dx m, dy m, orientation "transverse" | "sagittal", fan tilt deg)
 #: per entry, and a final stop.
 MENU: tuple[tuple[float, float, str, float], ...] = (
@@ -48,7 +50,7 @@ MENU: tuple[tuple[float, float, str, float], ...] = (
 MOVES_ONLY: tuple[tuple[float, float, str, float], ...] = MENU[:5]
 
 
-def menu_actions(max_step_m: float, max_tilt_rad: float = float(np.deg2rad(30.0)),
+def menu_actions(max_step_m: float, max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,
                  menu: Sequence[tuple[float, float, str, float]] = MENU) -> np.ndarray:
     """(len(menu) + 1, 5) float32 env actions, one per menu entry, the stop last.
 
@@ -118,7 +120,7 @@ class MenuPolicy:
     model's number of actions (:func:`menu_for`)."""
 
     def __init__(self, model, max_step_m: float,
-                 max_tilt_rad: float = float(np.deg2rad(30.0))) -> None:
+                 max_tilt_rad: float = DEFAULT_MAX_TILT_RAD) -> None:
         self.model = model
         self.table = menu_actions(max_step_m, max_tilt_rad,
                                   menu_for(int(model.action_space.n)))

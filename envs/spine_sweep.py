@@ -30,6 +30,8 @@ VECTOR_FIELDS = (
 )
 #: Displacements shorter than this (m) move nothing: the step only sets the orientation.
 MIN_MOVE_M = 1e-3
+#: Default largest fan tilt (rad) of the env's fifth action (30 deg).
+DEFAULT_MAX_TILT_RAD = float(np.deg2rad(30.0))
 #: Tilts smaller than this (rad) do not fan.
 MIN_TILT_RAD = float(np.deg2rad(1.0))
 #: Depth (m) below the face at which a fan's image plane moves at the probe speed and
@@ -287,7 +289,7 @@ class LumbarSweepEnv(gym.Env):
 
     def __init__(self, patients: PatientSource | str | list = "synthetic",
                  perception: str = "learned", protocol: str = "zigzag", probe=None,
-                 max_step_m: float = 0.04, max_tilt_rad: float = float(np.deg2rad(30.0)),
+                 max_step_m: float = 0.04, max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,
                  max_steps: int = 50, path_budget_m: float = 1.0,
                  protocol_budget: float | None = None,
                  speed_m_s: float = 0.03, accel_m_s2: float = 0.1,
