@@ -283,6 +283,78 @@ def chain_sample(phantom, pattern: str, rng: np.random.Generator, n_points: int 
     return pts, point_classes(phantom, pts)
 
 
+#: Scans of :func:`env_samples`: the paper's three protocols, Linear with a cranial fan
+#: first, and random walks of segments along the spine with fans in place.
+ENV_SCANS = ("linear", "u_shape", "zigzag", "linear_fan", "random")
+
+
+def _random_scan_actions(rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 5) env actions of a random scan: transverse segments mostly caudal (40, 20
+    or 10 mm; now and then 10 or 20 mm back up), a little off the midline, a fan in
+    place before a third of them (cranial more often than caudal), then a stop."""
+    dy = rng.choice([-1.0, -0.5, -0.25, 0.25, 0.5], size=n, p=[0.45, 0.2, 0.1, 0.15, 0.1])
+    dx = rng.uniform(-0.1, 0.1, n)
+    tilt = rng.choice([0.0, 1.0, -1.0], size=n, p=[0.65, 0.25, 0.1])
+    tilt = tilt * rng.uniform(0.5, 1.0, n)
+    acts = np.column_stack([dx, dy, -np.ones(n), -np.ones(n), tilt])
+    return np.vstack([acts, [0.0, 0.0, 0.0, 1.0, 0.0]]).astype(np.float32)
+
+
+def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = ENV_SCANS,
+                n_points: int = 4096, env=None) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Labelled surface clouds of the env's own chain, after every step of its scans.
+
+    :class:`envs.spine_sweep.LumbarSweepEnv` (oracle masks, so the clouds do not
+    depend on the classifier being trained) scans patient ``seed`` under force control
+    with each of ``scans`` (:data:`ENV_SCANS`; each protocol from its own operator
+    points, the rest from Linear's): the robot's real poses, fans in place included,
+    and the partial clouds an episode shows the classifier step by step. Each point is
+    labelled by :func:`point_classes`.
+
+    Args:
+        seed: synthetic patient seed.
+        rng: generator of the reset seeds and the random scans.
+        scans: which scans to run.
+        n_points: surface points per cloud (the env's ``n_surface_points``).
+        env: a ``LumbarSweepEnv`` to reuse (its patients must include ``seed``); made
+            with the training settings (each scan's path budget: its protocol's path)
+            if None.
+
+    Returns:
+        a list of ``(points (N, 3) world m, classes (N,) int 0..5)``, N <= n_points.
+    """
+    from envs.patients import SyntheticPatients
+    from envs.spine_sweep import LumbarSweepEnv
+
+    for s in scans:
+        if s not in ENV_SCANS:
+            raise ValueError(f"scan must be one of {ENV_SCANS}, got {s!r}")
+    if env is None:
+        env = LumbarSweepEnv(patients=SyntheticPatients([seed]), perception="oracle",
+                             protocol="linear", protocol_budget=1.0,
+                             n_surface_points=n_points, uncertainty_samples=0)
+    key = f"seed-{seed}"
+    out = []
+    for scan in scans:
+        protocol = scan if scan in ("linear", "u_shape", "zigzag") else "linear"
+        env.reset(seed=int(rng.integers(1 << 31)), options={"patient": key,
+                                                             "protocol": protocol})
+        if scan == "random":
+            actions = _random_scan_actions(rng, env.max_steps)
+        else:
+            actions = env.scripted_actions(protocol).copy()
+            if scan == "linear_fan":
+                actions[0, 4] = rng.uniform(0.5, 1.0)
+        done, t = False, 0
+        while not done:
+            _, _, terminated, truncated, _ = env.step(actions[min(t, len(actions) - 1)])
+            done, t = terminated or truncated, t + 1
+            pts = np.asarray(env.points_m, dtype=np.float64)
+            if len(pts) >= 64:
+                out.append((pts, point_classes(env.patient.phantom, pts)))
+    return out
+
+
 def raycast_sample(spine, rng: np.random.Generator, n_points: int = 4096,
                    noise_m: float = 5e-4) -> tuple[np.ndarray, np.ndarray]:
     """Points and classes of a clean ultrasound-aware ray cast of the spine's meshes.

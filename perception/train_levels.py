@@ -5,11 +5,14 @@
 Clouds come from ``perception.data``: ``chain`` runs scripted sweeps through the
 simulator, the true bone masks, compounding and surface extraction (the points the
 env's pipeline produces); ``chain_unet`` uses the shipped U-Net's masks instead;
-``raycast`` uses clean ultrasound-aware ray casts of the meshes; ``mixed`` draws
-from ``chain`` and ``raycast``; ``toy_raycast`` ray-casts toy spines (smoke runs
-only). Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
+``raycast`` uses clean ultrasound-aware ray casts of the meshes; ``env`` runs the
+env itself (force-controlled robot, fans in place, the partial cloud after every step;
+:func:`perception.data.env_samples`); ``toy_raycast`` ray-casts toy spines (smoke runs
+only). Sources combine with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``).
+Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
 held-out seeds start at 100000; the manifest gets held-out per-point accuracy and the
-confusion matrix on ``chain`` clouds (or the chosen source). Seeded and resumable.
+confusion matrix on each ``--eval-source`` (default: the training sources, ``chain``
+for ``mixed``). ``--init`` fine-tunes shipped weights. Seeded and resumable.
 """
 
 from __future__ import annotations
@@ -43,7 +46,9 @@ from perception.training import (
 
 HELD_OUT_SEED0 = 100_000
 MODULE = "perception.train_levels"
-SOURCES = ("chain", "chain_unet", "raycast", "mixed", "toy_raycast")
+SOURCES = ("chain", "chain_unet", "raycast", "env", "toy_raycast")
+#: Named combinations of :data:`SOURCES`.
+ALIASES = {"mixed": "chain+raycast"}
 
 
 @dataclass
@@ -56,7 +61,9 @@ class Args:
     val_patients: int = 6
     sweeps_per_pattern: int = 2
     source: str = "chain"
-    eval_source: str = ""  # default: the training source ("chain" for "mixed")
+    eval_source: str = ""  # default: the training sources ("chain" for "mixed")
+    env_random_scans: int = 3  # random scans per patient of the "env" source
+    init: str = ""  # weights to start from (fine-tuning), e.g. weights/level_pointnet.pt
     seed: int = 0
     threads: int = 0
     max_minutes: float = float("inf")
@@ -65,25 +72,41 @@ class Args:
     no_manifest: bool = False
 
 
+def split_sources(spec: str, flag: str = "--source") -> tuple[str, ...]:
+    """The sources of ``spec`` (``"chain+env"``, an alias of :data:`ALIASES`)."""
+    parts = tuple(ALIASES.get(spec, spec).split("+"))
+    for p in parts:
+        if p not in SOURCES:
+            raise ValueError(f"{flag} must be one of {SOURCES} (joined with '+') or "
+                             f"{sorted(ALIASES)}, got {spec!r} (unknown {p!r})")
+    if len(set(parts)) != len(parts):
+        raise ValueError(f"{flag} names a source twice: {spec!r}")
+    return parts
+
+
 def parse_args(argv: list[str] | None = None) -> Args:
     a = parse_dataclass_args(Args, argv, __doc__.splitlines()[0])
-    if a.source not in SOURCES:
-        raise ValueError(f"--source must be one of {SOURCES}, got {a.source!r}")
+    split_sources(a.source)
     if not a.eval_source:
         a.eval_source = "chain" if a.source == "mixed" else a.source
-    if a.eval_source not in SOURCES or a.eval_source == "mixed":
-        raise ValueError(f"--eval-source must be one of {SOURCES[:3]}, got {a.eval_source!r}")
+    split_sources(a.eval_source, "--eval-source")
     if min(a.steps, a.batch, a.n_points, a.train_patients, a.val_patients,
-           a.sweeps_per_pattern) < 1:
+           a.sweeps_per_pattern) < 1 or a.env_random_scans < 0:
         raise ValueError("--steps, --batch, --n-points, --train-patients, --val-patients and "
-                         "--sweeps-per-pattern must be >= 1")
+                         "--sweeps-per-pattern must be >= 1, --env-random-scans >= 0")
+    if a.init and not Path(a.init).is_file():
+        raise ValueError(f"--init: no weights at {a.init}")
     return a
 
 
 def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
     rng = np.random.default_rng([seed, 3])
     clouds, classes = [], []
-    if source in ("raycast", "toy_raycast"):
+    if source == "env":
+        scans = data.ENV_SCANS[:-1] + ("random",) * a.env_random_scans
+        samples = data.env_samples(seed, rng, scans, a.n_points)
+        clouds, classes = [p for p, _ in samples], [c for _, c in samples]
+    elif source in ("raycast", "toy_raycast"):
         if source == "raycast":
             from envs.anatomy import sample_spine
 
@@ -115,8 +138,9 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
 
 def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
     """The labelled clouds of one patient seed (cached outside the repo)."""
-    f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{a.sweeps_per_pattern}_"
-                                            f"{a.n_points}.npz",
+    per = (f"{len(data.ENV_SCANS) - 1}p{a.env_random_scans}r" if source == "env"
+           else a.sweeps_per_pattern)
+    f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}.npz",
                       lambda: _make_clouds(seed, source, a))
     bounds = np.concatenate([[0], np.cumsum(f["sizes"])])
     return [(f["points"][s:e].astype(np.float64), f["classes"][s:e].astype(np.int64))
@@ -165,18 +189,28 @@ def evaluate(clf: LevelClassifier, clouds) -> dict:
 def main(argv: list[str] | None = None) -> dict:
     a = parse_args(argv)
     rng = seed_run(a.seed, a.threads)
-    sources = ("chain", "raycast") if a.source == "mixed" else (a.source,)
+    sources = split_sources(a.source)
     train = load_set(range(a.train_patients), sources, a, "train clouds")
-    val = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), (a.eval_source,), a,
-                   "held-out clouds")
-    if not train or not val:
+    held_out = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
+    val = {src: load_set(held_out, (src,), a, f"held-out clouds ({src})")
+           for src in split_sources(a.eval_source, "--eval-source")}
+    if not train or not all(val.values()):
         raise RuntimeError("no usable clouds (the sweeps saw too little bone)")
 
-    model = PointNetSeg(n_classes=N_CLASSES)
+    init_from = None
+    if a.init:
+        from envs.io_utils import read_manifest
+
+        if Path(a.init).resolve() == WEIGHTS_FILE.resolve():
+            prev = read_manifest().get(WEIGHTS_NAME, {})
+            init_from = {k: prev.get(k) for k in ("command", "steps_done", "held_out")}
+        model = LevelClassifier.pretrained(a.init, device="cpu").model.train()
+    else:
+        model = PointNetSeg(n_classes=N_CLASSES)
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
-                    "source", "seed")}
+                    "source", "seed", "init", "env_random_scans")}
     state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
 
     def batch_loss() -> torch.Tensor:
@@ -187,7 +221,8 @@ def main(argv: list[str] | None = None) -> dict:
         model, opt, batch_loss, steps=a.steps, lr=a.lr, max_minutes=a.max_minutes,
         ckpt_every=a.ckpt_every, state_path=state_path, rng=rng, key=key, desc="train PointNet")
     clf = LevelClassifier(model.eval(), device="cpu")
-    scores = evaluate(clf, val)
+    by_source = {src: evaluate(clf, clouds) for src, clouds in val.items()}
+    scores = next(iter(by_source.values()))
     report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,
               "eval_source": a.eval_source, "train_seeds": [0, a.train_patients - 1],
               "held_out_seeds": [HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients - 1],
@@ -195,7 +230,10 @@ def main(argv: list[str] | None = None) -> dict:
               "train_time_s": round(train_time, 1), "torch_threads": torch.get_num_threads(),
               "loss_first_20": float(np.mean(losses[:20])) if losses else None,
               "loss_last_20": float(np.mean(losses[-20:])) if losses else None,
-              "held_out": scores, "config": model.config}
+              "held_out": scores, "config": model.config, "init": a.init or None,
+              "init_from": init_from}
+    if len(by_source) > 1:
+        report["held_out_by_source"] = by_source
     clf.save(a.out, scores={k: v for k, v in scores.items() if k != "confusion_matrix"})
     if not a.no_manifest:
         update_manifest(WEIGHTS_NAME, report)

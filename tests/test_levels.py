@@ -184,3 +184,52 @@ def test_full_chain_on_a_block_phantom():
     top = 0.135 + 0.003 * np.cos(40 * pts[:, 0])
     on_top = cls > 0
     assert np.median(np.abs(pts[on_top, 2] - top[on_top])) < 2e-3
+
+
+def _small_env():
+    from completion.model import CompleterConfig, ShapeCompleter
+    from envs.patients import SyntheticPatients
+    from envs.spine_sweep import LumbarSweepEnv
+
+    torch.manual_seed(0)
+    completer = ShapeCompleter(CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2,
+                                               feat=64, z_dim=16)).eval()
+    return LumbarSweepEnv(patients=SyntheticPatients([0], spacing_m=2e-3, mesh_spacing_m=2e-3),
+                          perception="oracle", protocol="linear", protocol_budget=1.0,
+                          max_steps=8, frame_spacing_m=4e-3, n_surface_points=512,
+                          uncertainty_samples=0, map_shape=(36, 36), emd_points=64,
+                          completer=completer)
+
+
+def test_env_samples_are_the_envs_clouds_step_by_step():
+    """One labelled cloud per env step; a first fan reaches above the Linear start."""
+    env = _small_env()
+    clouds = data.env_samples(0, np.random.default_rng(1), ("linear", "linear_fan"),
+                              n_points=512, env=env)
+    steps = len(env.scripted_actions("linear"))
+    assert 2 * (steps - 1) <= len(clouds) <= 2 * steps
+    lin, fan = clouds[0][0], clouds[len(clouds) // 2][0]
+    assert fan[:, 1].max() > lin[:, 1].max() + 5e-3  # the fan images cranial of the probe
+    for pts, cls in clouds:
+        assert pts.shape == (len(cls), 3) and len(pts) <= 512
+        assert np.mean(cls > 0) > 0.6  # on lumbar bone, as the voxel labels say
+        # The voxel labels agree with the env's own oracle (nearest mesh) on the levels.
+        ref = env.patient.nearest_levels(pts)
+        both = (cls > 0) & (ref > 0)
+        assert np.mean(cls[both] == ref[both]) > 0.9
+    with pytest.raises(ValueError, match="spiral"):
+        data.env_samples(0, np.random.default_rng(1), ("spiral",), env=env)
+
+
+def test_training_sources_combine_and_bad_names_are_named():
+    from perception.train_levels import parse_args, split_sources
+
+    assert split_sources("mixed") == ("chain", "raycast")
+    assert split_sources("chain+env") == ("chain", "env")
+    with pytest.raises(ValueError, match="'spline'"):
+        split_sources("chain+spline")
+    with pytest.raises(ValueError, match="twice"):
+        split_sources("env+env")
+    assert parse_args(["--source", "chain+env"]).eval_source == "chain+env"
+    with pytest.raises(ValueError, match="--init"):
+        parse_args(["--init", "weights/nope.pt"])
