@@ -51,6 +51,15 @@ NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "
          "linear_fan": "Linear+fan", "us": "US", "ref": "Ref."}
 
 
+def _display_path(path: Path) -> str:
+    """``path`` relative to the repository when it lies inside it (reports name no
+    machine's folders), else as given."""
+    try:
+        return str(Path(path).resolve().relative_to(POLICY_FILE.parents[1]))
+    except ValueError:
+        return str(path)
+
+
 def load_policy(path: Path | str):
     """``(policy, meta)``: the stable-baselines3 PPO at ``path`` and its sidecar JSON
     (``<path>.json``: env settings, start protocol and action set of its training). A
@@ -310,7 +319,7 @@ def main(argv: list[str] | None = None) -> dict:
     names = list(policies)
     best = best_protocol(rows, protocols) if protocols else None
     report: dict[str, Any] = {"patients": source.keys(), "perception": args.perception,
-                              "policy": str(args.policy) if "ppo" in policies else None,
+                              "policy": _display_path(args.policy) if "ppo" in policies else None,
                               "best_protocol": best}
     md = [f"# Scan policies on {args.patients} held-out patients ({args.perception} perception)",
           "", "Command: `" + " ".join(["python -m agents.evaluate",

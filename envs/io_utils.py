@@ -89,10 +89,12 @@ def read_manifest() -> dict[str, Any]:
     return json.loads(MANIFEST.read_text())
 
 
-def update_manifest(name: str, entry: dict[str, Any]) -> None:
-    """Set the manifest entry of ``name`` (adds a UTC ``created`` time stamp)."""
+def update_manifest(name: str, entry: dict[str, Any], created: str | None = None) -> None:
+    """Set the manifest entry of ``name`` with a UTC ``created`` time stamp (now, or
+    ``created`` when an existing entry only gains figures)."""
     manifest = read_manifest()
-    manifest[name] = {**entry, "created": datetime.now(timezone.utc).isoformat(timespec="seconds")}
+    stamp = created or datetime.now(timezone.utc).isoformat(timespec="seconds")
+    manifest[name] = {**entry, "created": stamp}
     write_json_atomic(MANIFEST, dict(sorted(manifest.items())))
 
 

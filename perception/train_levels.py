@@ -12,7 +12,9 @@ only). Sources combine with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``
 Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
 held-out seeds start at 100000; the manifest gets held-out per-point accuracy and the
 confusion matrix on each ``--eval-source`` (default: the training sources, ``chain``
-for ``mixed``). ``--init`` fine-tunes shipped weights. Seeded and resumable.
+for ``mixed``). ``--init`` fine-tunes shipped weights; ``--eval-only`` scores the
+weights at ``--out`` on more sources (e.g. ``chain_unet``) and adds them to their
+manifest entry. Seeded and resumable.
 """
 
 from __future__ import annotations
@@ -70,6 +72,7 @@ class Args:
     ckpt_every: int = 200
     out: Path = WEIGHTS_FILE
     no_manifest: bool = False
+    eval_only: bool = False  # score the weights at --out on --eval-source, add to manifest
 
 
 def split_sources(spec: str, flag: str = "--source") -> tuple[str, ...]:
@@ -186,9 +189,31 @@ def evaluate(clf: LevelClassifier, clouds) -> dict:
             "clouds": len(clouds), "points": int(total)}
 
 
+def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
+    """Score the weights at ``a.out`` on the held-out clouds of every ``--eval-source``
+    and add the scores to their manifest entry (``held_out_by_source``)."""
+    from envs.io_utils import read_manifest
+
+    clf = LevelClassifier.pretrained(a.out, device="cpu")
+    held_out = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
+    by_source = {src: evaluate(clf, load_set(held_out, (src,), a, f"held-out clouds ({src})"))
+                 for src in split_sources(a.eval_source, "--eval-source")}
+    if not a.no_manifest:
+        entry = read_manifest().get(WEIGHTS_NAME)
+        if entry is None or entry.get("file") != a.out.name:
+            raise ValueError(f"the manifest has no entry for {a.out.name}; train it first")
+        entry["held_out_by_source"] = {**entry.get("held_out_by_source", {}), **by_source}
+        entry["eval_command"] = command_line(MODULE, argv)
+        update_manifest(WEIGHTS_NAME, entry, created=entry.pop("created", None))
+    print({src: round(s["accuracy"], 4) for src, s in by_source.items()})
+    return by_source
+
+
 def main(argv: list[str] | None = None) -> dict:
     a = parse_args(argv)
     rng = seed_run(a.seed, a.threads)
+    if a.eval_only:
+        return evaluate_only(a, argv)
     sources = split_sources(a.source)
     train = load_set(range(a.train_patients), sources, a, "train clouds")
     held_out = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
@@ -223,7 +248,7 @@ def main(argv: list[str] | None = None) -> dict:
     clf = LevelClassifier(model.eval(), device="cpu")
     by_source = {src: evaluate(clf, clouds) for src, clouds in val.items()}
     scores = next(iter(by_source.values()))
-    report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,
+    report = {"file": str(a.out.name), "command": command_line(MODULE, argv), "source": a.source,
               "eval_source": a.eval_source, "train_seeds": [0, a.train_patients - 1],
               "held_out_seeds": [HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients - 1],
               "train_clouds": len(train), "steps_done": step, "steps": a.steps,

@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> dict:
         scores["env_probe"] = evaluate(seg, *env_val, pixel_spacing_m(a, env=True))
     pick = np.linspace(0, len(val_x) - 1, 8).astype(int)
     heldout_figure(a.figure, val_x[pick], seg.predict(val_x[pick]), val_y[pick])
-    report = {"file": str(a.out.name), "command": command_line(MODULE), "source": a.source,
+    report = {"file": str(a.out.name), "command": command_line(MODULE, argv), "source": a.source,
               "train_seeds": [0, a.train_patients - 1],
               "held_out_seeds": [HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients - 1],
               "frames_train": int(len(train_x)), "steps_done": step, "steps": a.steps,

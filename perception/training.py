@@ -32,9 +32,11 @@ def cached_arrays(path: Path, make: Callable[[], dict[str, np.ndarray]]) -> dict
     return arrays
 
 
-def command_line(module: str) -> str:
-    """The command that was run, as ``python -m <module> <args>``."""
-    return " ".join(["python", "-m", module, *map(shlex.quote, sys.argv[1:])])
+def command_line(module: str, argv: list[str] | None = None) -> str:
+    """The command that was run, as ``python -m <module> <args>`` (``argv``, the
+    arguments ``main`` was given, or the process's own)."""
+    args = sys.argv[1:] if argv is None else argv
+    return " ".join(["python", "-m", module, *map(shlex.quote, args)])
 
 
 def save_state(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, step: int,

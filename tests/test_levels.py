@@ -233,3 +233,28 @@ def test_training_sources_combine_and_bad_names_are_named():
     assert parse_args(["--source", "chain+env"]).eval_source == "chain+env"
     with pytest.raises(ValueError, match="--init"):
         parse_args(["--init", "weights/nope.pt"])
+
+
+def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, monkeypatch):
+    """A tiny run on toy ray casts writes weights and a manifest entry; --eval-only
+    scores those weights again and adds the scores to the same entry."""
+    import json
+
+    from envs import io_utils
+    from perception import train_levels
+
+    monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(io_utils, "MANIFEST", tmp_path / "manifest.json")
+    out = tmp_path / "level_pointnet.pt"
+    common = ["--source", "toy_raycast", "--train-patients", "2", "--val-patients", "1",
+              "--sweeps-per-pattern", "1", "--n-points", "256", "--out", str(out)]
+    report = train_levels.main([*common, "--steps", "3", "--batch", "2"])
+    assert out.is_file() and report["steps_done"] == 3
+    entry = json.loads((tmp_path / "manifest.json").read_text())["level_pointnet"]
+    assert entry["file"] == out.name and "held_out_by_source" not in entry
+    scores = train_levels.main([*common, "--eval-only", "--eval-source", "toy_raycast"])
+    after = json.loads((tmp_path / "manifest.json").read_text())["level_pointnet"]
+    assert after["held_out_by_source"]["toy_raycast"]["accuracy"] == pytest.approx(
+        scores["toy_raycast"]["accuracy"])
+    assert after["created"] == entry["created"] and "--eval-only" in after["eval_command"]
+    assert not list(tmp_path.glob("*.tmp"))
