@@ -41,6 +41,7 @@ from perception.pointnet import PointNetSeg
 from perception.training import (
     cached_arrays,
     command_line,
+    init_provenance,
     parse_dataclass_args,
     run_steps,
     seed_run,
@@ -222,16 +223,9 @@ def main(argv: list[str] | None = None) -> dict:
     if not train or not all(val.values()):
         raise RuntimeError("no usable clouds (the sweeps saw too little bone)")
 
-    init_from = None
-    if a.init:
-        from envs.io_utils import read_manifest
-
-        if Path(a.init).resolve() == WEIGHTS_FILE.resolve():
-            prev = read_manifest().get(WEIGHTS_NAME, {})
-            init_from = {k: prev.get(k) for k in ("command", "steps_done", "held_out")}
-        model = LevelClassifier.pretrained(a.init, device="cpu").model.train()
-    else:
-        model = PointNetSeg(n_classes=N_CLASSES)
+    init_from = init_provenance(a.init, WEIGHTS_FILE, WEIGHTS_NAME)
+    model = (LevelClassifier.pretrained(a.init, device="cpu").model.train() if a.init
+             else PointNetSeg(n_classes=N_CLASSES))
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",

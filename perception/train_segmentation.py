@@ -37,6 +37,7 @@ from perception.segmentation import (
 from perception.training import (
     cached_arrays,
     command_line,
+    init_provenance,
     parse_dataclass_args,
     run_steps,
     seed_run,
@@ -185,15 +186,9 @@ def main(argv: list[str] | None = None) -> dict:
         env_val = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
                            "held-out frames (env probe)", env=True)
 
-    model = UNet(base=a.base)
-    init_from = None
-    if a.init:
-        from envs.io_utils import read_manifest
-
-        if Path(a.init).resolve() == WEIGHTS_FILE.resolve():
-            prev = read_manifest().get(WEIGHTS_NAME, {})
-            init_from = {k: prev.get(k) for k in ("command", "steps_done", "held_out")}
-        model = BoneSegmenter.pretrained(a.init, device="cpu").model.train()
+    init_from = init_provenance(a.init, WEIGHTS_FILE, WEIGHTS_NAME)
+    model = (BoneSegmenter.pretrained(a.init, device="cpu").model.train() if a.init
+             else UNet(base=a.base))
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("batch", "crop", "lr", "base", "train_patients", "frames_per_patient", "source",

@@ -66,6 +66,18 @@ def load_state(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer,
     return int(state["step"]), dict(state["extra"])
 
 
+def init_provenance(init: str, weights_file: Path, weights_name: str) -> dict[str, Any] | None:
+    """What a fine-tune started from: the command, steps and held-out scores of the
+    manifest entry ``weights_name`` when ``init`` is its shipped file ``weights_file``;
+    None when training from scratch or from other weights."""
+    if not init or Path(init).resolve() != Path(weights_file).resolve():
+        return None
+    from envs.io_utils import read_manifest
+
+    prev = read_manifest().get(weights_name, {})
+    return {k: prev.get(k) for k in ("command", "steps_done", "held_out")}
+
+
 def seed_run(seed: int, threads: int = 0) -> np.random.Generator:
     """Seed torch, set its CPU threads (0: leave the default) and return the run's NumPy
     generator."""

@@ -258,3 +258,21 @@ def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, m
         scores["toy_raycast"]["accuracy"])
     assert after["created"] == entry["created"] and "--eval-only" in after["eval_command"]
     assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_init_provenance_names_the_shipped_run_it_fine_tunes(tmp_path, monkeypatch):
+    import json
+
+    from envs import io_utils
+    from perception.training import init_provenance
+
+    weights = tmp_path / "net.pt"
+    weights.write_bytes(b"x")
+    monkeypatch.setattr(io_utils, "MANIFEST", tmp_path / "manifest.json")
+    (tmp_path / "manifest.json").write_text(json.dumps(
+        {"net": {"command": "python -m x --steps 5", "steps_done": 5, "held_out": {"a": 1},
+                 "created": "then"}}))
+    assert init_provenance(str(weights), weights, "net") == {
+        "command": "python -m x --steps 5", "steps_done": 5, "held_out": {"a": 1}}
+    assert init_provenance("", weights, "net") is None
+    assert init_provenance(str(tmp_path / "other.pt"), weights, "net") is None
