@@ -103,12 +103,17 @@ def parse_args(argv: list[str] | None = None) -> Args:
     return a
 
 
+def env_scans(a: Args) -> tuple[str, ...]:
+    """The scans of the ``env`` source per patient: every scripted one of
+    :data:`perception.data.ENV_SCANS` and ``a.env_random_scans`` random ones."""
+    return tuple(s for s in data.ENV_SCANS if s != "random") + ("random",) * a.env_random_scans
+
+
 def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
     rng = np.random.default_rng([seed, 3])
     clouds, classes = [], []
     if source == "env":
-        scans = data.ENV_SCANS[:-1] + ("random",) * a.env_random_scans
-        samples = data.env_samples(seed, rng, scans, a.n_points)
+        samples = data.env_samples(seed, rng, env_scans(a), a.n_points)
         clouds, classes = [p for p, _ in samples], [c for _, c in samples]
     elif source in ("raycast", "toy_raycast"):
         if source == "raycast":
@@ -142,8 +147,8 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
 
 def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
     """The labelled clouds of one patient seed (cached outside the repo)."""
-    per = (f"{len(data.ENV_SCANS) - 1}p{a.env_random_scans}r" if source == "env"
-           else a.sweeps_per_pattern)
+    per = (f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
+           if source == "env" else a.sweeps_per_pattern)
     f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}.npz",
                       lambda: _make_clouds(seed, source, a))
     bounds = np.concatenate([[0], np.cumsum(f["sizes"])])
@@ -190,15 +195,20 @@ def evaluate(clf: LevelClassifier, clouds) -> dict:
             "clouds": len(clouds), "points": int(total)}
 
 
+def held_out_sets(a: Args) -> dict[str, list]:
+    """The held-out clouds of every ``--eval-source``, by source."""
+    seeds = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
+    return {src: load_set(seeds, (src,), a, f"held-out clouds ({src})")
+            for src in split_sources(a.eval_source, "--eval-source")}
+
+
 def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
     """Score the weights at ``a.out`` on the held-out clouds of every ``--eval-source``
     and add the scores to their manifest entry (``held_out_by_source``)."""
     from envs.io_utils import read_manifest
 
     clf = LevelClassifier.pretrained(a.out, device="cpu")
-    held_out = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
-    by_source = {src: evaluate(clf, load_set(held_out, (src,), a, f"held-out clouds ({src})"))
-                 for src in split_sources(a.eval_source, "--eval-source")}
+    by_source = {src: evaluate(clf, clouds) for src, clouds in held_out_sets(a).items()}
     if not a.no_manifest:
         entry = read_manifest().get(WEIGHTS_NAME)
         if entry is None or entry.get("file") != a.out.name:
@@ -217,9 +227,7 @@ def main(argv: list[str] | None = None) -> dict:
         return evaluate_only(a, argv)
     sources = split_sources(a.source)
     train = load_set(range(a.train_patients), sources, a, "train clouds")
-    held_out = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
-    val = {src: load_set(held_out, (src,), a, f"held-out clouds ({src})")
-           for src in split_sources(a.eval_source, "--eval-source")}
+    val = held_out_sets(a)
     if not train or not all(val.values()):
         raise RuntimeError("no usable clouds (the sweeps saw too little bone)")
 
