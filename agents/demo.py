@@ -3,7 +3,7 @@
 ``python -m agents.demo --out DIR [--completion network|truth|untrained]
 [--perception learned|oracle] [--spawn] [--patients SEED,SEED]``
 
-On the default gel phantom (:class:`envs.patients.GelPhantom`) the robot sweeps the
+On the default gel phantom (:class:`envs.world.patients.GelPhantom`) the robot sweeps the
 paper's Linear protocol from the operator's two points; the frames are segmented,
 compounded, turned into surface points, split into levels and each level is
 completed. The robot then repeats the trajectory while the completed vertebrae are
@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.io_utils import atomic_path, write_json_atomic, write_text_atomic
+from envs.core.io import atomic_path, write_json_atomic, write_text_atomic
 
 COMPLETIONS = ("network", "truth", "untrained")
 PERCEPTIONS = ("learned", "oracle")
@@ -59,7 +59,7 @@ class Scan:
 
 
 def _patient(seed: int | None, kind: str):
-    from envs.patients import GelPhantom, SyntheticPatients
+    from envs.world.patients import GelPhantom, SyntheticPatients
 
     src = GelPhantom(seed=0) if kind == "phantom" else SyntheticPatients([seed], kind="patient")
     return src.get(src.keys()[0])
@@ -80,7 +80,7 @@ def scan_and_complete(patient, completion: str = "network", perception: str = "l
     """Sweep the Linear protocol over ``patient`` and complete every level seen.
 
     Args:
-        patient: an :class:`envs.patients.Patient`.
+        patient: an :class:`envs.world.patients.Patient`.
         completion: ``"network"`` / ``"untrained"`` (run ``completer``), or ``"truth"``
             (the true surfaces stand in: a pipeline check, never a result).
         perception: ``"learned"`` (U-Net + PointNet) or ``"oracle"`` (true masks and
@@ -89,7 +89,7 @@ def scan_and_complete(patient, completion: str = "network", perception: str = "l
     """
     from agents.replay import ScanRecord, physical_probe_poses
     from agents.scripted import linear, operator_points
-    from envs.ultrasound import simulate_bmode
+    from envs.world.ultrasound import simulate_bmode
     from perception.compounding import Compounder
     from perception.levels import level_crops
     from perception.surface import extract_surface_points
@@ -159,7 +159,7 @@ def scan_and_complete(patient, completion: str = "network", perception: str = "l
 def overlay_shapes(record, patient) -> dict:
     """The meshes drawn on the live frames: the true meshes when the record holds the
     truth, else closed surfaces through the completed clouds."""
-    from envs.overlay import cloud_to_mesh
+    from envs.render.overlay import cloud_to_mesh
 
     if record.completion_source.startswith("truth"):
         return {lv: patient.spine.meshes[lv] for lv in record.shapes}
@@ -169,9 +169,9 @@ def overlay_shapes(record, patient) -> dict:
 def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.ndarray]]:
     """``(name, planned (3,), true (3,))`` per target: planned from the completed
     shapes corrected by the observed bone points (atlas landmarks,
-    :func:`envs.navigation.transfer_landmarks`; the true landmarks for a truth record),
+    :func:`agents.navigation.transfer_landmarks`; the true landmarks for a truth record),
     true from the patient's spine."""
-    from envs.navigation import target_point, transfer_landmarks
+    from agents.navigation import target_point, transfer_landmarks
 
     truth_lm = patient.spine.landmarks
     if record.completion_source.startswith("truth"):
@@ -191,15 +191,15 @@ def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.nda
 @functools.lru_cache(maxsize=1)
 def _atlases() -> list:
     """``(points, landmarks)`` of the atlas spines (1 mm meshes, about 0.6 s each)."""
-    from envs.anatomy import sample_spine
-    from envs.navigation import atlas_from_spine
+    from envs.world.anatomy import sample_spine
+    from agents.navigation import atlas_from_spine
 
     return [atlas_from_spine(sample_spine(s, spacing_m=1e-3)) for s in ATLAS_SEEDS]
 
 
 def navigate_all(patient, planned, start_m: np.ndarray) -> list:
     """Move to every planned target in turn (each move starts where the last ended)."""
-    from envs.navigation import navigate
+    from agents.navigation import navigate
 
     results, here = [], np.asarray(start_m, dtype=np.float64)
     for name, p, truth in planned:
@@ -271,10 +271,10 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
         qualitative_figure,
     )
     from agents.replay import overlay_echo_distances_m, replay
-    from envs.navigation import DEFAULT_TARGETS
-    from envs.overlay import Overlay
-    from envs.robot_video import write_video
-    from envs.ultrasound import CurvilinearProbe
+    from agents.navigation import DEFAULT_TARGETS
+    from envs.render.overlay import Overlay
+    from envs.render.robot_video import write_video
+    from envs.world.ultrasound import CurvilinearProbe
 
     out.mkdir(parents=True, exist_ok=True)
     summary: dict = {"patient": "gel phantom (GelPhantom seed 0)", "protocol": "linear",
@@ -368,7 +368,7 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
 
 def run_patients(out: Path, seeds: list[int], completion: str, perception: str) -> dict:
     """Scan, complete and navigate on held-out synthetic patients; writes the table."""
-    from envs.navigation import DEFAULT_TARGETS
+    from agents.navigation import DEFAULT_TARGETS
 
     out.mkdir(parents=True, exist_ok=True)
     completer = None if completion == "truth" else load_completer(completion)
@@ -392,7 +392,7 @@ def run_patients(out: Path, seeds: list[int], completion: str, perception: str) 
 
 
 def _echo(contours, frame, probe) -> np.ndarray:
-    from envs.overlay import echo_distances_m
+    from envs.render.overlay import echo_distances_m
 
     return echo_distances_m(contours, frame.bone_depth_m, probe)
 
@@ -425,7 +425,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.threads < 1:
         p.error(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    from envs.io_utils import WeightsError
+    from envs.core.io import WeightsError
 
     try:
         if args.patients:

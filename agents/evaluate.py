@@ -34,8 +34,8 @@ import numpy as np
 
 from agents.rollout import METRICS, finite_stats, run_episode
 from agents.scripted import PROTOCOLS
-from envs.io_utils import save_figure, write_json_atomic, write_text_atomic
-from envs.labels import LUMBAR
+from envs.core.io import WEIGHTS_DIR, save_figure, write_json_atomic, write_text_atomic
+from envs.core.labels import LUMBAR
 
 #: First seed of the held-out evaluation patients.
 EVAL_SEED0 = 300_000
@@ -45,7 +45,7 @@ VAL_SEED0 = 250_000
 #: Seeds of the PPO training patients.
 TRAIN_SEEDS = tuple(range(2000, 2016))
 #: The shipped policy.
-POLICY_FILE = Path(__file__).resolve().parents[1] / "weights" / "ppo_sweep.zip"
+POLICY_FILE = WEIGHTS_DIR / "ppo_sweep.zip"
 #: Column names of the tables (``us`` / ``ref``: Table II's population and refined network).
 NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "PPO",
          "linear_fan": "Linear+fan", "us": "US", "ref": "Ref."}
@@ -224,7 +224,7 @@ def write_csv(rows: list[dict], path: Path) -> None:
 def make_env(patients, perception: str, env_kwargs: dict | None = None, **stages):
     """The evaluation env (a plain ``LumbarSweepEnv``); ``stages`` are networks to share
     (``segmenter``, ``level_classifier``, ``completer``), loaded when not given."""
-    from envs.spine_sweep import LumbarSweepEnv
+    from envs.sweep.env import LumbarSweepEnv
 
     return LumbarSweepEnv(patients=patients, perception=perception, **(env_kwargs or {}),
                           **stages)
@@ -243,7 +243,7 @@ def table_ii(n_patients: int, perception: str, seed: int, env_kwargs: dict | Non
     held-out patients, each scanned with the Linear protocol, same seed; ``stages``:
     the networks to use (see :func:`make_env`)."""
     from completion.refine import finetune_patient
-    from envs.patients import SyntheticPatients
+    from envs.world.patients import SyntheticPatients
 
     source = SyntheticPatients([EVAL_SEED0 + i for i in range(n_patients)])
     base = make_env(source, perception, env_kwargs, **(stages or {}))
@@ -295,7 +295,7 @@ def main(argv: list[str] | None = None) -> dict:
                      f"{args.patients} and {args.refine_patients}")
     import torch
 
-    from envs.patients import GelPhantom, SyntheticPatients
+    from envs.world.patients import GelPhantom, SyntheticPatients
 
     torch.set_num_threads(1)
     t_start = time.perf_counter()

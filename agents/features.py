@@ -1,7 +1,7 @@
 """The features extractor of the PPO policy: a small CNN over the top-down maps and an
 MLP over the vector, concatenated (stable-baselines3 ``BaseFeaturesExtractor``).
 
-Input: the :class:`envs.spine_sweep.LumbarSweepEnv` observation, ``"maps"`` (B, 4, H, W)
+Input: the :class:`envs.sweep.env.LumbarSweepEnv` observation, ``"maps"`` (B, 4, H, W)
 scaled to [0, 1] by stable-baselines3 (uint8 image space) and ``"vector"`` (B, 22) in
 [-1, 1]. Output: (B, ``cnn_dim + mlp_dim``) features.
 """

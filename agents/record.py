@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.overlay import LEVEL_COLORS
+from envs.render.overlay import LEVEL_COLORS
 
 _GREEN, _RED, _BLUE = (40, 200, 60), (230, 40, 40), (40, 90, 240)
 
@@ -118,7 +118,7 @@ class ScanRecording:
         self.rec.log("force", rr.Scalars(float(frame.force_n)))
 
     def log_navigation(self, result, index: int) -> None:
-        """A :class:`envs.navigation.NavigationResult` on the ``navigation`` timeline."""
+        """A :class:`agents.navigation.NavigationResult` on the ``navigation`` timeline."""
         rr = _rr()
         self.rec.set_time("navigation", sequence=int(index))
         T = result.T_world_probe

@@ -45,7 +45,7 @@ class SceneRenderer:
     """Offscreen MuJoCo renderer of the robot over the patient, with clouds added.
 
     Args:
-        sim: the :class:`envs.robot.RobotSim` (its model is copied, not changed).
+        sim: the :class:`envs.world.robot.RobotSim` (its model is copied, not changed).
         width, height: image size (pixels).
         lookat_m: (3,) camera target (world m); default above the lumbar spine.
         distance_m, azimuth_deg, elevation_deg: the orbit camera.
@@ -116,7 +116,7 @@ class SceneRenderer:
         Args:
             clouds: ``(points (N, 3) world m, rgba)`` pairs drawn as spheres.
             T_world_probe: (4, 4) probe pose whose image plane (fan outline) is drawn,
-                with ``probe`` (a :class:`envs.ultrasound.CurvilinearProbe`).
+                with ``probe`` (a :class:`envs.world.ultrasound.CurvilinearProbe`).
             compression_m: skin compression under the probe face (m), for the face's
                 sprung joint.
         """
@@ -153,7 +153,7 @@ def qualitative_figure(path, partial: dict, completion: dict, truth: dict,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.io_utils import save_figure
+    from envs.core.io import save_figure
 
     levels = [lv for lv in ("L1", "L2", "L3", "L4", "L5")
               if lv in completion or lv in truth or lv in partial]

@@ -3,7 +3,7 @@ completed vertebrae are drawn on every live B-mode frame (the paper's real-time 
 
 A :class:`ScanRecord` is what the first pass leaves: its trajectory and sweep settings,
 the completed shape per level (and the partial clouds it came from). :func:`iter_replay`
-runs the trajectory again on the :class:`envs.robot.RobotSim`, simulates each live frame
+runs the trajectory again on the :class:`envs.world.robot.RobotSim`, simulates each live frame
 at the *physical* probe pose (the calibrated pose times the calibration error) and
 overlays the shapes at the *tracked* pose, as a real system would; it yields the frames
 chunk by chunk. :func:`replay` collects them with per-stage timings.
@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from envs.overlay import Overlay
+from envs.render.overlay import Overlay
 
 
 @dataclass
@@ -27,7 +27,7 @@ class ScanRecord:
     """A finished scan, enough to repeat it and show its result.
 
     Attributes:
-        trajectory: the :class:`envs.robot.Trajectory` that was swept.
+        trajectory: the :class:`envs.world.robot.Trajectory` that was swept.
         shapes: level -> completed shape (``(N, 3)`` world metres cloud or a trimesh).
         partial: level -> (M, 3) world metres observed points of that level (may be
             empty).
@@ -36,7 +36,7 @@ class ScanRecord:
         completion_source: what made ``shapes`` (``"network"``, ``"truth"``, ...);
             shown in every output so the truth is never passed off as a completion.
         speed_m_s, frame_rate_hz, force_n: the sweep settings (m/s, Hz, N).
-        sweep: the first pass's :class:`envs.robot.Sweep`, when kept.
+        sweep: the first pass's :class:`envs.world.robot.Sweep`, when kept.
     """
 
     trajectory: object
@@ -83,7 +83,7 @@ class ReplayResult:
 
     Attributes:
         frames: the :class:`ReplayFrame` list (empty with ``keep_frames=False``).
-        sweep: the replay's :class:`envs.robot.Sweep`.
+        sweep: the replay's :class:`envs.world.robot.Sweep`.
         timings_s: wall seconds of ``robot``, ``bmode``, ``overlay`` (totals), and
             ``total``; ``n_frames``; ``frames_per_s`` (frames / total) and
             ``overlay_ms_per_frame``.
@@ -107,11 +107,11 @@ def iter_replay(sim, phantom, record: ScanRecord, overlay: Overlay | None = None
     """Repeat ``record.trajectory`` with the robot and yield live frames with overlay.
 
     Args:
-        sim: the :class:`envs.robot.RobotSim` over ``phantom``.
-        phantom: the :class:`envs.phantom.Phantom` imaged.
+        sim: the :class:`envs.world.robot.RobotSim` over ``phantom``.
+        phantom: the :class:`envs.world.phantom.Phantom` imaged.
         record: the finished scan.
         overlay: drawing of the shapes; default ``Overlay(record.shapes)`` on the fan.
-        probe: :class:`envs.ultrasound.CurvilinearProbe` (default geometry when None);
+        probe: :class:`envs.world.ultrasound.CurvilinearProbe` (default geometry when None);
             its ``T_probe_image`` must be the robot's.
         chunk_frames: frames simulated together (batching pays off on every device).
         device: torch device of the simulator.
@@ -121,7 +121,7 @@ def iter_replay(sim, phantom, record: ScanRecord, overlay: Overlay | None = None
     Raises:
         ValueError: a bad record, or a probe whose image map differs from the robot's.
     """
-    from envs.ultrasound import CurvilinearProbe, simulate_bmode
+    from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
 
     if not isinstance(record, ScanRecord):
         raise ValueError(f"record must be a ScanRecord, got {type(record).__name__}")
@@ -190,9 +190,9 @@ def replay(sim, phantom, record: ScanRecord, overlay: Overlay | None = None, pro
 
 def overlay_echo_distances_m(frames: list[ReplayFrame], probe=None) -> np.ndarray:
     """Distances (m) from every live frame's true bone echoes (scan lines in contact)
-    to the drawn contours, all frames pooled (see :func:`envs.overlay.echo_distances_m`)."""
-    from envs.overlay import echo_distances_m
-    from envs.ultrasound import CurvilinearProbe
+    to the drawn contours, all frames pooled (see :func:`envs.render.overlay.echo_distances_m`)."""
+    from envs.render.overlay import echo_distances_m
+    from envs.world.ultrasound import CurvilinearProbe
 
     probe = CurvilinearProbe() if probe is None else probe
     parts = [echo_distances_m(f.contours, f.bone_depth_m, probe) for f in frames if f.in_contact]

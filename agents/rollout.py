@@ -1,4 +1,4 @@
-"""Run one episode of :class:`envs.spine_sweep.LumbarSweepEnv` under a scripted protocol
+"""Run one episode of :class:`envs.sweep.env.LumbarSweepEnv` under a scripted protocol
 or a trained policy, and summarise it as one row of the evaluation tables.
 
 A row holds per level (L1..L5) the paper's CD, EMD and F1 of the final completed shape
@@ -15,7 +15,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from envs.labels import LUMBAR
+from envs.core.labels import LUMBAR
 
 METRICS = ("cd", "emd", "f1")
 

@@ -1,6 +1,6 @@
 """A menu of sweep segments for the PPO agent: discrete choices over the env's actions.
 
-:class:`envs.spine_sweep.LumbarSweepEnv` takes any straight segment, with an optional
+:class:`envs.sweep.env.LumbarSweepEnv` takes any straight segment, with an optional
 fan in place before it (``Box(-1, 1, (5,))``: dx, dy in units of ``max_step_m``,
 orientation, stop, tilt in units of ``max_tilt_rad``). A policy that picks the next
 segment from a short menu explores the scan far better in the few thousand episodes a
@@ -37,7 +37,7 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-from envs.spine_sweep import DEFAULT_MAX_TILT_RAD
+from envs.sweep.env import DEFAULT_MAX_TILT_RAD
 
 #: The default menu: (dx m, dy m, orientation "transverse" | "sagittal", fan tilt deg)
 #: per entry, and a final stop.
@@ -90,7 +90,7 @@ def env_scale_of(env_kwargs: dict) -> tuple[float, float]:
     """``(max_step_m, max_tilt_rad)`` of a ``LumbarSweepEnv`` made with ``env_kwargs``."""
     import inspect
 
-    from envs.spine_sweep import LumbarSweepEnv
+    from envs.sweep.env import LumbarSweepEnv
 
     params = inspect.signature(LumbarSweepEnv).parameters
     return tuple(float(env_kwargs.get(k, params[k].default))

@@ -1,7 +1,7 @@
 """PPO training of the scanning policy (stable-baselines3), driven by ``train.py``.
 
 ``run_training(cfg)`` trains ``MultiInputPolicy`` with the :class:`agents.features.SweepFeatures`
-extractor on ``cfg.n_envs`` :class:`envs.spine_sweep.LumbarSweepEnv` workers in
+extractor on ``cfg.n_envs`` :class:`envs.sweep.env.LumbarSweepEnv` workers in
 subprocesses (``SubprocVecEnv``), each with its own slice of the training patients
 (:data:`agents.evaluate.TRAIN_SEEDS`, kept built in the worker). With
 ``cfg.actions="menu"`` (the default) the policy picks one of the segments of
@@ -49,7 +49,7 @@ def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
         import gymnasium as gym
 
         import envs  # noqa: F401  (registers RoboUS/LumbarSweep-v1)
-        from envs.patients import SyntheticPatients
+        from envs.world.patients import SyntheticPatients
 
         env = gym.make("RoboUS/LumbarSweep-v1", patients=SyntheticPatients(seeds),
                        perception=perception, **env_kwargs)
@@ -66,7 +66,7 @@ def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
 def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
     """Disjoint slices of the training seeds, one per worker (each fits its patient
     cache, so no worker rebuilds a patient)."""
-    from envs.patients import CACHE_SIZE
+    from envs.world.patients import CACHE_SIZE
 
     if n_envs > len(seeds):
         raise ValueError(f"n_envs ({n_envs}) exceeds the {len(seeds)} training patients")
@@ -75,7 +75,7 @@ def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
 
 def _atomic_save(model, path: Path, meta: dict) -> None:
     """``model.save`` and its JSON sidecar, each through a temporary file and a rename."""
-    from envs.io_utils import atomic_path, write_json_atomic
+    from envs.core.io import atomic_path, write_json_atomic
 
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         model.save(f)
@@ -97,7 +97,7 @@ def _callbacks(cfg, env_kwargs: dict, meta: dict):
 
     from agents.evaluate import make_env
     from agents.rollout import finite_stats, run_episode
-    from envs.patients import SyntheticPatients
+    from envs.world.patients import SyntheticPatients
 
     class Checkpoint(BaseCallback):
         """``checkpoints/last.zip`` every ``cfg.checkpoint_every`` steps."""
@@ -185,7 +185,7 @@ def plot_curve(out: Path, perception: str = "oracle") -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.io_utils import save_figure
+    from envs.core.io import save_figure
 
     ret_l, steps_l = [], []
     for mon in sorted(out.glob("monitor_*.monitor.csv")):
@@ -230,7 +230,7 @@ def final_table(cfg, env_kwargs: dict, policy_path: Path) -> Path:
 
 def ship(cfg, src: Path, meta: dict) -> None:
     """Copy ``src`` (and its sidecar) to weights/ and record it in the manifest."""
-    from envs.io_utils import atomic_path, update_manifest, write_json_atomic
+    from envs.core.io import atomic_path, update_manifest, write_json_atomic
 
     with atomic_path(POLICY_FILE) as tmp:
         shutil.copyfile(src, tmp)

@@ -22,7 +22,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from envs.io_utils import write_json_atomic
+from envs.core.io import write_json_atomic
 
 DEFAULT_OUT = Path("results") / "bench"
 

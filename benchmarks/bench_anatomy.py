@@ -16,8 +16,8 @@ import resource  # noqa: E402
 import time  # noqa: E402
 
 from benchmarks._common import median_time, parse_args, write_report  # noqa: E402
-from envs.anatomy import sample_spine  # noqa: E402
-from envs.phantom import Phantom  # noqa: E402
+from envs.world.anatomy import sample_spine  # noqa: E402
+from envs.world.phantom import Phantom  # noqa: E402
 
 
 def _cpu(fn) -> float:

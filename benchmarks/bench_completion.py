@@ -15,7 +15,7 @@ import torch
 from benchmarks._common import median_time, parse_args, write_report
 from completion.model import LEVELS, WEIGHTS_FILE, ShapeCompleter
 from completion.synthetic import toy_spine
-from envs.io_utils import WeightsError
+from envs.core.io import WeightsError
 
 
 def main() -> None:

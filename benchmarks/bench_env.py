@@ -41,7 +41,7 @@ def _components(perception: str) -> dict:
     import torch
 
     from completion.model import ShapeCompleter
-    from envs.io_utils import WeightsError
+    from envs.core.io import WeightsError
     from perception.levels import LevelClassifier
     from perception.segmentation import BoneSegmenter
 
@@ -66,7 +66,7 @@ def _rss_mb() -> float:
 
 
 def bench_mode(perception: str, source, repeats: int) -> dict:
-    from envs.spine_sweep import LumbarSweepEnv
+    from envs.sweep.env import LumbarSweepEnv
 
     comp = _components(perception)
     env = LumbarSweepEnv(patients=source, perception=perception, **comp["components"])
@@ -97,7 +97,7 @@ def bench_mode(perception: str, source, repeats: int) -> dict:
 
 
 def robustness(perception: str, source, n_actions: int, seed: int = 0) -> dict:
-    from envs.spine_sweep import LumbarSweepEnv
+    from envs.sweep.env import LumbarSweepEnv
 
     comp = _components(perception)
     env = LumbarSweepEnv(patients=source, perception=perception, **comp["components"])
@@ -163,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     import envs  # noqa: F401 - registers the env id
-    from envs.patients import SyntheticPatients
+    from envs.world.patients import SyntheticPatients
 
     sp = args.spacing_mm * 1e-3
     source = SyntheticPatients([args.seed], spacing_m=sp, mesh_spacing_m=sp)

@@ -83,9 +83,8 @@ def bench_quality() -> dict[str, float]:
     """Compound true masks of a Linear sweep; distance of the points to the meshes."""
     import trimesh
 
-    from envs.ultrasound import CurvilinearProbe, simulate_bmode
-    from perception import data
-
+    from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
+    from perception.train import data
     phantom = data.make_phantom(100_000, kind="patient")
     probe = CurvilinearProbe()
     T_world_probe = data.sweep_poses(phantom, "linear", np.random.default_rng(0))

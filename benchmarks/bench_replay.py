@@ -2,7 +2,7 @@
 
 ``python -m benchmarks.bench_replay [--out results/bench] [--repeats N]``
 
-On the gel phantom (:class:`envs.patients.GelPhantom`), the robot repeats a 6 cm piece
+On the gel phantom (:class:`envs.world.patients.GelPhantom`), the robot repeats a 6 cm piece
 of the Linear scan over L2-L4 at 20 mm/s, 20 frames/s; every frame is simulated
 (256 x 256 B-mode) and the five lumbar meshes plus the sacrum are cut and drawn on it.
 One thread (``torch.set_num_threads(1)``), CPU. Figures: the whole replay's frames per
@@ -24,10 +24,10 @@ def main() -> None:
     args = parse_args(__doc__.splitlines()[0])
     torch.set_num_threads(1)
     from agents.replay import ScanRecord, overlay_echo_distances_m, replay
-    from envs.overlay import Overlay
-    from envs.patients import GelPhantom
-    from envs.robot import Trajectory
-    from envs.ultrasound import CurvilinearProbe
+    from envs.render.overlay import Overlay
+    from envs.world.patients import GelPhantom
+    from envs.world.robot import Trajectory
+    from envs.world.ultrasound import CurvilinearProbe
 
     src = GelPhantom()
     patient = src.get(src.keys()[0])

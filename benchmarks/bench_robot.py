@@ -4,7 +4,7 @@
 
 The headline figure is a 20 cm Linear sweep at 10 mm/s (20 s of motion, plus the
 approach and force settling) with its 20 Hz tracked image poses, on one core. The
-back is the synthetic patient of :func:`envs.heightmap.synthetic_phantom`, or with
+back is the synthetic patient of :func:`envs.world.heightmap.synthetic_phantom`, or with
 ``--anatomy SEED`` the skin of ``Phantom.from_spine(sample_spine(SEED))``.
 """
 
@@ -22,15 +22,15 @@ import numpy as np  # noqa: E402
 
 from agents.scripted import linear, zigzag  # noqa: E402
 from benchmarks._common import DEFAULT_OUT, median_time, write_report  # noqa: E402
-from envs.heightmap import synthetic_phantom  # noqa: E402
-from envs.robot import RobotSim  # noqa: E402
+from envs.world.heightmap import synthetic_phantom  # noqa: E402
+from envs.world.robot import RobotSim  # noqa: E402
 
 
 def _phantom(anatomy_seed: int | None):
     if anatomy_seed is None:
         return synthetic_phantom("patient")
-    from envs.anatomy import sample_spine
-    from envs.phantom import Phantom
+    from envs.world.anatomy import sample_spine
+    from envs.world.phantom import Phantom
 
     return Phantom.from_spine(sample_spine(anatomy_seed))
 

@@ -1,6 +1,6 @@
 """Population morphometry of the procedural spines: ``python -m benchmarks.report_anatomy``.
 
-For seeds 0..N-1: measures every lumbar level on the meshes (envs.morphometry),
+For seeds 0..N-1: measures every lumbar level on the meshes (envs.world.morphometry),
 checks the geometry (watertight, one component, no two bones intersecting, positive
 disc gaps) and the patient phantom's skin-to-lamina depth at L3; prints a Markdown
 table against FACTS.md and writes ``<out>/report_anatomy.json``.
@@ -16,10 +16,10 @@ import manifold3d as m3
 import numpy as np
 
 from benchmarks._common import DEFAULT_OUT, write_report
-from envs.anatomy import sample_spine
-from envs.labels import LUMBAR
-from envs.morphometry import MEASURES, REFERENCE, disc_gaps_mm, measure_spine
-from envs.phantom import Phantom
+from envs.world.anatomy import sample_spine
+from envs.core.labels import LUMBAR
+from envs.world.morphometry import MEASURES, REFERENCE, disc_gaps_mm, measure_spine
+from envs.world.phantom import Phantom
 
 
 def _manifold(mesh):

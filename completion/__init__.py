@@ -9,6 +9,6 @@ Modules:
     train      ``python -m completion.train``
     refine     ``finetune_patient``: patient-specific refinement from a CT
     baselines  the partial itself and an ICP-fitted mean-shape template
-    evaluate   ``python -m completion.evaluate``: per-level tables and figures
+    evaluate   ``python -m completion.train.evaluate``: per-level tables and figures
     synthetic  a crude primitive-union spine for tests
 """

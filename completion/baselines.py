@@ -16,7 +16,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from completion.partial import fps
-from envs.navigation import umeyama
+from envs.core.geometry import umeyama
 
 
 def partial_as_prediction(partial_m: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 Seeds split (never mixed): training spines use seeds ``TRAIN_SEED0`` (1000) upwards,
 validation (best-checkpoint choice) ``VAL_SEEDS`` (900-949), held-out test ``TEST_SEEDS``
-(0-99). Spines come from ``envs.anatomy.sample_spine`` when it is importable and
+(0-99). Spines come from ``envs.world.anatomy.sample_spine`` when it is importable and
 otherwise from :func:`completion.synthetic.toy_spine` (``source="auto"``).
 
 Each seed's pairs are cached as one ``.npz`` under ``$ROBOUS_CACHE/completion``
@@ -21,7 +21,7 @@ from torch.utils.data import Dataset
 
 from completion.metrics import Normalization
 from completion.partial import raycast_partials, resample, sample_complete
-from envs.io_utils import atomic_path, cache_dir
+from envs.core.io import atomic_path, cache_dir
 
 LEVELS = ("L1", "L2", "L3", "L4", "L5")
 TRAIN_SEED0 = 1000
@@ -36,16 +36,16 @@ DATA_SPACING_M = 1e-3
 
 
 def spine_source() -> str:
-    """``"anatomy"`` when ``envs.anatomy.sample_spine`` exists, else ``"toy"``."""
+    """``"anatomy"`` when ``envs.world.anatomy.sample_spine`` exists, else ``"toy"``."""
     try:
-        from envs.anatomy import sample_spine  # noqa: F401
+        from envs.world.anatomy import sample_spine  # noqa: F401
     except ImportError:
         return "toy"
     return "anatomy"
 
 
 def spine_for_seed(seed: int, source: str = "auto", spacing_m: float = DATA_SPACING_M):
-    """The :class:`envs.anatomy.Spine` of ``seed`` from ``source`` (auto / anatomy / toy).
+    """The :class:`envs.world.anatomy.Spine` of ``seed`` from ``source`` (auto / anatomy / toy).
 
     ``spacing_m`` is the marching-cubes spacing of ``sample_spine`` (metres).
     """
@@ -54,7 +54,7 @@ def spine_for_seed(seed: int, source: str = "auto", spacing_m: float = DATA_SPAC
     if source == "auto":
         source = spine_source()
     if source == "anatomy":
-        from envs.anatomy import sample_spine
+        from envs.world.anatomy import sample_spine
 
         return sample_spine(int(seed), spacing_m=spacing_m)
     from completion.synthetic import toy_spine

@@ -33,7 +33,7 @@ from torch import nn
 
 from completion.metrics import Normalization
 from completion.partial import resample
-from envs.io_utils import WEIGHTS_DIR, load_network
+from envs.core.io import WEIGHTS_DIR, load_network
 
 LEVELS = ("L1", "L2", "L3", "L4", "L5")
 WEIGHTS_FILE = WEIGHTS_DIR / "completion.pt"
@@ -492,3 +492,21 @@ def _nearest_both(a: torch.Tensor, b: torch.Tensor, chunk: int):
 
 def _gather(pts: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
     return torch.gather(pts, 1, idx[..., None].expand(-1, -1, 3))
+
+
+def loss_terms(model: ShapeCompleter, partial, complete, level, template,
+               kl_weight: float) -> dict:
+    """Scalar loss terms of one batch (``loss`` is the one to minimise)."""
+    c = model.config
+    prior_in = complete[:, torch.randperm(complete.shape[1])[: c.n_in]]
+    out = model(partial, level, template, prior_in)
+    terms = {
+        "cd_prior": chamfer_loss(out["coarse_prior"], complete).mean(),
+        "cd_coarse": chamfer_loss(out["coarse"], complete).mean(),
+        "cd_fine": chamfer_loss(out["fine"], complete).mean(),
+        "kl_qp": out["kl_qp"].mean(),
+        "kl_p": out["kl_p"].mean(),
+    }
+    terms["loss"] = (terms["cd_prior"] + terms["cd_coarse"] + terms["cd_fine"]
+                     + kl_weight * (terms["kl_qp"] + terms["kl_p"]))
+    return terms

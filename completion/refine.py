@@ -17,9 +17,9 @@ import trimesh
 from torch.utils.data import DataLoader
 
 from completion.dataset import LEVELS, PairDataset, make_pairs
-from completion.model import ShapeCompleter
-from envs.labels import LEVEL_LABELS
-from envs.phantom import Phantom
+from completion.model import ShapeCompleter, loss_terms
+from envs.core.labels import LEVEL_LABELS
+from envs.world.phantom import Phantom
 
 
 def meshes_from_labels(phantom: Phantom, levels=LEVELS) -> dict[str, trimesh.Trimesh]:
@@ -50,7 +50,7 @@ def patient_geometry(patient) -> tuple[dict, dict, trimesh.Trimesh | None]:
         if not Path(patient).exists():
             raise ValueError(f"patient file {patient} does not exist")
         if not hasattr(Phantom, "from_nifti"):
-            raise ValueError("reading a NIfTI needs envs.phantom.Phantom.from_nifti")
+            raise ValueError("reading a NIfTI needs envs.world.phantom.Phantom.from_nifti")
         patient = Phantom.from_nifti(patient)
     if not isinstance(patient, Phantom):
         raise ValueError(f"patient must be a Phantom or a NIfTI path, got {type(patient).__name__}")
@@ -79,8 +79,6 @@ def finetune_patient(model: ShapeCompleter, patient, epochs: int = 10, views: in
         pairs: pairs already made with :func:`completion.dataset.make_pairs` (skips
             simulation).
     """
-    from completion.train import loss_terms
-
     if not isinstance(model, ShapeCompleter):
         raise ValueError(f"model must be a ShapeCompleter, got {type(model).__name__}")
     if epochs < 1 or views < 1 or batch < 1 or not lr > 0:

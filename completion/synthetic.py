@@ -3,7 +3,7 @@
 Each vertebra is the union of an elliptic body, two pedicles, a lamina, a spinous
 process tilted caudally, two transverse processes and four articular processes, with
 dimensions drawn around FACTS.md section 4. It is far simpler than
-``envs.anatomy.sample_spine`` but has the features that matter to ray casting: a
+``envs.world.anatomy.sample_spine`` but has the features that matter to ray casting: a
 posterior arch that shadows the body, neighbours that overlap in the cranio-caudal
 direction, and per-level size changes.
 
@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from envs.anatomy import Spine
+from envs.world.anatomy import Spine
 
 BODY_Z_M = 0.11
 LEVELS = ("L1", "L2", "L3", "L4", "L5")

@@ -1,13 +1,31 @@
-"""envs: the simulated world (anatomy, phantom, ultrasound, robot) and the Gymnasium env.
+"""envs: the simulated world, the one scan pipeline and the Gymnasium env, in layers.
 
-``import envs`` registers ``RoboUS/LumbarSweep-v1`` with Gymnasium, so that
-``gymnasium.make("RoboUS/LumbarSweep-v1", ...)`` finds :class:`envs.spine_sweep.LumbarSweepEnv`
-(the entry point is imported only when an env is made, keeping this import light).
+======================  =============================================================
+``envs.core``           labels, atomic file writes and weights, geometry (fits, rotations)
+``envs.world``          anatomy, phantom and soft tissue, ultrasound, robot, protocols,
+                        patient sources
+``envs.render``         B-mode overlays, the MuJoCo scene renderer, robot videos
+``envs.pipeline``       :class:`envs.pipeline.ScanPipeline`: frames -> masks -> volume ->
+                        points -> levels -> completions
+``envs.sweep``          :class:`envs.sweep.env.LumbarSweepEnv`, its config, maps, render
+======================  =============================================================
+
+A module imports only from its own layer or lower ones (``lint-imports`` checks it);
+perception/ and completion/ sit between the world and the pipeline.
+
+``import envs`` registers ``RoboUS/LumbarSweep-v1`` with Gymnasium (the entry point is
+imported only when an env is made, keeping this import light). The public short names
+of DESIGN.md (``envs.anatomy``, ``envs.phantom``, ``envs.ultrasound``, ``envs.robot``)
+are the modules of ``envs.world``, loaded on first import.
 """
 
 from __future__ import annotations
 
+import importlib
+import importlib.abc
+import importlib.util
 import os
+import sys
 from typing import Any
 
 # Headless machines have no window system: MuJoCo's offscreen renderer then needs EGL.
@@ -15,13 +33,36 @@ if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
     os.environ["MUJOCO_GL"] = "egl"
 
 ENV_ID = "RoboUS/LumbarSweep-v1"
+#: Public short module names -> the modules that implement them.
+PUBLIC_MODULES = {f"envs.{m}": f"envs.world.{m}"
+                  for m in ("anatomy", "phantom", "ultrasound", "robot", "patients")}
+
+
+class _PublicNames(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Resolves ``import envs.anatomy`` (etc.) to the ``envs.world`` module itself (the
+    same module object, not a copy)."""
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname in PUBLIC_MODULES:
+            return importlib.util.spec_from_loader(fullname, self)
+        return None
+
+    def create_module(self, spec):
+        return importlib.import_module(PUBLIC_MODULES[spec.name])
+
+    def exec_module(self, module) -> None:
+        """Nothing to run: the real module is already executed."""
+
+
+if not any(isinstance(f, _PublicNames) for f in sys.meta_path):
+    sys.meta_path.append(_PublicNames())
 
 
 def _register() -> None:
     import gymnasium
 
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="envs.spine_sweep:LumbarSweepEnv",
+        gymnasium.register(id=ENV_ID, entry_point="envs.sweep.env:LumbarSweepEnv",
                            max_episode_steps=None)
 
 
@@ -30,7 +71,7 @@ _register()
 
 def __getattr__(name: str) -> Any:
     if name == "LumbarSweepEnv":
-        from envs.spine_sweep import LumbarSweepEnv
-
-        return LumbarSweepEnv
+        return importlib.import_module("envs.sweep.env").LumbarSweepEnv
+    if f"envs.{name}" in PUBLIC_MODULES:
+        return importlib.import_module(f"envs.{name}")
     raise AttributeError(f"module 'envs' has no attribute {name!r}")

@@ -14,13 +14,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from envs.io_utils import WEIGHTS_DIR, load_network, module_from_checkpoint, save_weights
-from envs.labels import LUMBAR
+from envs.core.io import WEIGHTS_DIR, load_network, module_from_checkpoint, save_weights
+from envs.core.labels import LUMBAR
 from perception.pointnet import PointNetSeg
 
 WEIGHTS_NAME = "level_pointnet"
 WEIGHTS_FILE = WEIGHTS_DIR / f"{WEIGHTS_NAME}.pt"
-REBUILD_COMMAND = "python -m perception.train_levels"
+REBUILD_COMMAND = "python -m perception.train.levels"
 OTHER = 0
 N_CLASSES = 1 + len(LUMBAR)  #: 0 other, 1..5 L1..L5
 CLASS_NAMES = ("other", *LUMBAR)
@@ -63,7 +63,7 @@ class LevelClassifier:
     def pretrained(cls, path: Path | str | None = None, **kwargs: Any) -> LevelClassifier:
         """The shipped classifier (``weights/level_pointnet.pt``).
 
-        Raises :class:`envs.io_utils.WeightsError` naming the file and the command that
+        Raises :class:`envs.core.io.WeightsError` naming the file and the command that
         rebuilds it when the file is missing or corrupt.
         """
         path = Path(path) if path is not None else WEIGHTS_FILE

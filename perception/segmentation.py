@@ -15,12 +15,12 @@ import torch
 import torch.nn.functional as F
 from scipy import ndimage
 
-from envs.io_utils import WEIGHTS_DIR, load_network, module_from_checkpoint, save_weights
+from envs.core.io import WEIGHTS_DIR, load_network, module_from_checkpoint, save_weights
 from perception.unet import UNet
 
 WEIGHTS_NAME = "bone_unet"
 WEIGHTS_FILE = WEIGHTS_DIR / f"{WEIGHTS_NAME}.pt"
-REBUILD_COMMAND = "python -m perception.train_segmentation"
+REBUILD_COMMAND = "python -m perception.train.segmentation"
 
 
 def _as_frames(images: np.ndarray) -> np.ndarray:
@@ -69,7 +69,7 @@ class BoneSegmenter:
     def pretrained(cls, path: Path | str | None = None, **kwargs: Any) -> BoneSegmenter:
         """The shipped segmenter (``weights/bone_unet.pt``).
 
-        Raises :class:`envs.io_utils.WeightsError` naming the file and the command that
+        Raises :class:`envs.core.io.WeightsError` naming the file and the command that
         rebuilds it when the file is missing or corrupt.
         """
         path = Path(path) if path is not None else WEIGHTS_FILE

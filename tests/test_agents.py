@@ -10,7 +10,7 @@ import pytest
 
 from agents import evaluate as ev
 from agents.rollout import summarise
-from envs.labels import LUMBAR
+from envs.core.labels import LUMBAR
 
 
 def _info(cds, path=0.1):
@@ -100,8 +100,8 @@ def test_features_extractor_fits_the_env_observation(one_torch_thread):
     from gymnasium import spaces
 
     from agents.features import SweepFeatures
-    from envs.env_maps import CHANNELS
-    from envs.spine_sweep import VECTOR_FIELDS
+    from envs.sweep.maps import CHANNELS
+    from envs.sweep.env import VECTOR_FIELDS
 
     space = spaces.Dict({"maps": spaces.Box(0, 255, (len(CHANNELS), 96, 48), np.uint8),
                          "vector": spaces.Box(-1, 1, (len(VECTOR_FIELDS),), np.float32)})
@@ -115,7 +115,7 @@ def test_features_extractor_fits_the_env_observation(one_torch_thread):
 
 def test_worker_seeds_are_disjoint_and_fit_the_cache():
     from agents.training import worker_seeds
-    from envs.patients import CACHE_SIZE
+    from envs.world.patients import CACHE_SIZE
 
     parts = worker_seeds(2)
     assert not set(parts[0]) & set(parts[1])

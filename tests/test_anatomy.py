@@ -6,9 +6,9 @@ import manifold3d as m3
 import numpy as np
 import pytest
 
-from envs.anatomy import main, sample_spine
-from envs.labels import LUMBAR
-from envs.morphometry import (
+from envs.world.anatomy import main, sample_spine
+from envs.core.labels import LUMBAR
+from envs.world.morphometry import (
     MEASURES,
     REFERENCE,
     check_against_reference,

@@ -8,8 +8,8 @@ import torch
 
 from completion import metrics as M
 from completion.model import CompleterConfig, ShapeCompleter, chamfer_loss
-from completion.train import loss_terms
-from envs.io_utils import WeightsError, save_weights
+from completion.model import loss_terms
+from envs.core.io import WeightsError, save_weights
 
 SMALL = CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2, feat=64, z_dim=16,
                         n_template=1024)
@@ -158,7 +158,7 @@ def test_template_baseline_beats_misplaced_template():
 
 def test_finetune_and_evaluate_rows(tmp_path, monkeypatch, one_torch_thread):
     from completion.dataset import PairDataset, make_pairs
-    from completion.evaluate import evaluate_dataset, markdown_table, summarize
+    from completion.train.evaluate import evaluate_dataset, markdown_table, summarize
     from completion.refine import finetune_patient
     from completion.synthetic import toy_spine
 
@@ -186,7 +186,7 @@ def test_pair_cache_outside_repo(tmp_path, monkeypatch):
     from completion import dataset as D
 
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path))
-    from envs.io_utils import cache_dir
+    from envs.core.io import cache_dir
 
     assert cache_dir("completion").is_relative_to(tmp_path)
     a = D.load_or_make(1000, views=1, source="toy", n_in=256, n_truth=512)
@@ -274,8 +274,7 @@ def test_nearest_grid_matches_a_kd_tree():
 
 @pytest.mark.slow
 def test_train_cli_writes_best_and_resumes(tmp_path, monkeypatch, one_torch_thread):
-    from completion import train
-
+    from completion.train import trainer as train
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
     common = ["--source", "toy", "--train-spines", "1", "--val-spines", "1", "--views", "1",
               "--batch", "4", "--threads", "1", "--run-dir", str(tmp_path / "run"),

@@ -135,8 +135,8 @@ def test_bad_inputs():
 
 @pytest.mark.slow
 def test_chain_partials_lie_on_the_seen_bone():
-    from completion.chain import chain_partials, oracle_levels, sweep_poses
-    from envs.phantom import Phantom
+    from completion.train.chain import chain_partials, oracle_levels, sweep_poses
+    from envs.world.phantom import Phantom
 
     spine = toy_spine(2)
     phantom = Phantom.from_spine(spine, spacing_m=2e-3)
@@ -155,8 +155,8 @@ def test_chain_partials_lie_on_the_seen_bone():
 
 def test_meshes_from_label_volume():
     from completion.refine import meshes_from_labels, patient_geometry
-    from envs.labels import L3, MUSCLE
-    from envs.phantom import Phantom
+    from envs.core.labels import L3, MUSCLE
+    from envs.world.phantom import Phantom
 
     n, h = 40, 1e-3
     ijk = np.indices((n, n, n)).transpose(1, 2, 3, 0)

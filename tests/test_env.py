@@ -17,10 +17,10 @@ import pytest
 import torch
 
 import envs
-from envs.io_utils import WeightsError
-from envs.patients import SyntheticPatients
-from envs.robot import Trajectory
-from envs.spine_sweep import VECTOR_FIELDS, LumbarSweepEnv, trajectory_to_actions
+from envs.core.io import WeightsError
+from envs.world.patients import SyntheticPatients
+from envs.world.robot import Trajectory
+from envs.sweep.env import VECTOR_FIELDS, LumbarSweepEnv, trajectory_to_actions
 
 #: Settings that keep one env step short: small segments and clouds, few frames.
 FAST = dict(max_steps=6, max_step_m=0.03, speed_m_s=0.04, frame_spacing_m=4e-3,
@@ -274,7 +274,7 @@ def test_render_shows_bmode_and_scene():
     after = env.render()
     # Oracle mode makes pixels for the last frame only: the same image as a full
     # simulation at that pose.
-    from envs.ultrasound import simulate_bmode
+    from envs.world.ultrasound import simulate_bmode
 
     u = env.unwrapped
     T_probe = u.last_T_world_image @ np.linalg.inv(u.probe.T_probe_image)
@@ -346,7 +346,7 @@ def test_ppo_learns_for_256_steps():
 
 # ---------------------------------------------------------------------- maps, sources
 def test_scan_maps_cells_and_encoding():
-    from envs.env_maps import ScanMaps
+    from envs.sweep.maps import ScanMaps
 
     maps = ScanMaps(np.array([[-0.05, -0.1], [0.05, 0.1]]), (40, 20), z_ref_m=0.2)
     row, col, inside = maps.cells(np.array([[-0.049, 0.099], [0.049, -0.099], [0.2, 0.0]]))
@@ -378,7 +378,7 @@ def test_trajectory_to_actions_bad_input():
 
 
 def test_patient_sources_validate():
-    from envs.patients import NiftiPatients, make_source
+    from envs.world.patients import NiftiPatients, make_source
 
     with pytest.raises(ValueError, match="seeds"):
         SyntheticPatients([])
@@ -394,9 +394,9 @@ def test_patient_sources_validate():
 
 @pytest.mark.slow
 def test_nifti_and_gel_phantom_patients(tmp_path):
-    from envs.anatomy import sample_spine
-    from envs.patients import GelPhantom, NiftiPatients, clear_cache
-    from envs.phantom import Phantom
+    from envs.world.anatomy import sample_spine
+    from envs.world.patients import GelPhantom, NiftiPatients, clear_cache
+    from envs.world.phantom import Phantom
 
     spine = sample_spine(2, spacing_m=2e-3)
     Phantom.from_spine(spine, spacing_m=2e-3).to_nifti(tmp_path / "spine.nii.gz",
@@ -454,7 +454,7 @@ def test_skin_stays_level_cranial_of_the_top_level():
 def test_fan_needs_path_left():
     """A fan with less than TILT_MIN_BUDGET_M of path left is skipped, so fans never
     overrun the path budget; a fan-only step never divides by a zero move."""
-    from envs.spine_sweep import TILT_MIN_BUDGET_M
+    from envs.sweep.env import TILT_MIN_BUDGET_M
 
     env = LumbarSweepEnv(**make_kwargs("oracle", path_budget_m=TILT_MIN_BUDGET_M + 0.002))
     env.reset(seed=0, options={"protocol": "linear"})

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from envs import labels as lab
-from envs.io_utils import WeightsError
-from envs.phantom import Phantom
-from perception import data
+from envs.core import labels as lab
+from envs.core.io import WeightsError
+from envs.world.phantom import Phantom
+from perception.train import data
 from perception.levels import (
     REBUILD_COMMAND,
     WEIGHTS_FILE,
@@ -174,7 +174,7 @@ def test_augment_cloud_is_a_rigid_pose_change_plus_jitter():
 @pytest.mark.slow
 def test_full_chain_on_a_block_phantom():
     """Simulated sweep -> true masks -> compounding -> points: labelled, on the bone."""
-    pytest.importorskip("envs.ultrasound")
+    pytest.importorskip("envs.world.ultrasound")
     ph = block_phantom()
     pts, cls = data.chain_sample(ph, "linear", np.random.default_rng(0), n_points=1024)
     assert len(pts) == 1024
@@ -188,8 +188,8 @@ def test_full_chain_on_a_block_phantom():
 
 def _small_env():
     from completion.model import CompleterConfig, ShapeCompleter
-    from envs.patients import SyntheticPatients
-    from envs.spine_sweep import LumbarSweepEnv
+    from envs.world.patients import SyntheticPatients
+    from envs.sweep.env import LumbarSweepEnv
 
     torch.manual_seed(0)
     completer = ShapeCompleter(CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2,
@@ -222,7 +222,7 @@ def test_env_samples_are_the_envs_clouds_step_by_step():
 
 
 def test_training_sources_combine_and_bad_names_are_named():
-    from perception.train_levels import parse_args, split_sources
+    from perception.train.levels import parse_args, split_sources
 
     assert split_sources("mixed") == ("chain", "raycast")
     assert split_sources("chain+env") == ("chain", "env")
@@ -240,9 +240,8 @@ def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, m
     scores those weights again and adds the scores to the same entry."""
     import json
 
-    from envs import io_utils
-    from perception import train_levels
-
+    from envs.core import io as io_utils
+    from perception.train import levels as train_levels
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(io_utils, "MANIFEST", tmp_path / "manifest.json")
     out = tmp_path / "level_pointnet.pt"
@@ -263,8 +262,8 @@ def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, m
 def test_init_provenance_names_the_shipped_run_it_fine_tunes(tmp_path, monkeypatch):
     import json
 
-    from envs import io_utils
-    from perception.training import init_provenance
+    from envs.core import io as io_utils
+    from perception.train.common import init_provenance
 
     weights = tmp_path / "net.pt"
     weights.write_bytes(b"x")

@@ -7,8 +7,8 @@ import pytest
 import trimesh
 
 from agents.demo import navigation_table
-from envs.heightmap import HeightMap, grid_surface_mesh
-from envs.navigation import (
+from envs.world.heightmap import HeightMap, grid_surface_mesh
+from agents.navigation import (
     DEFAULT_TARGETS,
     centre_line_offset,
     contact_for_target,
@@ -17,8 +17,8 @@ from envs.navigation import (
     target_point,
     transfer_landmarks,
 )
-from envs.phantom import Phantom
-from envs.robot import RobotSim
+from envs.world.phantom import Phantom
+from envs.world.robot import RobotSim
 
 LANDMARKS = {
     "L3/lamina_center": np.array([0.0, 0.0, 0.14]),

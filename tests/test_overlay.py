@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from envs.overlay import (
+from envs.render.overlay import (
     LEVEL_COLORS,
     Overlay,
     PlaneSlicer,
@@ -18,7 +18,7 @@ from envs.overlay import (
     echo_pixels,
     to_image,
 )
-from envs.ultrasound import CurvilinearProbe, probe_pose_looking_down
+from envs.world.ultrasound import CurvilinearProbe, probe_pose_looking_down
 
 PROBE = CurvilinearProbe()
 

@@ -8,10 +8,10 @@ import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
-from envs import labels as L
-from envs.anatomy import sample_spine
-from envs.nifti_io import read_label_volume, spine_from_nifti
-from envs.phantom import Phantom
+from envs.core import labels as L
+from envs.world.anatomy import sample_spine
+from envs.world.nifti_io import read_label_volume, spine_from_nifti
+from envs.world.phantom import Phantom
 
 H = 1e-3  # 1 mm voxels keep these tests fast; the 0.5 mm default is benchmarked
 

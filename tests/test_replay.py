@@ -15,11 +15,11 @@ from agents.render3d import (
     qualitative_figure,
 )
 from agents.replay import ScanRecord, overlay_echo_distances_m, replay
-from envs import labels as lab
-from envs.heightmap import grid_surface_mesh
-from envs.phantom import Phantom
-from envs.robot import RobotSim, Trajectory
-from envs.ultrasound import CurvilinearProbe
+from envs.core import labels as lab
+from envs.world.heightmap import grid_surface_mesh
+from envs.world.phantom import Phantom
+from envs.world.robot import RobotSim, Trajectory
+from envs.world.ultrasound import CurvilinearProbe
 
 SPACING = 1e-3
 GEL_TOP_Z = 0.15
@@ -105,7 +105,7 @@ def test_scene_renderer_draws_clouds_and_plane(scene):
 def test_rrd_and_video_load_back(scene, tmp_path):
     import imageio.v2 as imageio
 
-    from envs.robot_video import write_video
+    from envs.render.robot_video import write_video
 
     _, _, mesh, record, result = scene
     rec = ScanRecording(tmp_path / "scan.rrd")

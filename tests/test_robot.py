@@ -10,10 +10,10 @@ import pytest
 import trimesh
 
 from agents.scripted import PROTOCOLS, linear, make, operator_points, u_shape, zigzag
-from envs.heightmap import HeightMap, grid_surface_mesh, synthetic_back_height
-from envs.iiwa import JOINT_LIMITS_RAD, TORQUE_LIMITS_NM
-from envs.phantom import Phantom
-from envs.robot import RobotSim, Trajectory
+from envs.world.heightmap import HeightMap, grid_surface_mesh, synthetic_back_height
+from envs.world.iiwa import JOINT_LIMITS_RAD, TORQUE_LIMITS_NM
+from envs.world.phantom import Phantom
+from envs.world.robot import RobotSim, Trajectory
 
 # Requirements of the robot issue.
 FORCE_N, FORCE_TOL_N, FORCE_CEIL_N = 5.0, 0.5, 10.0
@@ -116,9 +116,9 @@ def test_inverse_kinematics_round_trip(patient_sim):
     assert patient_sim.inverse_kinematics(T) is None
 
 
-@pytest.mark.slow  # imports torch through envs.ultrasound
+@pytest.mark.slow  # imports torch through envs.world.ultrasound
 def test_default_image_transform_comes_from_the_probe():
-    us = pytest.importorskip("envs.ultrasound")
+    us = pytest.importorskip("envs.world.ultrasound")
     sim = RobotSim(make_phantom(gel_top), hfield_spacing_m=0.01)
     np.testing.assert_allclose(sim.T_probe_image, us.CurvilinearProbe().T_probe_image)
 
@@ -185,7 +185,7 @@ def test_full_length_protocols(protocol, patient_sim):
 def test_protocols_over_procedural_anatomy(kind):
     """The operator's points from the landmarks, then each protocol over the skin (or
     gel top) of ``Phantom.from_spine``."""
-    anatomy = pytest.importorskip("envs.anatomy")
+    anatomy = pytest.importorskip("envs.world.anatomy")
     spine = anatomy.sample_spine(3, spacing_m=0.002)
     phantom = Phantom.from_spine(spine, kind=kind, spacing_m=0.002)
     sim = RobotSim(phantom, T_probe_image=np.eye(4))
@@ -309,7 +309,7 @@ def test_bad_arguments_are_rejected(gel_sim):
 def test_continued_segments_stay_in_contact_without_a_new_approach(patient_sim):
     """Two segments in a row with continue_contact: the second starts where the first
     ended, needs no settling, and holds force, path and orientation as well."""
-    from envs.robot import Trajectory
+    from envs.world.robot import Trajectory
 
     first = Trajectory(np.array([[0.0, 0.04, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
     second = Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, -0.04, 0.0]]), ("transverse",))
@@ -333,7 +333,7 @@ def test_continued_segments_stay_in_contact_without_a_new_approach(patient_sim):
 def test_tilt_sweep_fans_in_place_under_force(patient_sim, tilt_deg):
     """A fan rocks the probe about its array axis to the asked angle and back, in
     contact at about 5 N, without sliding across the skin, and can be continued."""
-    from envs.robot import Trajectory
+    from envs.world.robot import Trajectory
 
     seg = Trajectory(np.array([[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
     before = patient_sim.follow(seg, speed_m_s=0.02)
@@ -360,7 +360,7 @@ def test_tilt_sweep_fans_in_place_under_force(patient_sim, tilt_deg):
 
 
 def test_tilt_sweep_rejects_bad_input(patient_sim, gel_sim):
-    from envs.robot import MAX_TILT_RAD, Trajectory
+    from envs.world.robot import MAX_TILT_RAD, Trajectory
 
     seg = Trajectory(np.array([[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
     patient_sim.follow(seg, speed_m_s=0.02)

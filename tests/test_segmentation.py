@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from envs.io_utils import WeightsError
-from perception import data
+from envs.core.io import WeightsError
+from perception.train import data
 from perception.segmentation import (
     REBUILD_COMMAND,
     WEIGHTS_FILE,
@@ -159,7 +159,7 @@ def test_a_few_training_steps_lower_the_loss():
 
 
 def test_training_state_resumes_and_cache_heals(tmp_path):
-    from perception.training import cached_arrays, load_state, save_state
+    from perception.train.common import cached_arrays, load_state, save_state
 
     net = UNet(base=2, levels=2)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)

@@ -15,8 +15,8 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 @pytest.mark.parametrize("name", ["envs", "agents", "perception", "completion", "train",
-                                  "envs.labels", "envs.phantom", "envs.anatomy",
-                                  "envs.io_utils", "benchmarks._common"])
+                                  "envs.core.labels", "envs.world.phantom", "envs.world.anatomy",
+                                  "envs.core.io", "benchmarks._common"])
 def test_imports(name):
     importlib.import_module(name)
 
@@ -34,8 +34,7 @@ def test_train_rejects_bad_flags():
 
 
 def test_label_table_is_verse_compatible():
-    from envs import labels
-
+    from envs.core import labels
     assert [labels.LEVEL_LABELS[f"L{k}"] for k in range(1, 6)] == [20, 21, 22, 23, 24]
     assert labels.LEVEL_LABELS["S"] == 26 and labels.LEVEL_LABELS["T12"] == 19
     assert labels.is_bone(22) and not labels.is_bone(labels.MUSCLE)
@@ -43,7 +42,7 @@ def test_label_table_is_verse_compatible():
 
 
 def test_phantom_geometry_roundtrip():
-    from envs.phantom import Phantom
+    from envs.world.phantom import Phantom
 
     vol = np.zeros((4, 5, 6), np.uint8)
     vol[1, 2, 3] = 22
@@ -63,7 +62,7 @@ def test_phantom_geometry_roundtrip():
      "origin_m"),
 ])
 def test_phantom_rejects_bad_input(kwargs, match):
-    from envs.phantom import Phantom
+    from envs.world.phantom import Phantom
 
     with pytest.raises(ValueError, match=match):
         Phantom(**kwargs)
@@ -81,7 +80,7 @@ def test_benchmark_report(tmp_path):
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):
-    from envs.io_utils import atomic_path
+    from envs.core.io import atomic_path
 
     target = tmp_path / "x.bin"
     with pytest.raises(RuntimeError), atomic_path(target) as tmp:
@@ -91,7 +90,7 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
 
 
 def test_weights_errors_name_file_and_command(tmp_path):
-    from envs.io_utils import WeightsError, load_weights, save_weights
+    from envs.core.io import WeightsError, load_weights, save_weights
 
     missing = tmp_path / "nope.pt"
     with pytest.raises(WeightsError, match="nope.pt.*python -m x.train"):

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from envs import labels as lab
-from envs.phantom import Phantom
-from envs.ultrasound import (
+from envs.core import labels as lab
+from envs.world.phantom import Phantom
+from envs.world.ultrasound import (
     CurvilinearProbe,
     line_points_world,
     probe_pose_looking_down,
@@ -157,7 +157,7 @@ def test_mask_pixels_land_on_the_bone_surface_for_a_tilted_probe(plate):
 def test_tissue_table_override_changes_the_image(plate):
     from dataclasses import replace
 
-    from envs.acoustics import TISSUES
+    from envs.world.acoustics import TISSUES
 
     quiet = {**TISSUES, lab.MUSCLE: replace(TISSUES[lab.MUSCLE], backscatter=0.0)}
     base = simulate_bmode(plate, down()).images[0]
@@ -297,8 +297,8 @@ def test_invalid_poses(plate):
 
 # --- gallery helpers ----------------------------------------------------------------------
 def test_gallery_views_on_synthetic_landmarks(plate):
-    from envs.anatomy import Spine
-    from envs.us_gallery import gallery_views, side_by_side, skin_point
+    from envs.world.anatomy import Spine
+    from envs.world.us_gallery import gallery_views, side_by_side, skin_point
 
     np.testing.assert_allclose(skin_point(plate, 0.0, 0.0)[2], SKIN_Z, atol=SPACING)
     marks = {}

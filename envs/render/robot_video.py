@@ -1,0 +1,145 @@
+"""Render a force-controlled Zig-Zag scan of the iiwa with MuJoCo's offscreen renderer.
+
+``MUJOCO_GL=egl python -m envs.render.robot_video --out zigzag.mp4 [--anatomy SEED]``
+
+The robot sweeps the Zig-Zag protocol over the back (the synthetic patient of
+:func:`envs.world.heightmap.synthetic_phantom`, or with ``--anatomy SEED`` the skin of
+``Phantom.from_spine(sample_spine(SEED))`` with the operator's points from its
+landmarks), then the recorded joint angles are replayed and drawn, with the planned
+path in red and the probe's trail in green. ``.gif`` output works too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+from envs.world.protocols import operator_points, zigzag  # noqa: E402
+from envs.world.robot import RobotSim, Sweep  # noqa: E402
+
+
+def _add_sphere(scene: mujoco.MjvScene, pos: np.ndarray, radius: float, rgba) -> None:
+    if scene.ngeom >= scene.maxgeom:
+        return
+    mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE,
+                        np.array([radius, 0, 0]), pos, np.eye(3).ravel(),
+                        np.asarray(rgba, dtype=np.float32))
+    scene.ngeom += 1
+
+
+def render_sweep(sim: RobotSim, sweep: Sweep, path_m: np.ndarray, width: int = 640,
+                 height: int = 480, speedup: float = 4.0, fps: float = 20.0) -> list[np.ndarray]:
+    """Replay ``sweep.qpos`` and return (height, width, 3) uint8 frames.
+
+    Args:
+        path_m: (M, 3) planned path points (world m) drawn as red dots.
+        speedup: video time = sweep time / speedup.
+        fps: video frame rate.
+    """
+    if sweep.n_frames == 0:
+        raise ValueError("the sweep has no frames to render")
+    if not (speedup > 0 and fps > 0):
+        raise ValueError(f"speedup and fps must be positive, got {speedup}, {fps}")
+    m = sim.model
+    d = mujoco.MjData(m)
+    cam = mujoco.MjvCamera()
+    cam.lookat[:] = [-0.15, 0.0, 0.3]
+    cam.distance, cam.azimuth, cam.elevation = 1.25, 130.0, -30.0
+    times = np.arange(0.0, sweep.times_s[-1], speedup / fps)
+    idx = np.searchsorted(sweep.times_s, times).clip(0, sweep.n_frames - 1)
+    tip = m.body("probe_tip").id
+    frames = []
+    with mujoco.Renderer(m, height, width) as renderer:
+        for j, i in enumerate(idx):
+            d.qpos[:7] = sweep.qpos[i]
+            d.qpos[7] = -sweep.forces[i] / sim.tissue_stiffness_n_m  # the skin's compression
+            mujoco.mj_kinematics(m, d)
+            renderer.update_scene(d, cam)
+            for p in path_m[:: max(1, len(path_m) // 150)]:
+                _add_sphere(renderer.scene, p + [0, 0, 0.002], 0.004, (0.9, 0.1, 0.1, 1.0))
+            for k in idx[: j + 1: 3]:
+                _add_sphere(renderer.scene, sweep.T_world_probe[k, :3, 3] + [0, 0, 0.003],
+                            0.005, (0.1, 0.8, 0.2, 1.0))
+            _add_sphere(renderer.scene, d.xpos[tip], 0.004, (0.1, 0.8, 0.2, 1.0))
+            frames.append(renderer.render().copy())
+    return frames
+
+
+def write_video(frames: list[np.ndarray], out: Path | str, fps: float = 20.0) -> Path:
+    """Write frames to ``out`` (.mp4 via ffmpeg, or .gif) through a temporary file."""
+    import imageio.v2 as imageio
+
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix not in (".mp4", ".gif"):
+        raise ValueError(f"output must end in .mp4 or .gif, got {out.name!r}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # The writers pick the container from the extension, so the temporary file keeps it
+    # (io_utils.atomic_path appends ".tmp").
+    fd, name = tempfile.mkstemp(dir=out.parent, prefix=f".{out.stem}.", suffix=suffix)
+    os.close(fd)
+    tmp = Path(name)
+    try:
+        if suffix == ".mp4":
+            writer = imageio.get_writer(tmp, format="FFMPEG", fps=fps, codec="libx264",
+                                        quality=7, macro_block_size=16)
+        else:
+            writer = imageio.get_writer(tmp, format="GIF", duration=1.0 / fps, loop=0)
+        with writer:
+            for f in frames:
+                writer.append_data(f)
+        os.chmod(tmp, 0o644)  # mkstemp makes it private
+        os.replace(tmp, out)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", required=True, type=Path, help="output .mp4 or .gif")
+    p.add_argument("--anatomy", type=int, default=None, metavar="SEED",
+                   help="scan the procedural patient of this seed (default: synthetic back)")
+    p.add_argument("--speed", type=float, default=0.02, help="probe speed (m/s)")
+    p.add_argument("--speedup", type=float, default=4.0, help="video time-lapse factor")
+    p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
+    args = p.parse_args(argv)
+    if args.anatomy is None:
+        from envs.world.heightmap import synthetic_phantom
+
+        phantom = synthetic_phantom("patient")
+        start, end = np.array([-0.04, 0.08, 0.0]), np.array([0.05, -0.07, 0.0])
+    else:
+        from envs.world.anatomy import sample_spine
+        from envs.world.phantom import Phantom
+
+        phantom = Phantom.from_spine(sample_spine(args.anatomy))
+        start, end = operator_points(phantom.spine, "zigzag", rng=args.anatomy)
+    sim = RobotSim(phantom, T_probe_image=np.eye(4))  # image poses are not drawn here
+    traj = zigzag(start, end)
+    sweep = sim.follow(traj, speed_m_s=args.speed)
+    print(f"zigzag: {sweep.n_frames} frames, force {sweep.force_mean_n:.2f} N mean, "
+          f"{sweep.force_max_n:.2f} N max, path error {1e3 * sweep.path_error_rms_m:.2f} mm "
+          f"RMS, stopped: {sweep.stopped_reason}")
+    seg = np.linspace(0, 1, 60)[:, None]
+    pts = traj.points_m
+    path = np.concatenate([pts[k] + seg * (pts[k + 1] - pts[k]) for k in range(len(pts) - 1)])
+    path = sim.heightmap.project(path)
+    frames = render_sweep(sim, sweep, path, width=args.size[0], height=args.size[1],
+                          speedup=args.speedup)
+    out = write_video(frames, args.out)
+    print(f"wrote {out} ({len(frames)} frames)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

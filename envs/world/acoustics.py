@@ -1,0 +1,96 @@
+"""Acoustic properties of the phantom labels (FACTS.md section 5) as lookup tables.
+
+Impedances are in MRayl (10^6 kg m^-2 s^-1), attenuation in dB/cm/MHz (one way), as
+the literature quotes them; :func:`property_tables` turns them into per-label arrays
+indexed by the uint8 label, which the simulator gathers with one lookup per sample.
+
+Backscatter amplitudes are relative to a perfect reflector (amplitude reflection
+coefficient 1). They set how bright each tissue's speckle is next to specular echoes:
+a soft tissue-bone interface reflects with amplitude ~0.6, muscle speckle sits about
+35-40 dB below it on a clinical display.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from envs.core import labels
+@dataclass(frozen=True)
+class Tissue:
+    """Acoustic parameters of one tissue class.
+
+    Attributes:
+        impedance_mrayl: characteristic acoustic impedance Z (MRayl).
+        attenuation_db_cm_mhz: one-way attenuation slope (dB / cm / MHz).
+        backscatter: mean scatterer amplitude relative to a perfect reflector.
+        scatterer_density: fraction (0, 1] of texture cells that hold a scatterer;
+            1 gives fully developed (Rayleigh) speckle, lower values a sparser,
+            spottier texture.
+        is_bone: True for vertebrae and sacrum (first-hit bone masks).
+    """
+
+    impedance_mrayl: float
+    attenuation_db_cm_mhz: float
+    backscatter: float
+    scatterer_density: float = 1.0
+    is_bone: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.impedance_mrayl > 0:
+            raise ValueError(f"impedance_mrayl must be positive, got {self.impedance_mrayl}")
+        if not self.attenuation_db_cm_mhz >= 0:
+            raise ValueError(
+                f"attenuation_db_cm_mhz must be >= 0, got {self.attenuation_db_cm_mhz}")
+        if not self.backscatter >= 0:
+            raise ValueError(f"backscatter must be >= 0, got {self.backscatter}")
+        if not 0 < self.scatterer_density <= 1:
+            raise ValueError(
+                f"scatterer_density must be in (0, 1], got {self.scatterer_density}")
+
+
+CORTICAL_BONE = Tissue(6.5, 15.0, 0.008, 1.0, is_bone=True)
+_MUSCLE = Tissue(1.65, 1.1, 0.0040, 1.0)
+
+#: Label -> tissue. Air gets a large attenuation so nothing beyond an air gap is seen.
+TISSUES: dict[int, Tissue] = {
+    labels.AIR: Tissue(0.0004, 1000.0, 0.0),
+    labels.GEL: Tissue(1.48, 0.002, 0.0003, 0.5),  # water-like, a few scatterers
+    labels.SKIN: Tissue(1.85, 0.35, 0.0080, 1.0),
+    labels.FAT: Tissue(1.39, 0.7, 0.0030, 0.25),
+    labels.MUSCLE: _MUSCLE,
+    labels.DISC: Tissue(1.80, 1.0, 0.0030, 1.0),  # annulus: fibrocartilage
+    labels.CANAL: Tissue(1.52, 0.3, 0.0008, 0.3),
+    labels.LIGAMENT: Tissue(1.85, 1.5, 0.0060, 1.0),  # dense collagen, tendon-like
+    **{lab: CORTICAL_BONE for lab in labels.BONE_LABELS},
+}
+
+
+def tissue_for(label: int, table: dict[int, Tissue] | None = None) -> Tissue:
+    """The tissue of ``label``: listed labels from ``table`` (default :data:`TISSUES`);
+    unlisted labels below 19 count as muscle, from 19 up (VerSe vertebrae) as bone."""
+    table = TISSUES if table is None else table
+    if label in table:
+        return table[label]
+    return _MUSCLE if label < labels.T12 else CORTICAL_BONE
+
+
+def property_tables(table: dict[int, Tissue] | None = None) -> dict[str, np.ndarray]:
+    """Per-label (256,) arrays: ``impedance_mrayl``, ``attenuation_db_cm_mhz``,
+    ``backscatter``, ``scatterer_density`` (float64) and ``is_bone`` (bool)."""
+    tissues = [tissue_for(lab, table) for lab in range(256)]
+    return {
+        "impedance_mrayl": np.array([t.impedance_mrayl for t in tissues]),
+        "attenuation_db_cm_mhz": np.array([t.attenuation_db_cm_mhz for t in tissues]),
+        "backscatter": np.array([t.backscatter for t in tissues]),
+        "scatterer_density": np.array([t.scatterer_density for t in tissues]),
+        "is_bone": np.array([t.is_bone for t in tissues]),
+    }
+
+
+def intensity_reflection(z1_mrayl: np.ndarray | float, z2_mrayl: np.ndarray | float):
+    """Normal-incidence intensity reflection coefficient ((Z2 - Z1) / (Z2 + Z1))^2."""
+    z1 = np.asarray(z1_mrayl, dtype=np.float64)
+    z2 = np.asarray(z2_mrayl, dtype=np.float64)
+    return ((z2 - z1) / (z2 + z1)) ** 2

@@ -1,0 +1,169 @@
+"""Vertebral morphometry measured on meshes, and the published reference values.
+
+Every measurement is taken on the mesh surface by ray casting in the vertebra's body
+frame (from ``Spine.params["frames"]`` for sampled spines, else estimated): rays start
+inside the body or the canal and the first surface crossing is used. Millimetres.
+
+- ``body_width`` / ``body_depth``: lateral / antero-posterior chord of the body 3 mm
+  below the centre of the superior endplate.
+- ``body_height``: posterior height, 2 mm in front of the posterior wall.
+- ``interpedicular``: the narrowest lateral chord of the canal between the pedicles,
+  4 mm behind the posterior wall.
+- ``canal_depth``: mid-sagittal distance from the posterior wall to the laminae.
+- ``tp_span``: transverse-process tip-to-tip extent along the lateral axis.
+- ``sp_length``: from the back of the canal (mid-sagittal) to the farthest point of
+  the spinous process.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from envs.core.labels import LUMBAR
+
+MEASURES = ("body_width", "body_depth", "body_height", "interpedicular", "canal_depth",
+            "tp_span", "sp_length")
+
+#: FACTS.md section 4: per-level means L1..L5 (mm) and a typical SD (mm).
+REFERENCE: dict[str, tuple[tuple[float, ...], float]] = {
+    "body_width": ((40.0, 42.0, 45.0, 47.0, 49.0), 3.0),
+    "body_depth": ((31.0, 33.0, 34.0, 35.0, 35.0), 2.5),
+    "body_height": ((26.0, 26.0, 26.0, 25.0, 25.0), 2.0),
+    "interpedicular": ((21.5, 22.0, 23.0, 24.0, 26.0), 2.0),
+    "canal_depth": ((17.0, 17.0, 16.0, 16.0, 16.0), 1.5),
+    "tp_span": ((74.0, 89.0, 97.0, 97.0, 97.0), 4.0),
+    "sp_length": ((36.0, 39.0, 43.0, 37.0, 32.0), 4.0),
+}
+
+
+def _first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Distance (m) to the first surface crossing along each ray; NaN where none."""
+    loc, idx, _ = mesh.ray.intersects_location(origins, dirs, multiple_hits=True)
+    out = np.full(len(origins), np.nan)
+    if len(idx):
+        d = np.einsum("ij,ij->i", loc - origins[idx], dirs[idx])
+        ok = d > 1e-7
+        for i, dist in zip(idx[ok], d[ok], strict=True):
+            if np.isnan(out[i]) or dist < out[i]:
+                out[i] = dist
+    return out
+
+
+class _Frame:
+    def __init__(self, T: np.ndarray):
+        self.R = np.asarray(T)[:3, :3]
+        self.C = np.asarray(T)[:3, 3]
+
+    def pts(self, local_mm) -> np.ndarray:
+        return self.C + (np.atleast_2d(local_mm) * 1e-3) @ self.R.T
+
+    def dirs(self, local) -> np.ndarray:
+        d = np.atleast_2d(np.asarray(local, dtype=np.float64)) @ self.R.T
+        return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+    def local(self, world) -> np.ndarray:
+        return ((np.atleast_2d(world) - self.C) @ self.R) * 1e3
+
+
+def _ray(mesh, fr: _Frame, o_mm, d_local) -> np.ndarray:
+    o = fr.pts(o_mm)
+    d = np.broadcast_to(fr.dirs(d_local), o.shape).copy()
+    return _first_hits(mesh, o, d) * 1e3
+
+
+def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[str, float]:
+    """Morphometry (mm) of one lumbar vertebra mesh (world metres).
+
+    ``T_world_body``: 4x4 body frame (origin inside the body; local x lateral, y
+    cranial, z posterior). NaN for a measure whose rays found no surface.
+    """
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError("mesh must be a non-empty trimesh.Trimesh")
+    T = np.asarray(T_world_body, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_world_body must be a finite 4x4 matrix, got shape {T.shape}")
+    fr = _Frame(T)
+    y_top = _ray(mesh, fr, [0, 0, 0], [0, 1, 0])[0]
+    z_post = _ray(mesh, fr, [0, 0, 0], [0, 0, 1])[0]
+    yw = y_top - 3.0
+    w = _ray(mesh, fr, [[0, yw, 0]] * 2, [[1, 0, 0], [-1, 0, 0]])
+    o = np.array([[0, yw, 0]] * 2)
+    d = np.array([[0, 0, 1], [0, 0, -1]], dtype=float)
+    dd = _first_hits(mesh, fr.pts(o), fr.dirs(d)) * 1e3
+    zp = z_post - 2.0
+    hh = _first_hits(mesh, fr.pts([[0, 0, zp]] * 2), fr.dirs([[0, 1, 0], [0, -1, 0]])) * 1e3
+    ys = np.arange(-12.0, 14.01, 1.0)
+    zc = z_post + 4.0
+    left = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc)], [1, 0, 0])
+    right = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc)], [-1, 0, 0])
+    ipw = left + right
+    ipw[(left > 25) | (right > 25)] = np.nan
+    zc2 = z_post + 0.5
+    back = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc2)], [0, 0, 1])
+    back[back > 35] = np.nan
+    out = {"body_width": float(w.sum()), "body_depth": float(dd.sum()),
+           "body_height": float(hh.sum()),
+           "interpedicular": float(np.nanmin(ipw)) if np.any(np.isfinite(ipw)) else np.nan}
+    v = fr.local(np.asarray(mesh.vertices))
+    out["tp_span"] = float(v[:, 0].max() - v[:, 0].min())
+    if np.any(np.isfinite(back)):
+        best = np.nanmin(back)
+        out["canal_depth"] = float(best + 0.5)
+        # the laminae are flat in y: take the middle of the closest stretch
+        y_c = float(np.median(ys[back <= best + 0.3]))
+        cp = np.array([0.0, y_c, z_post + out["canal_depth"]])
+        sel = (np.abs(v[:, 0]) < 6.0) & (v[:, 2] > cp[2])
+        out["sp_length"] = float(np.linalg.norm(v[sel] - cp, axis=1).max()) if sel.any() \
+            else np.nan
+    else:
+        out["canal_depth"] = np.nan
+        out["sp_length"] = np.nan
+    return out
+
+
+def measure_spine(spine) -> dict[str, dict[str, float]]:
+    """Morphometry (mm) of every lumbar level of ``spine``: level -> measure -> value."""
+    frames = spine.params.get("frames")
+    if frames is None:
+        from envs.world.soft_tissue import estimate_frames
+
+        est = estimate_frames(spine.meshes)
+        frames = {}
+        for n, f in est.items():
+            T = np.eye(4)
+            T[:3, :3] = f.R.T
+            T[:3, 3] = f.center
+            frames[n] = T
+    return {n: measure_vertebra(spine.meshes[n], frames[n]) for n in LUMBAR if n in spine.meshes}
+
+
+def disc_gaps_mm(spine) -> dict[str, float]:
+    """Gap (mm) between facing endplates of consecutive bodies, along the line through
+    the body centres: the mid-disc height. Negative or NaN means the bodies touch."""
+    frames = spine.params["frames"]
+    order = [n for n in ("T12", *LUMBAR, "S") if n in spine.meshes and n in frames]
+    out = {}
+    for up, lo in zip(order[:-1], order[1:], strict=True):
+        cu, cl = frames[up][:3, 3], frames[lo][:3, 3]
+        mid = 0.5 * (cu + cl)
+        du = (cu - mid) / np.linalg.norm(cu - mid)
+        a = _first_hits(spine.meshes[up], mid[None], du[None])[0]
+        b = _first_hits(spine.meshes[lo], mid[None], -du[None])[0]
+        inside = spine.meshes[up].contains(mid[None])[0] or spine.meshes[lo].contains(mid[None])[0]
+        out[f"{up}-{lo}"] = float((a + b) * 1e3) if not inside else float("nan")
+    return out
+
+
+def check_against_reference(values: dict[str, dict[str, float]]) -> list[str]:
+    """Problems of one spine's measurements: values outside mean +- 3 SD (or NaN)."""
+    bad = []
+    for i, lev in enumerate(LUMBAR):
+        if lev not in values:
+            continue
+        for m in MEASURES:
+            mean, sd = REFERENCE[m][0][i], REFERENCE[m][1]
+            v = values[lev][m]
+            if not np.isfinite(v) or abs(v - mean) > 3 * sd:
+                bad.append(f"{lev} {m} = {v:.1f} mm (reference {mean} +- 3 x {sd})")
+    return bad

@@ -1,0 +1,134 @@
+"""VerSe-style label NIfTI: read vertebra masks into meshes, write phantom labels.
+
+NIfTI world coordinates are RAS millimetres (+x to the subject's right,
+anterior, superior). This project's world is x = patient's left, y cranial,
+z posterior, metres: ``world = M @ ras / 1000`` with ``M`` below. The map is a
+reflection (det -1) because the project's world, read anatomically, is left-handed;
+meshes are re-oriented outward after the map.
+"""
+
+from __future__ import annotations
+
+import gzip
+from pathlib import Path
+
+import numpy as np
+
+from envs.core import labels as L
+#: RAS (mm) -> world axes: x = -R (left), y = S (cranial), z = -A (posterior)
+M_WORLD_RAS = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+KEPT = ("L1", "L2", "L3", "L4", "L5", "S")
+
+
+def read_label_volume(path) -> tuple[np.ndarray, np.ndarray]:
+    """(labels int (i, j, k), 4x4 voxel -> RAS mm affine) of a label NIfTI, checked."""
+    import nibabel as nib
+
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"NIfTI file not found: {path}")
+    try:
+        img = nib.load(str(path))
+    except Exception as exc:  # noqa: BLE001 - any parse failure is a bad file
+        raise ValueError(f"cannot read {path} as NIfTI: {exc}") from exc
+    data = np.asanyarray(img.dataobj)
+    if data.ndim == 4 and data.shape[3] == 1:
+        data = data[..., 0]
+    if data.ndim != 3:
+        raise ValueError(f"label volume must be 3-D, got shape {data.shape} in {path}")
+    if not np.issubdtype(data.dtype, np.integer):
+        if not np.issubdtype(data.dtype, np.floating):
+            raise ValueError(f"label volume must be numeric, got dtype {data.dtype} in {path}")
+        finite = np.isfinite(data)
+        if not finite.all() or not np.all(data == np.round(data)):
+            raise ValueError(f"label volume has non-integer values (dtype {data.dtype}) in "
+                             f"{path}; expected integer VerSe labels")
+        data = np.asarray(data).astype(np.int32)
+    data = np.asarray(data)
+    if data.min() < 0:
+        raise ValueError(f"label volume has negative labels (min {data.min()}) in {path}")
+    affine = np.asarray(img.affine, dtype=np.float64)
+    if not np.all(np.isfinite(affine)) or abs(np.linalg.det(affine[:3, :3])) < 1e-12:
+        raise ValueError(f"NIfTI affine of {path} is singular or not finite")
+    return data, affine
+
+
+def spine_from_nifti(path, smooth_vox: float = 0.5):
+    """:class:`envs.world.anatomy.Spine` of L1-L5 and the sacrum of a VerSe label NIfTI.
+
+    Each kept level is meshed by marching cubes on its (lightly smoothed) mask in
+    voxel space and mapped to world metres through the affine.
+
+    Raises:
+        ValueError: see :func:`read_label_volume`; also when no L1-L5 label is present
+            (the message lists the labels found).
+    """
+    from scipy import ndimage
+    from skimage.measure import marching_cubes
+
+    from envs.world.anatomy import Spine, clean_mesh
+
+    data, affine = read_label_volume(path)
+    from scipy import ndimage as ndi
+
+    if data.max() < 2**20:
+        found = [int(v) for v in np.flatnonzero(np.bincount(data.ravel()))]
+    else:
+        found = sorted(int(v) for v in np.unique(data))
+    lumbar = [L.LEVEL_LABELS[n] for n in L.LUMBAR]
+    if not any(v in found for v in lumbar):
+        names = [f"{v} ({L.NAMES.get(v, '?')})" for v in found]
+        raise ValueError(f"{path}: no lumbar vertebra labels (20-24 = L1-L5); labels found: "
+                         f"{', '.join(names) if names else 'none'}")
+    A = M_WORLD_RAS @ affine[:3, :3] * 1e-3
+    b = M_WORLD_RAS @ affine[:3, 3] * 1e-3
+    meshes = {}
+    boxes = ndi.find_objects(np.where(data <= max(L.VERSE_LEVELS), data, 0).astype(np.uint8))
+    for name in KEPT:
+        lab = L.LEVEL_LABELS[name]
+        if lab not in found:
+            continue
+        box = boxes[lab - 1]
+        lo = np.maximum([s.start - 3 for s in box], 0)
+        hi = np.minimum([s.stop + 3 for s in box], data.shape)
+        sub = np.zeros(tuple(hi - lo + 4), dtype=np.float32)  # 2-voxel empty rim
+        sub[2:-2, 2:-2, 2:-2] = data[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]] == lab
+        if smooth_vox > 0:
+            sub = ndimage.gaussian_filter(sub, smooth_vox)
+        verts, faces, _, _ = marching_cubes(sub, 0.5, allow_degenerate=False)
+        ijk = verts + lo - 2
+        meshes[name] = clean_mesh(ijk @ A.T + b, faces)
+    params = {"source": str(path), "labels_found": found,
+              "ignored_labels": [v for v in found if v and L.VERSE_LEVELS.get(v) not in KEPT]}
+    return Spine(meshes=meshes, landmarks={}, seed=None, params=params)
+
+
+def write_label_nifti(path, labels: np.ndarray, origin_m, spacing_m: float) -> Path:
+    """Write a world-aligned uint8 label volume as NIfTI (RAS mm affine).
+
+    ``origin_m``: world position of voxel (0, 0, 0); ``spacing_m``: isotropic voxel
+    size. ``.nii`` or ``.nii.gz`` by the file name; written through a temporary file.
+    """
+    import nibabel as nib
+
+    from envs.core.io import atomic_path
+
+    path = Path(path)
+    if not (path.name.endswith(".nii") or path.name.endswith(".nii.gz")):
+        raise ValueError(f"NIfTI path must end in .nii or .nii.gz, got {path.name}")
+    labels = np.asarray(labels)
+    if labels.ndim != 3:
+        raise ValueError(f"labels must be 3-D, got shape {labels.shape}")
+    aff = np.eye(4)
+    aff[:3, :3] = M_WORLD_RAS.T * (spacing_m * 1e3)
+    aff[:3, 3] = M_WORLD_RAS.T @ (np.asarray(origin_m, dtype=np.float64) * 1e3)
+    img = nib.Nifti1Image(labels.astype(np.uint8), aff)
+    img.header.set_xyzt_units("mm")
+    img.set_qform(aff, code=1)
+    img.set_sform(aff, code=1)
+    blob = img.to_bytes()
+    if path.name.endswith(".gz"):
+        blob = gzip.compress(blob, compresslevel=1, mtime=0)
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(blob)
+    return path

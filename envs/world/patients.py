@@ -1,0 +1,349 @@
+"""Patient sources of the sweep environment: synthetic seeds, the gel phantom, NIfTI files.
+
+A :class:`Patient` bundles everything the environment needs about one back: the label
+:class:`~envs.world.phantom.Phantom`, the MuJoCo :class:`~envs.world.robot.RobotSim` over its skin,
+the true complete surface of each lumbar vertebra (for the reward and the metrics), a
+k-d tree of bone surface samples (the oracle's vertebra levels) and the scan region.
+Building one takes seconds, so built patients are kept in an in-process cache shared
+by every source and environment of the process (least recently used first out).
+
+World frame (DESIGN.md), metres: x to the patient's left, y cranial, z up; the centre
+of the L3 body at x = y = 0.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from envs.core.labels import LUMBAR
+
+#: Built patients kept per process (each holds a label volume and a MuJoCo model).
+CACHE_SIZE = 8
+#: Half extents (m) of the default scan region about the L3 body centre: the lumbar
+#: region the robot reaches (envs.world.robot) with the probe on the skin.
+REGION_HALF_X_M = 0.07
+REGION_HALF_Y_M = 0.14
+#: Distance (m) kept between the region and the edge of the skin height map.
+EDGE_MARGIN_M = 0.012
+#: Points per vertebra of the true complete surface.
+TRUTH_POINTS = 2048
+#: Bone surface samples per mesh of the nearest-bone level lookup.
+LEVEL_SAMPLES = 6000
+
+_CACHE: OrderedDict[tuple, Patient] = OrderedDict()
+_LOCK = threading.Lock()
+
+
+@dataclass
+class Patient:
+    """One back, ready to scan.
+
+    Attributes:
+        key: identifier of the patient within its source (``"seed-3"``, a file name).
+        phantom: the label volume and skin (world metres).
+        robot: the force-controlled robot over ``phantom``'s skin.
+        truth_m: lumbar level name -> (TRUTH_POINTS, 3) world points of its complete
+            surface (evenly spread).
+        region_m: (2, 2) [[xmin, ymin], [xmax, ymax]] world x-y (m) of the scan region.
+        bone_tree: k-d tree over bone surface samples (world metres) of every mesh.
+        bone_level: (S,) int64 level of each sample, 1..5 for L1..L5, 0 otherwise.
+        truth_tree: lumbar level name -> k-d tree of ``truth_m[level]``.
+    """
+
+    key: str
+    phantom: object
+    robot: object
+    truth_m: dict[str, np.ndarray]
+    region_m: np.ndarray
+    bone_tree: cKDTree
+    bone_level: np.ndarray
+    truth_tree: dict[str, cKDTree]
+
+    @property
+    def spine(self):
+        return self.phantom.spine
+
+    def nearest_levels(self, points_m: np.ndarray, max_dist_m: float = 0.004) -> np.ndarray:
+        """(N,) int64 level (1..5 = L1..L5, 0 other) of the nearest bone surface sample of
+        each (N, 3) world point; 0 beyond ``max_dist_m``."""
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        if len(pts) == 0:
+            return np.zeros(0, dtype=np.int64)
+        dist, idx = self.bone_tree.query(pts)
+        return np.where(dist <= max_dist_m, self.bone_level[idx], 0).astype(np.int64)
+
+
+def _lumbar_center(spine) -> np.ndarray:
+    if "L3/body_center" in spine.landmarks:
+        return np.asarray(spine.landmarks["L3/body_center"], dtype=np.float64)
+    if "L3" in spine.meshes:
+        return np.asarray(spine.meshes["L3"].centroid, dtype=np.float64)
+    raise ValueError(f"the spine has no L3 (levels: {sorted(spine.meshes)})")
+
+
+def build_patient(phantom, key: str, half_x_m: float = REGION_HALF_X_M,
+                  half_y_m: float = REGION_HALF_Y_M, **robot_kwargs) -> Patient:
+    """A :class:`Patient` from a phantom with a spine and a back surface.
+
+    The scan region is ``half_x_m`` x ``half_y_m`` about the L3 body centre, cut to
+    the skin height map less :data:`EDGE_MARGIN_M`.
+
+    Raises:
+        ValueError: no spine, no back surface, no lumbar mesh, or an empty region.
+    """
+    import trimesh
+
+    from completion.partial import sample_complete
+    from envs.world.robot import RobotSim
+
+    spine = getattr(phantom, "spine", None)
+    if spine is None:
+        raise ValueError("the phantom has no spine: the environment needs the true vertebrae")
+    if getattr(phantom, "back_surface", None) is None:
+        raise ValueError("the phantom has no back_surface for the robot")
+    lumbar = [lv for lv in LUMBAR if lv in spine.meshes]
+    if not lumbar:
+        raise ValueError(f"the spine has no lumbar level (levels: {sorted(spine.meshes)})")
+    robot = RobotSim(phantom, **robot_kwargs)
+    truth = {lv: sample_complete(spine.meshes[lv], TRUTH_POINTS, seed=0) for lv in lumbar}
+    samples, levels = [], []
+    for name, mesh in spine.meshes.items():
+        pts, _ = trimesh.sample.sample_surface(mesh, LEVEL_SAMPLES, seed=0)
+        samples.append(pts)
+        levels.append(np.full(len(pts), LUMBAR.index(name) + 1 if name in LUMBAR else 0))
+    c = _lumbar_center(spine)[:2]
+    lo_hm, hi_hm = robot.heightmap.bounds_xy
+    lo = np.maximum(c - [half_x_m, half_y_m], lo_hm + EDGE_MARGIN_M)
+    hi = np.minimum(c + [half_x_m, half_y_m], hi_hm - EDGE_MARGIN_M)
+    if np.any(hi - lo < 0.02):
+        raise ValueError(f"the scan region of {key} is too small: x {lo[0]:.3f}..{hi[0]:.3f}, "
+                         f"y {lo[1]:.3f}..{hi[1]:.3f} m")
+    return Patient(key=key, phantom=phantom, robot=robot, truth_m=truth,
+                   region_m=np.stack([lo, hi]), bone_tree=cKDTree(np.concatenate(samples)),
+                   bone_level=np.concatenate(levels).astype(np.int64),
+                   truth_tree={lv: cKDTree(p) for lv, p in truth.items()})
+
+
+def landmarks_from_meshes(meshes: dict) -> dict[str, np.ndarray]:
+    """Approximate operator landmarks of a spine known only by its meshes.
+
+    Per lumbar level: ``spinous_tip`` = the most posterior vertex within 1 cm of the
+    level's midline, ``tp_left`` / ``tp_right`` = the vertices farthest to each side,
+    ``body_center`` = the mesh centroid; ``S/crest`` = the most posterior sacrum vertex.
+    """
+    out: dict[str, np.ndarray] = {}
+    for name, mesh in meshes.items():
+        v = np.asarray(mesh.vertices, dtype=np.float64)
+        if name == "S":
+            out["S/crest"] = v[np.argmax(v[:, 2])]
+            continue
+        if name not in LUMBAR and name != "T12":
+            continue
+        cx = float(np.median(v[:, 0]))
+        mid = v[np.abs(v[:, 0] - cx) < 0.01]
+        out[f"{name}/spinous_tip"] = (mid if len(mid) else v)[np.argmax((mid if len(mid)
+                                                                          else v)[:, 2])]
+        out[f"{name}/tp_left"] = v[np.argmax(v[:, 0])]
+        out[f"{name}/tp_right"] = v[np.argmin(v[:, 0])]
+        out[f"{name}/body_center"] = np.asarray(mesh.centroid, dtype=np.float64)
+    return out
+
+
+def _cached(key: tuple, build) -> Patient:
+    with _LOCK:
+        if key in _CACHE:
+            _CACHE.move_to_end(key)
+            return _CACHE[key]
+    patient = build()
+    with _LOCK:
+        _CACHE[key] = patient
+        _CACHE.move_to_end(key)
+        while len(_CACHE) > CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return patient
+
+
+def clear_cache() -> None:
+    """Drop every built patient of this process."""
+    with _LOCK:
+        _CACHE.clear()
+
+
+class PatientSource:
+    """A finite pool of patients, addressed by key and drawn at random."""
+
+    kind = "base"
+
+    def keys(self) -> list[str]:
+        raise NotImplementedError
+
+    def _build(self, key: str) -> Patient:
+        raise NotImplementedError
+
+    def _cache_id(self) -> tuple:
+        raise NotImplementedError
+
+    def get(self, key: str) -> Patient:
+        """The patient ``key`` (built on first use, then cached)."""
+        if key not in self.keys():
+            raise ValueError(f"unknown patient {key!r}; this source has {self.keys()}")
+        return _cached((self.kind, *self._cache_id(), key), lambda: self._build(key))
+
+    def draw(self, rng: np.random.Generator) -> Patient:
+        """A patient drawn uniformly from the pool with ``rng``."""
+        keys = self.keys()
+        return self.get(keys[int(rng.integers(len(keys)))])
+
+
+def _check_spacing(spacing_m: float, mesh_spacing_m: float | None = None) -> None:
+    if not (np.isfinite(spacing_m) and 2e-4 <= spacing_m <= 2e-3):
+        raise ValueError(f"spacing_m must be in [2e-4, 2e-3] m, got {spacing_m}")
+    if mesh_spacing_m is not None and not (np.isfinite(mesh_spacing_m)
+                                           and 0 < mesh_spacing_m <= 2e-3):
+        raise ValueError(f"mesh_spacing_m must be in (0, 2e-3] m, got {mesh_spacing_m}")
+
+
+class SyntheticPatients(PatientSource):
+    """Procedural patients (:func:`envs.world.anatomy.sample_spine`) of a finite seed pool.
+
+    Args:
+        seeds: the anatomy seeds of the pool (non-negative integers).
+        kind: ``"patient"`` (soft tissue) or ``"phantom"`` (gel block).
+        spacing_m: label-volume voxel size (m), in [0.2, 2] mm.
+        mesh_spacing_m: marching-cubes spacing of the bone meshes (m), in (0, 2] mm.
+    """
+
+    kind = "synthetic"
+
+    def __init__(self, seeds: Iterable[int] = range(8), kind: str = "patient",
+                 spacing_m: float = 1e-3, mesh_spacing_m: float = 1e-3) -> None:
+        seeds = [int(s) for s in seeds]
+        if not seeds or any(s < 0 for s in seeds):
+            raise ValueError(f"seeds must be a non-empty list of non-negative integers, "
+                             f"got {seeds}")
+        if kind not in ("patient", "phantom"):
+            raise ValueError(f"kind must be 'patient' or 'phantom', got {kind!r}")
+        _check_spacing(spacing_m, mesh_spacing_m)
+        self.seeds, self.tissue = seeds, kind
+        self.spacing_m, self.mesh_spacing_m = float(spacing_m), float(mesh_spacing_m)
+        self._keys = [f"seed-{s}" for s in seeds]
+
+    def keys(self) -> list[str]:
+        return self._keys
+
+    def _cache_id(self) -> tuple:
+        return (self.tissue, self.spacing_m, self.mesh_spacing_m)
+
+    def _build(self, key: str) -> Patient:
+        from envs.world.anatomy import sample_spine
+        from envs.world.phantom import Phantom
+
+        seed = int(key.split("-", 1)[1])
+        spine = sample_spine(seed, spacing_m=self.mesh_spacing_m)
+        phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m)
+        return build_patient(phantom, key)
+
+
+class GelPhantom(SyntheticPatients):
+    """The lumbar gel phantom of the paper: one procedural spine in a water-like gel."""
+
+    def __init__(self, seed: int = 0, spacing_m: float = 1e-3,
+                 mesh_spacing_m: float = 1e-3) -> None:
+        super().__init__([seed], kind="phantom", spacing_m=spacing_m,
+                         mesh_spacing_m=mesh_spacing_m)
+
+
+def recentre(spine, l3_z_m: float = 0.115):
+    """A copy of ``spine`` translated so its L3 body centre is at (0, 0, ``l3_z_m``) m.
+
+    Loaded spines come in their scanner's world; the robot's reach is set up around
+    the L3 body centre at the origin of the table.
+    """
+    from envs.world.anatomy import Spine
+
+    shift = np.array([0.0, 0.0, l3_z_m]) - _lumbar_center(spine)
+    meshes = {}
+    for name, mesh in spine.meshes.items():
+        m = mesh.copy()
+        m.apply_translation(shift)
+        meshes[name] = m
+    landmarks = {k: np.asarray(v, dtype=np.float64) + shift for k, v in spine.landmarks.items()}
+    params = {**spine.params, "recentre_shift_m": shift}
+    return Spine(meshes=meshes, landmarks=landmarks, seed=spine.seed, params=params)
+
+
+class NiftiPatients(PatientSource):
+    """Patients from VerSe-style vertebra label NIfTI files.
+
+    The spine is moved so the L3 body centre is at the table's origin (see
+    :func:`recentre`); where the file gives no landmarks, the operator's ones are
+    estimated from the meshes (:func:`landmarks_from_meshes`). Soft tissue is built
+    around the bones as for a synthetic patient.
+
+    Args:
+        paths: NIfTI files (``.nii`` / ``.nii.gz``).
+        tissue: ``"patient"`` or ``"phantom"``.
+        spacing_m: label-volume voxel size (m).
+    """
+
+    kind = "nifti"
+
+    def __init__(self, paths: Sequence[str | Path], tissue: str = "patient",
+                 spacing_m: float = 1e-3) -> None:
+        if isinstance(paths, (str, Path)):
+            paths = [paths]
+        self.paths = [Path(p) for p in paths]
+        if not self.paths:
+            raise ValueError("paths must name at least one NIfTI file")
+        for p in self.paths:
+            if not p.is_file():
+                raise ValueError(f"NIfTI file {p} does not exist")
+        if tissue not in ("patient", "phantom"):
+            raise ValueError(f"tissue must be 'patient' or 'phantom', got {tissue!r}")
+        _check_spacing(spacing_m)
+        self.tissue, self.spacing_m = tissue, float(spacing_m)
+        self._keys = [str(p) for p in self.paths]
+
+    def keys(self) -> list[str]:
+        return self._keys
+
+    def _cache_id(self) -> tuple:
+        return (self.tissue, self.spacing_m)
+
+    def _build(self, key: str) -> Patient:
+        from envs.world.anatomy import Spine
+        from envs.world.nifti_io import spine_from_nifti
+        from envs.world.phantom import Phantom
+
+        spine = recentre(spine_from_nifti(key))
+        if not spine.landmarks:
+            spine = Spine(meshes=spine.meshes, landmarks=landmarks_from_meshes(spine.meshes),
+                          seed=None, params=spine.params)
+        phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m, seed=0)
+        phantom.kind = "nifti"
+        phantom.meta["source"] = key
+        return build_patient(phantom, Path(key).name)
+
+
+def make_source(spec) -> PatientSource:
+    """A :class:`PatientSource` from ``spec``: a source (returned as is), ``"synthetic"``
+    (the default seed pool), ``"phantom"`` (the gel phantom), or a list of NIfTI paths."""
+    if isinstance(spec, PatientSource):
+        return spec
+    if isinstance(spec, str) and spec == "synthetic":
+        return SyntheticPatients()
+    if isinstance(spec, str) and spec == "phantom":
+        return GelPhantom()
+    if isinstance(spec, (str, Path)):
+        return NiftiPatients([spec])
+    if isinstance(spec, (list, tuple)) and spec and all(isinstance(p, (str, Path)) for p in spec):
+        return NiftiPatients(spec)
+    raise ValueError(f"patients must be a PatientSource, 'synthetic', 'phantom' or NIfTI "
+                     f"paths, got {spec!r}")

@@ -1,0 +1,188 @@
+"""Assembling a :class:`envs.world.phantom.Phantom` from a spine: crop, bones, soft tissue.
+
+Label precedence: bone > disc > canal > ligament > skin / fat / muscle (patient) or
+gel (phantom); AIR above the back surface.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from envs.core import labels as L
+from envs.world.soft_tissue import (
+    add_canal,
+    add_discs,
+    add_ligaments,
+    back_profile,
+    canal_nodes,
+    estimate_frames,
+    fill_columns,
+    frames_from_params,
+    midline_envelope,
+)
+from envs.world.voxelize import voxelize
+
+KINDS = ("patient", "phantom")
+SURFACE_GRID_M = 2e-3  #: node spacing of the back-surface height field
+
+
+def spine_from_meshes(meshes: dict):
+    """A :class:`envs.world.anatomy.Spine` (no landmarks) from ``{level: trimesh or path}``."""
+    from envs.world.anatomy import Spine
+
+    if not isinstance(meshes, dict) or not meshes:
+        raise ValueError(f"meshes must be a non-empty dict level -> mesh, got {type(meshes)}")
+    known = set(L.LEVEL_LABELS)
+    out = {}
+    for name, m in meshes.items():
+        if name not in known:
+            raise ValueError(f"unknown level {name!r}; expected one of {sorted(known)}")
+        if isinstance(m, (str, Path)):
+            if not Path(m).exists():
+                raise ValueError(f"mesh file for {name} not found: {m}")
+            m = trimesh.load(m, force="mesh", process=True)
+        if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+            raise ValueError(f"mesh for {name} is empty or not a triangle mesh")
+        if not m.is_watertight:
+            raise ValueError(f"mesh for {name} is not watertight")
+        out[name] = m
+    if not any(n in out for n in L.LUMBAR):
+        raise ValueError(f"no lumbar level among {sorted(out)}")
+    return Spine(meshes=out, landmarks={}, seed=None, params={})
+
+
+def _tissue_draw(rng: np.random.Generator) -> dict:
+    return {"skin_m": float(rng.uniform(1.5e-3, 2.5e-3)),
+            "fat_m": float(np.clip(rng.normal(12e-3, 6e-3), 5e-3, 30e-3)),
+            "skin_to_lamina_m": float(np.clip(rng.normal(44e-3, 6e-3), 34e-3, 58e-3)),
+            "tip_muscle_m": float(rng.uniform(3e-3, 8e-3)),
+            "groove_m": float(rng.uniform(2e-3, 6e-3)),
+            "drop_m": float(rng.uniform(10e-3, 25e-3)),
+            "gel_above_m": float(rng.uniform(20e-3, 40e-3))}
+
+
+def _crop(spine, spacing: float, half_width: float) -> tuple[np.ndarray, np.ndarray]:
+    """World box (lo, hi) of the volume before the top is known."""
+    names = [n for n in spine.meshes if n != "S"]
+    allv = np.concatenate([np.asarray(spine.meshes[n].vertices) for n in names])
+    xc = 0.0 if spine.seed is not None else float(np.median(allv[:, 0]))
+    y_hi = allv[:, 1].max() + 15e-3
+    if "S" in spine.meshes:
+        top = spine.landmarks.get("S/top")
+        s_top = top[1] if top is not None else np.asarray(spine.meshes["S"].vertices)[:, 1].max()
+        y_lo = s_top - 40e-3
+    else:
+        y_lo = allv[:, 1].min() - 10e-3
+    lumbar = [n for n in L.LUMBAR if n in spine.meshes] or names
+    z_lo = min(np.asarray(spine.meshes[n].vertices)[:, 2].min() for n in lumbar) - 10e-3
+    lo = np.array([xc - half_width, y_lo, z_lo])
+    hi = np.array([xc + half_width, y_hi, allv[:, 2].max()])
+    lo = np.floor(lo / spacing) * spacing
+    hi = np.ceil(hi / spacing) * spacing
+    return lo, hi
+
+
+def build_phantom(cls, spine, kind: str, spacing_m: float, seed, half_width_m: float):
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if not (np.isfinite(spacing_m) and 0.2e-3 <= spacing_m <= 2e-3):
+        raise ValueError(f"spacing_m must be in [0.2e-3, 2e-3] metres, got {spacing_m}")
+    if not (np.isfinite(half_width_m) and 0.05 <= half_width_m <= 0.3):
+        raise ValueError(f"half_width_m must be in [0.05, 0.3] metres, got {half_width_m}")
+    if not getattr(spine, "meshes", None):
+        raise ValueError("spine has no meshes")
+    h = float(spacing_m)
+    seed = spine.seed if seed is None else seed
+    if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
+                             or seed < 0):
+        raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
+    rng = np.random.default_rng([0 if seed is None else int(seed), 7])
+    draw = _tissue_draw(rng)
+    lo, hi = _crop(spine, h, half_width_m)
+    # room above the highest bone for the tissue / gel (trimmed once the top is known)
+    hi[2] += 0.09
+    shape = tuple(int(v) for v in np.rint((hi - lo) / h).astype(int) + 1)
+    labels = np.zeros(shape, dtype=np.uint8)
+    odd_total = 0
+    order = [n for n in ("T12", *L.LUMBAR, "L6", "S") if n in spine.meshes]
+    for name in order:
+        m = spine.meshes[name]
+        b0 = np.clip(np.floor((m.bounds[0] - lo) / h).astype(int) - 1, 0, shape)
+        b1 = np.clip(np.ceil((m.bounds[1] - lo) / h).astype(int) + 2, 0, shape)
+        if np.any(b1 <= b0):
+            continue
+        sub, odd = voxelize(m.vertices, m.faces, lo + h * b0, h, tuple(b1 - b0))
+        odd_total += odd
+        view = labels[b0[0]:b1[0], b0[1]:b1[1], b0[2]:b1[2]]
+        free = sub & (view == 0)
+        view[free] = L.LEVEL_LABELS[name]
+    frames = frames_from_params(spine.params) if "frames" in spine.params else \
+        estimate_frames(spine.meshes)
+    # the gel top / skin from the midline bone envelope
+    env = midline_envelope(labels >= min(L.BONE_LABELS), lo, h)
+    xs = lo[0] + h * np.arange(shape[0])
+    ys = lo[1] + h * np.arange(shape[1])
+    meta = {"seed": seed, "spacing_m": h, "tissue": draw, "odd_columns": odd_total}
+    if kind == "patient":
+        # thickness over the spinous tips so that the skin-to-lamina depth at L3 is the
+        # drawn one (with landmarks), else the drawn soft tissue over the tips
+        over_tip = draw["skin_m"] + draw["fat_m"] + draw["tip_muscle_m"]
+        lam = spine.landmarks.get("L3/lamina_center")
+        if lam is not None:
+            env_l3 = float(np.interp(lam[1], ys, env))
+            over_tip = draw["skin_to_lamina_m"] - (env_l3 - lam[2])
+            min_over = draw["skin_m"] + 5e-3 + 2e-3
+            if over_tip < min_over:
+                over_tip = min_over
+            fat = over_tip - draw["skin_m"] - draw["tip_muscle_m"]
+            draw["fat_m"] = float(np.clip(fat, 5e-3, 30e-3))
+        top = env[None, :] + over_tip + back_profile(xs, draw["groove_m"], draw["drop_m"])[:, None]
+    else:
+        top = np.full((shape[0], shape[1]), env.max() + draw["gel_above_m"])
+    # trim the volume 1 cm above the highest surface point
+    nz = min(shape[2], int(np.ceil((top.max() + 10e-3 - lo[2]) / h)) + 1)
+    labels = np.ascontiguousarray(labels[:, :, :nz])
+    shape = labels.shape
+    k_top = np.floor((top - lo[2]) / h).astype(np.int64)  # last voxel below the surface
+    if kind == "patient":
+        add_discs(labels, frames, lo, h, L.DISC)
+        add_canal(labels, frames, canal_nodes(frames, spine.params), lo, h, L.CANAL)
+        if spine.landmarks:
+            add_ligaments(labels, spine.landmarks, lo, h, L.LIGAMENT)
+        k_skin = np.floor((top - draw["skin_m"] - lo[2]) / h).astype(np.int64)
+        k_fat = np.floor((top - draw["skin_m"] - draw["fat_m"] - lo[2]) / h).astype(np.int64)
+        fill_columns(labels, k_top, k_skin, k_fat, L.MUSCLE, 0)
+    else:
+        fill_columns(labels, k_top, k_top, k_top, L.GEL, L.GEL)
+    meta["skin_to_lamina_m"] = {}
+    grid_x = np.arange(lo[0], lo[0] + h * (shape[0] - 1) + 1e-9, SURFACE_GRID_M)
+    grid_y = np.arange(lo[1], lo[1] + h * (shape[1] - 1) + 1e-9, SURFACE_GRID_M)
+    from scipy.interpolate import RegularGridInterpolator
+
+    f = RegularGridInterpolator((xs, ys), top, bounds_error=False, fill_value=None)
+    gx, gy = np.meshgrid(grid_x, grid_y, indexing="ij")
+    gz = f(np.c_[gx.ravel(), gy.ravel()]).reshape(gx.shape)
+    surface = heightfield_mesh(grid_x, grid_y, gz)
+    ph = cls(labels=labels, spacing_m=h, origin_m=lo, back_surface=surface, spine=spine,
+             kind=kind, meta=meta, surface_grid={"x": grid_x, "y": grid_y, "z": gz})
+    for lev in L.LUMBAR:
+        if f"{lev}/lamina_center" in spine.landmarks:
+            meta["skin_to_lamina_m"][lev] = ph.skin_to_lamina_m(lev)
+    return ph
+
+
+def heightfield_mesh(xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> trimesh.Trimesh:
+    """Triangulated height field z[i, j] over the grid xs x ys (metres), normals up."""
+    nx, ny = len(xs), len(ys)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    v = np.c_[gx.ravel(), gy.ravel(), np.asarray(z).ravel()]
+    i, j = np.meshgrid(np.arange(nx - 1), np.arange(ny - 1), indexing="ij")
+    a = (i * ny + j).ravel()
+    b = a + ny
+    c = a + 1
+    d = b + 1
+    faces = np.concatenate([np.c_[a, b, d], np.c_[a, d, c]])
+    return trimesh.Trimesh(v, faces, process=False)

@@ -1,0 +1,524 @@
+"""Batched, physics-based B-mode simulation from label volumes, with true bone masks.
+
+The probe geometry (:class:`CurvilinearProbe`, :func:`probe_pose_looking_down`) lives
+in :mod:`envs.world.us_probe` and is re-exported here. Frames (DESIGN.md): probe z along
+the beam, x along the array, y elevation; the image plane is the probe's x-z plane
+and ``T_world_image = T_world_probe @ probe.T_probe_image``.
+
+The simulator (:func:`simulate_bmode`) marches every scan line of every frame through
+the label volume at once (one gather), looks the tissue properties up per sample, and
+builds the echo signal line by line:
+
+* specular reflection at each label interface from the impedance jump, weighted by
+  cos^2 of the angle between the beam and the surface normal (normals from a Sobel
+  stencil on the impedance field, evaluated only at interfaces);
+* round-trip transmission loss and frequency-dependent attenuation carried down the
+  line (a cumulative sum in the log domain), so bone casts a real shadow, followed by
+  time-gain compensation;
+* speckle from a world-fixed scatterer texture (:mod:`envs.world.speckle`);
+* an axial Gaussian pulse and a lateral beam whose width grows with depth, applied as
+  separable convolutions on the complex (I/Q) line data;
+* envelope, log compression to a set dynamic range, bilinear scan conversion to the
+  fan image, uint8.
+
+True bone masks mark the first bone surface each scan line reaches (1.5 mm thick by
+default), scan-converted like the image.
+
+Coupling: air between the face and the skin counts as gel up to the gap the curved
+face leaves on a flat skin (plus ``contact_tolerance_m``); a line with more air is
+uncoupled and dark, air further down blocks the line. A frame with fewer than
+``min_coupled_fraction`` coupled lines is out of contact: black, empty mask, flagged.
+
+Simplifications: anatomy is sampled in the image plane only (the elevation beam
+width enters through the speckle texture, not as partial-volume blur of bone);
+labels are read by nearest voxel; no reverberation or refraction.
+The label volume is cached between calls by identity of ``phantom.labels``, so edit
+a phantom by building a new one, not in place.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from envs.core import labels as lab
+from envs.world.acoustics import Tissue, property_tables
+from envs.world.phantom import Phantom
+from envs.world.speckle import (
+    CELL_OFFSET,
+    SpeckleTexture,
+    elevation_alignment,
+    noise_offsets,
+    receiver_noise,
+)
+from envs.world.us_probe import (
+    FWHM_PER_SIGMA,
+    TGC_PRESETS_DB_CM_MHZ,
+    CurvilinearProbe,
+    check_poses,
+    env_probe,
+    line_geometry,
+    line_points_world,
+    probe_pose_looking_down,
+)
+
+__all__ = ["BModeResult", "CurvilinearProbe", "env_probe", "line_points_world",
+           "probe_pose_looking_down", "simulate_bmode"]
+
+#: Amplitude at the top of the displayed dynamic range (a soft tissue-bone interface
+#: at normal incidence reflects with amplitude ~0.6 and saturates).
+REFERENCE_AMPLITUDE = 0.25
+
+
+@dataclass
+class BModeResult:
+    """Simulated frames.
+
+    Attributes:
+        images: (N, H, W) uint8 B-mode images; 0 outside the fan and for frames out of
+            contact.
+        bone_masks: (N, H, W) bool, the first bone surface each scan line reaches.
+        in_contact: (N,) bool, enough scan lines coupled into the skin.
+        T_world_image: (N, 4, 4) float64, ``T_world_probe @ probe.T_probe_image``.
+        bone_depth_m: (N, n_lines) float32 depth along each line of its first bone
+            hit (metres from the array surface), NaN where the line reaches no bone.
+        envelope: (N, H, W) float32 scan-converted envelope (linear amplitude, after
+            TGC, before log compression), when asked for.
+        envelope_lines: (N, n_lines, n_samples) float32 envelope on the scan lines,
+            when asked for.
+    """
+
+    images: np.ndarray
+    bone_masks: np.ndarray
+    in_contact: np.ndarray
+    T_world_image: np.ndarray
+    bone_depth_m: np.ndarray
+    envelope: np.ndarray | None = None
+    envelope_lines: np.ndarray | None = None
+
+
+# --- prepared inputs (cached: a sweep calls the simulator many times) -----------------
+class _Volume:
+    """The label volume flattened on a device.
+
+    Samples outside the volume take the label of the nearest face voxel: the tissue
+    at the volume's sides and bottom continues outward (a patient is wider and deeper
+    than the cropped volume), and above the skin that is air.
+    """
+
+    def __init__(self, phantom: Phantom, device: torch.device):
+        self.dims = phantom.labels.shape
+        self.flat = torch.from_numpy(np.ascontiguousarray(phantom.labels).reshape(-1)).to(device)
+        self.index_dtype = torch.int32 if phantom.labels.size < 2**31 else torch.int64
+        self.spacing_m = phantom.spacing_m
+        self.origin_m = phantom.origin_m.copy()
+
+
+_VOLUMES: list[tuple[weakref.ref, tuple, _Volume]] = []
+
+
+def _prepared_volume(phantom: Phantom, device: torch.device) -> _Volume:
+    key = (phantom.labels.shape, phantom.spacing_m, tuple(phantom.origin_m), str(device))
+    for ref, k, vol in _VOLUMES:
+        if ref() is phantom.labels and k == key:
+            return vol
+    vol = _Volume(phantom, device)
+    _VOLUMES.insert(0, (weakref.ref(phantom.labels), key, vol))
+    del _VOLUMES[2:]
+    return vol
+
+
+class _Tables:
+    """Per-label property lookups and per-probe kernels on a device."""
+
+    def __init__(self, probe: CurvilinearProbe, tissues: dict[int, Tissue] | None,
+                 device: torch.device):
+        t = property_tables(tissues)
+        f32 = dict(dtype=torch.float32, device=device)
+        f_mhz = probe.center_freq_hz * 1e-6
+        ds_cm = probe.sample_spacing_m * 100.0
+        neper = math.log(10.0) / 20.0
+        # Round-trip amplitude loss per sample (nepers); TGC adds a constant per sample.
+        loss = 2.0 * t["attenuation_db_cm_mhz"] * f_mhz * ds_cm * neper
+        self.tgc_step = 2.0 * probe.tgc_db_cm_mhz * f_mhz * ds_cm * neper
+        self.neg_loss = torch.tensor(self.tgc_step - loss, **f32)
+        self.air_loss = float(loss[lab.AIR])
+        # Scatterer power |z|^2 of the texture is Exp(1): keeping |z|^2 > -ln(density)
+        # keeps that fraction, with mean power (1 - ln density); rescale to 1.
+        density = np.clip(t["scatterer_density"], 1e-6, 1.0)
+        threshold = -np.log(density)
+        scale = 1.0 / np.sqrt(density * (1.0 + threshold))
+        threshold[density >= 1.0] = -1.0  # keep every scatterer
+        self.backscatter = torch.tensor(t["backscatter"] * scale, **f32)
+        self.threshold = torch.tensor(threshold, **f32)
+        self.impedance = torch.tensor(t["impedance_mrayl"], **f32)
+        self.is_bone = torch.tensor(t["is_bone"], device=device)
+        self.depths = torch.tensor(probe.sample_depths_m, **f32)
+        gap = np.floor(probe.max_air_gap_m / probe.sample_spacing_m)
+        self.max_gap_samples = torch.tensor(gap, dtype=torch.int64, device=device)
+
+        sig_ax = max(probe.axial_sigma_m / probe.sample_spacing_m, 0.5)
+        ha = int(math.ceil(3.0 * sig_ax))
+        ka = np.exp(-0.5 * (np.arange(-ha, ha + 1) / sig_ax) ** 2)  # peak 1: pulse echo
+        self.axial = [(int(k), float(v)) for k, v in zip(range(-ha, ha + 1), ka, strict=True)
+                      if k != 0 and v > 1e-3]
+
+        d = probe.sample_depths_m
+        arc = (probe.radius_m + d) * probe.line_spacing_rad  # line spacing (m) by depth
+        sig_l = np.maximum(probe.lateral_sigma_m(d) / arc, 0.3)
+        hl = int(min(math.ceil(2.0 * sig_l.max()), probe.n_lines - 1))  # tails < 2 %
+        taps = np.arange(-hl, hl + 1)[:, None]
+        kl = np.exp(-0.5 * (taps / sig_l[None, :]) ** 2)
+        kl /= kl.sum(0, keepdims=True)  # sum 1: an extended reflector keeps its amplitude
+        edge = np.zeros((probe.n_lines, probe.n_samples))
+        for i, t_ in enumerate(range(-hl, hl + 1)):
+            lo, hi = max(0, -t_), min(probe.n_lines, probe.n_lines - t_)
+            edge[lo:hi] += kl[i]
+        self.lateral = torch.tensor(kl, **f32)
+        self.lateral_edge = torch.tensor(1.0 / edge, **f32)
+        self.lateral_half = hl
+
+        self.scan_grid = torch.from_numpy(probe.scan_grid).to(device)[None]
+        self.fan = torch.from_numpy(probe.fan_mask.copy()).to(device)
+        self.fan_f = self.fan.to(torch.float32)
+        self.fan_half = 0.5 * self.fan_f
+        # Nearest line sample of every pixel; pixels off the fan read slot L * S.
+        line, sample = probe.pixel_polar
+        near = (np.rint(line).clip(0, probe.n_lines - 1) * probe.n_samples
+                + np.rint(sample).clip(0, probe.n_samples - 1)).reshape(-1)
+        near[~probe.fan_mask.reshape(-1)] = probe.n_lines * probe.n_samples
+        self.nearest = torch.from_numpy(near.astype(np.int64)).to(device)
+        self.sobel = torch.tensor(_SOBEL, **f32)
+
+
+_TABLES: dict[tuple, _Tables] = {}
+
+
+def _tables(probe: CurvilinearProbe, tissues: dict[int, Tissue] | None,
+            device: torch.device) -> _Tables:
+    if tissues is not None:
+        return _Tables(probe, tissues, device)
+    key = (probe, str(device))
+    if key not in _TABLES:
+        if len(_TABLES) > 8:
+            _TABLES.clear()
+        _TABLES[key] = _Tables(probe, None, device)
+    return _TABLES[key]
+
+
+# Sobel stencil over the 27 neighbours: derivative along one axis, smoothing [1, 2, 1]
+# along the other two. Row k of _OFFSETS goes with row k of _SOBEL.
+#: Echo amplitudes below this (80 dB under the display reference) are never visible,
+#: so their incidence angle is not worth a stencil.
+_VISIBLE_ECHO = 1e-4 * REFERENCE_AMPLITUDE
+
+_OFFSETS = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"),
+                    -1).reshape(-1, 3)
+_SMOOTH = np.array([1.0, 2.0, 1.0])
+_SOBEL = np.stack([_OFFSETS[:, a] * np.prod([_SMOOTH[_OFFSETS[:, b] + 1]
+                                             for b in range(3) if b != a], axis=0)
+                   for a in range(3)], axis=1)
+
+
+def _resolve_device(device: torch.device | str | None) -> torch.device:
+    if device is None:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(device)
+
+
+def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
+                   probe: CurvilinearProbe | None = None, *, seed: int = 0,
+                   gain_db: float = 0.0, dynamic_range_db: float = 60.0,
+                   device: torch.device | str | None = None,
+                   return_envelope: bool = False, bone_thickness_m: float = 1.5e-3,
+                   min_coupled_fraction: float = 0.5,
+                   tissues: dict[int, Tissue] | None = None,
+                   noise_db: float | None = -55.0,
+                   chunk_frames: int = 8, pixels: bool = True) -> BModeResult:
+    """Simulate B-mode frames of ``phantom`` at one or many probe poses.
+
+    Args:
+        phantom: label volume (world frame, metres).
+        T_world_probe: (4, 4) or (N, 4, 4) probe poses (probe frame in world).
+        probe: probe geometry; a default :class:`CurvilinearProbe` when None.
+        seed: seed of the world-fixed scatterer texture; the same seed gives the same
+            speckle for the same tissue, so the output is deterministic. A new seed
+            builds a new texture (about 0.25 s; the last few are cached).
+        gain_db: overall display gain (dB) added before log compression.
+        dynamic_range_db: displayed dynamic range (dB) mapped onto 0..255.
+        device: torch device; CUDA when available, else CPU, when None.
+        return_envelope: also return the envelope before log compression.
+        bone_thickness_m: thickness of the true bone mask below the first bone hit.
+        min_coupled_fraction: fraction of coupled scan lines for ``in_contact``.
+        tissues: label -> :class:`envs.world.acoustics.Tissue` overrides of the default table.
+        noise_db: receiver noise level (dB re the top of the display) at the deepest
+            sample; the TGC scales it with depth, so it shows deep in shadows. The
+            noise differs between poses and is fixed for a pose and seed. None: off.
+        chunk_frames: frames processed together (bounds memory, keeps caches warm).
+        pixels: False skips the B-mode pixels (speckle, echoes, PSF, noise, log
+            compression): ``images`` come back black while the masks, contact flags
+            and bone depths are the same as with True, at a fraction of the cost (for
+            consumers of the true masks only, e.g. oracle perception).
+
+    Returns:
+        :class:`BModeResult`; frames out of contact are black with empty masks.
+    """
+    if not isinstance(phantom, Phantom):
+        raise ValueError(f"phantom must be an envs.world.phantom.Phantom, got {type(phantom)}")
+    probe = CurvilinearProbe() if probe is None else probe
+    if not isinstance(probe, CurvilinearProbe):
+        raise ValueError(f"probe must be a CurvilinearProbe, got {type(probe)}")
+    if probe.tgc_db_cm_mhz is None:
+        preset = TGC_PRESETS_DB_CM_MHZ.get(phantom.kind, TGC_PRESETS_DB_CM_MHZ["patient"])
+        probe = dataclasses.replace(probe, tgc_db_cm_mhz=preset)
+    T = check_poses(T_world_probe)
+    for name, v in (("gain_db", gain_db), ("dynamic_range_db", dynamic_range_db),
+                    ("bone_thickness_m", bone_thickness_m),
+                    ("noise_db", -100.0 if noise_db is None else noise_db)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v!r}")
+    if dynamic_range_db <= 0:
+        raise ValueError(f"dynamic_range_db must be positive, got {dynamic_range_db!r}")
+    if bone_thickness_m <= 0:
+        raise ValueError(f"bone_thickness_m must be positive, got {bone_thickness_m!r}")
+    if not 0 <= min_coupled_fraction <= 1:
+        raise ValueError(f"min_coupled_fraction must be in [0, 1], got {min_coupled_fraction!r}")
+    if int(chunk_frames) < 1:
+        raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames!r}")
+    if return_envelope and not pixels:
+        raise ValueError("return_envelope needs pixels=True")
+
+    dev = _resolve_device(device)
+    vol = _prepared_volume(phantom, dev)
+    tab = _tables(probe, tissues, dev)
+    texture = SpeckleTexture(seed=int(seed),
+                             elevation_sigma_m=probe.elevation_fwhm_m / FWHM_PER_SIGMA)
+    tex = texture.table(dev)
+
+    n = len(T)
+    h, w = probe.image_shape
+    images = np.zeros((n, h, w), np.uint8)
+    masks = np.zeros((n, h, w), bool)
+    contact = np.zeros(n, bool)
+    depth = np.full((n, probe.n_lines), np.nan, np.float32)
+    env_img = np.zeros((n, h, w), np.float32) if return_envelope else None
+    env_lines = (np.zeros((n, probe.n_lines, probe.n_samples), np.float32)
+                 if return_envelope else None)
+    nthick = max(1, int(round(bone_thickness_m / probe.sample_spacing_m)))
+    noise_amp = None
+    if noise_db is not None:
+        # Flat noise before TGC: it reaches noise_db (re the display top) at depth_m.
+        s_idx = torch.arange(probe.n_samples, dtype=torch.float32, device=dev)
+        noise_amp = (REFERENCE_AMPLITUDE * 10.0 ** (noise_db / 20.0)
+                     * torch.exp(tab.tgc_step * (s_idx - (probe.n_samples - 1)))).repeat(
+                         probe.n_lines)
+    with torch.no_grad():
+        for a in range(0, n, int(chunk_frames)):
+            b = min(n, a + int(chunk_frames))
+            out = _simulate_chunk(vol, probe, tab, texture, tex, T[a:b], gain_db,
+                                  dynamic_range_db, return_envelope, nthick,
+                                  min_coupled_fraction, noise_amp, int(seed), pixels)
+            images[a:b], masks[a:b], contact[a:b], depth[a:b] = out[:4]
+            if return_envelope:
+                env_img[a:b], env_lines[a:b] = out[4], out[5]
+    T_world_image = T @ probe.T_probe_image
+    return BModeResult(images, masks, contact, T_world_image, depth, env_img, env_lines)
+
+
+def _bone_masks(tab, probe, B: int, after, before, lab0, line_id, si, first, coupled,
+                in_contact, nthick: int, dev):
+    """True bone masks (B, H, W) and first-bone depths (B * L,) of a chunk: the first
+    bone hit per line, if the beam gets there through no air, as a band ``nthick``
+    samples thick; frames out of contact get none."""
+    L, S = probe.n_lines, probe.n_samples
+    BL = B * L
+    into_bone = tab.is_bone[after] & ~tab.is_bone[before]
+    fb = _first_per_line(line_id[into_bone], si[into_bone], BL, S)
+    fb = torch.where(tab.is_bone[lab0], torch.zeros_like(fb), fb)
+    into_air = (after == lab.AIR) & (si > first[line_id])
+    fa = _first_per_line(line_id[into_air], si[into_air], BL, S)
+    reached = (fb < S) & coupled & (fb < fa)
+    band = torch.zeros((B, L * S + 1), dtype=torch.bool, device=dev)  # last: off-fan
+    rl = torch.nonzero(reached).view(-1)
+    cols = (fb[rl, None] + torch.arange(nthick, device=dev)).clamp_(max=S - 1)
+    band[(rl // L)[:, None], (rl % L)[:, None] * S + cols] = True
+    mimg = band.index_select(1, tab.nearest).view(B, *tab.fan.shape)
+    depth = torch.full((BL,), float("nan"), dtype=torch.float32, device=dev)
+    depth[rl] = tab.depths[fb[rl]]
+    mimg[~in_contact] = False
+    return mimg, depth
+
+
+def _axis_indices(origin: torch.Tensor, direction: torch.Tensor, r: torch.Tensor,
+                  dims: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """Linear voxel index of origin[b] + r[s] * direction[b, l], clamped per axis
+    into [0, dim - 1] (points outside take the nearest face voxel)."""
+    idx = None
+    for ax, n_ax in enumerate(dims):
+        c = torch.addcmul(origin[:, ax, None, None], direction[:, :, ax, None], r)
+        c = c.clamp_(0.0, n_ax - 1).to(dtype)
+        idx = c if idx is None else idx.mul_(n_ax).add_(c)
+    return idx
+
+
+def _incidence_cos(vol: _Volume, tab: _Tables, centre: torch.Tensor,
+                   direction: torch.Tensor) -> torch.Tensor:
+    """|cos| of the angle between ``direction`` (K, 3) and the impedance gradient at
+    ``centre`` (K, 3) voxel coordinates (+0.5 for rounding), by a 3x3x3 Sobel stencil
+    of 0.5 mm steps (at least one voxel); 1 where the gradient vanishes."""
+    step = max(1, int(round(0.5e-3 / vol.spacing_m)))
+    offs = torch.tensor(_OFFSETS * step, dtype=torch.float32, device=centre.device)
+    pts = centre[:, None, :] + offs[None]
+    nidx = None
+    for ax, n_ax in enumerate(vol.dims):
+        c = pts[..., ax].clamp_(0.0, n_ax - 1).to(vol.index_dtype)
+        nidx = c if nidx is None else nidx.mul_(n_ax).add_(c)
+    zn = tab.impedance.index_select(0, vol.flat.index_select(0, nidx.view(-1)).int())
+    grad = zn.view(-1, 27) @ tab.sobel
+    gnorm = grad.norm(dim=1)
+    cos = (grad * direction).sum(1).abs_() / (gnorm * direction.norm(dim=1)).clamp_min(1e-12)
+    return torch.where(gnorm > 1e-6, cos, torch.ones_like(cos))
+
+
+def _first_per_line(line_id: torch.Tensor, s: torch.Tensor, n_lines: int,
+                    default: int) -> torch.Tensor:
+    """Smallest ``s`` per line id (``default`` where a line has none)."""
+    out = torch.full((n_lines,), default, dtype=torch.int64, device=s.device)
+    return out.scatter_reduce_(0, line_id, s, reduce="amin")
+
+
+def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
+                    texture: SpeckleTexture, tex: torch.Tensor, T: np.ndarray,
+                    gain_db: float, dr_db: float, want_env: bool, nthick: int,
+                    min_coupled: float, noise_amp: torch.Tensor | None, seed: int,
+                    pixels: bool = True):
+    dev = vol.flat.device
+    B, L, S = len(T), probe.n_lines, probe.n_samples
+    BL = B * L
+    f32 = dict(dtype=torch.float32, device=dev)
+
+    R = T[:, :3, :3]
+    A, U, radii = line_geometry(T, probe)
+    r = torch.tensor(radii, **f32)
+
+    # Labels by nearest voxel: +0.5 so truncation rounds (after clamping at 0).
+    Ai = torch.tensor((A - vol.origin_m) / vol.spacing_m + 0.5, **f32)
+    Ui = torch.tensor(U / vol.spacing_m, **f32)
+    labels = vol.flat.index_select(0, _axis_indices(Ai, Ui, r, vol.dims, vol.index_dtype)
+                                   .view(-1)).view(B, L, S)
+    labels_i = labels.to(torch.int32)
+
+    # Interfaces (label changes) carry all the sparse work: reflection, transmission,
+    # coupling, first bone and first air along each line.
+    bi, li, si = torch.nonzero(labels[..., 1:] != labels[..., :-1]).unbind(1)
+    si = si + 1
+    line_id = bi * L + li
+    after = labels_i[bi, li, si]
+    before = labels_i[bi, li, si - 1]
+    lab0 = labels_i[..., 0].reshape(-1)
+    air_first = _first_per_line(line_id[before == lab.AIR], si[before == lab.AIR], BL, S)
+    first = torch.where(lab0 != lab.AIR, torch.zeros_like(air_first), air_first)
+    coupled = (first < S) & (first <= tab.max_gap_samples.repeat(B))
+    in_contact = coupled.view(B, L).to(torch.float32).mean(-1) >= min_coupled
+    if not pixels:
+        mimg, depth = _bone_masks(tab, probe, B, after, before, lab0, line_id, si, first,
+                                  coupled, in_contact, nthick, dev)
+        return [np.zeros((B, *tab.fan.shape), np.uint8), mimg.cpu().numpy(),
+                in_contact.cpu().numpy(), depth.view(B, L).cpu().numpy()]
+    # Air between the face and the skin is gel (the tissue conforms to the face).
+    at_contact = coupled[line_id] & (si == first[line_id])
+    z_after = tab.impedance[after]
+    z_before = torch.where(at_contact, tab.impedance[lab.GEL], tab.impedance[before])
+    refl = (z_after - z_before).abs_() / (z_after + z_before)
+    trans = torch.log1p(-refl.square().clamp_(max=1.0 - 1e-6))
+
+    # Round-trip transmission and attenuation (and TGC), cumulative in the log domain.
+    step_log = tab.neg_loss.index_select(0, labels_i.view(-1)).view(B, L, S)
+    step_log[bi, li, si] += trans
+    bl = torch.nonzero(coupled & (first > 0)).view(-1)
+    step_log.view(BL, S)[bl, first[bl]] += first[bl] * tab.air_loss  # undo the air gap
+    step_log[..., 0] -= (~coupled).view(B, L) * 1e4
+    cum = step_log.cumsum_(-1)
+    echo_gain = (cum[bi, li, si - 1] + at_contact * (first[line_id] * tab.air_loss)).exp_()
+    gain = cum.exp_()
+
+    # Incidence angle, only where an echo could show (not in shadows, not beyond air).
+    echo = refl.mul_(echo_gain)
+    seen = torch.nonzero(echo > _VISIBLE_ECHO).view(-1)
+    Ub = Ui[bi[seen], li[seen]]
+    centre = Ai[bi[seen]] + Ub * (r[si[seen]] - 0.5 * probe.sample_spacing_m)[:, None]
+    echo[seen] *= _incidence_cos(vol, tab, centre, Ub).square_()
+
+    # World-fixed speckle: texture cells through the per-frame elevation alignment.
+    Rz = elevation_alignment(R)
+    At = torch.tensor(np.einsum("bij,bj->bi", Rz, A) / texture.cell_m + CELL_OFFSET, **f32)
+    Ut = torch.tensor(np.einsum("bij,blj->bli", Rz, U) / texture.cell_m, **f32)
+    m, nt = texture.n_cells - 1, texture.n_cells
+    tidx = None
+    for ax in range(3):
+        c = torch.addcmul(At[:, ax, None, None], Ut[:, :, ax, None], r)
+        c = c.to(torch.int32).bitwise_and_(m)
+        tidx = c if tidx is None else tidx.mul_(nt).add_(c)
+    # One 4-byte gather per sample (re, im as two float16), then planar float32.
+    packed = tex.index_select(0, tidx.view(-1)).view(torch.float16).view(-1, 2)
+    iq = torch.empty((2, B, L, S), **f32)
+    iq.view(2, -1).copy_(packed.t())
+    li_flat = labels_i.view(-1)
+    # Sparse tissues keep only their strongest scatterers (|z|^2 above a threshold).
+    power = iq[0].square().addcmul_(iq[1], iq[1])
+    amp = tab.backscatter.index_select(0, li_flat).view(B, L, S)
+    amp = amp.masked_fill_(power <= tab.threshold.index_select(0, li_flat).view(B, L, S),
+                           0.0).mul_(gain)
+    iq.mul_(amp)
+    iq[0, bi, li, si] += echo
+
+    # PSF: axial pulse (fixed taps), lateral beam widening with depth (per-depth taps).
+    ax_out = iq.clone() if tab.axial else iq
+    for k, v in tab.axial:
+        if k > 0:
+            ax_out[..., :-k].add_(iq[..., k:], alpha=v)
+        else:
+            ax_out[..., -k:].add_(iq[..., :k], alpha=v)
+    hl = tab.lateral_half
+    lat = ax_out * tab.lateral[hl]
+    for t in range(-hl, hl + 1):
+        if t > 0:
+            lat[:, :, :-t].addcmul_(ax_out[:, :, t:], tab.lateral[hl + t])
+        elif t < 0:
+            lat[:, :, -t:].addcmul_(ax_out[:, :, :t], tab.lateral[hl + t])
+    lat.mul_(tab.lateral_edge)
+    if noise_amp is not None:  # receiver noise enters before the TGC amplifies it
+        table = receiver_noise(str(dev))
+        n = torch.stack([table[:, o:o + L * S] for o in noise_offsets(T, seed, L * S)], 1)
+        lat.view(2, B, L * S).addcmul_(n.to(torch.float32), noise_amp)
+    power = lat[0].square_().addcmul_(lat[1], lat[1])
+
+    env = power.sqrt() if want_env else None
+
+    # Log compression (10 log10 of power) and scan conversion.
+    scale = 255.0 / dr_db
+    grey = power.clamp_min_(1e-24).log10_().mul_(10.0 * scale).add_(
+        (gain_db + dr_db - 20.0 * math.log10(REFERENCE_AMPLITUDE)) * scale).clamp_(0.0, 255.0)
+    grid = tab.scan_grid.expand(B, -1, -1, -1)
+    img = F.grid_sample(grey[:, None], grid, mode="bilinear", align_corners=True)[:, 0]
+    # Values are >= 0, so adding 0.5 and truncating rounds; outside the fan gives 0.
+    img = img.mul_(tab.fan_f).add_(tab.fan_half).to(torch.uint8)
+
+    mimg, depth = _bone_masks(tab, probe, B, after, before, lab0, line_id, si, first,
+                              coupled, in_contact, nthick, dev)
+    off = ~in_contact
+    img[off] = 0
+    out = [img.cpu().numpy(), mimg.cpu().numpy(), in_contact.cpu().numpy(),
+           depth.view(B, L).cpu().numpy()]
+    if want_env:
+        eimg = F.grid_sample(env[:, None], grid, mode="bilinear", align_corners=True)[:, 0]
+        eimg.mul_(tab.fan_f)[off] = 0.0
+        env[off] = 0.0
+        out += [eimg.cpu().numpy(), env.cpu().numpy()]
+    return out

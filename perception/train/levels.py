@@ -1,0 +1,274 @@
+"""Train the vertebra-level PointNet; write weights/level_pointnet.pt.
+
+    python -m perception.train.levels [--source chain] [--steps 4000] ...
+
+Clouds come from ``perception.train.data``: ``chain`` runs scripted sweeps through the
+simulator, the true bone masks, compounding and surface extraction (the points the
+env's pipeline produces); ``chain_unet`` uses the shipped U-Net's masks instead;
+``raycast`` uses clean ultrasound-aware ray casts of the meshes; ``env`` runs the
+env itself (force-controlled robot, fans in place, the partial cloud after every step;
+:func:`perception.train.data.env_samples`); ``toy_raycast`` ray-casts toy spines (smoke runs
+only). Sources combine with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``).
+Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
+held-out seeds start at 100000; the manifest gets held-out per-point accuracy and the
+confusion matrix on each ``--eval-source`` (default: the training sources, ``chain``
+for ``mixed``). ``--init`` fine-tunes shipped weights; ``--eval-only`` scores the
+weights at ``--out`` on more sources (e.g. ``chain_unet``) and adds them to their
+manifest entry. Seeded and resumable.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+from envs.core.io import cache_dir, update_manifest, write_json_atomic
+from perception.train import data
+from perception.levels import (
+    CLASS_NAMES,
+    N_CLASSES,
+    WEIGHTS_FILE,
+    WEIGHTS_NAME,
+    LevelClassifier,
+    normalize_points,
+)
+from perception.pointnet import PointNetSeg
+from perception.train.common import (
+    cached_arrays,
+    command_line,
+    init_provenance,
+    parse_dataclass_args,
+    run_steps,
+    seed_run,
+)
+
+HELD_OUT_SEED0 = 100_000
+MODULE = "perception.train.levels"
+SOURCES = ("chain", "chain_unet", "raycast", "env", "toy_raycast")
+#: Named combinations of :data:`SOURCES`.
+ALIASES = {"mixed": "chain+raycast"}
+
+
+@dataclass
+class Args:
+    steps: int = 4000
+    batch: int = 8
+    lr: float = 1e-3
+    n_points: int = 4096
+    train_patients: int = 40
+    val_patients: int = 6
+    sweeps_per_pattern: int = 2
+    source: str = "chain"
+    eval_source: str = ""  # default: the training sources ("chain" for "mixed")
+    env_random_scans: int = 3  # random scans per patient of the "env" source
+    init: str = ""  # weights to start from (fine-tuning), e.g. weights/level_pointnet.pt
+    seed: int = 0
+    threads: int = 0
+    max_minutes: float = float("inf")
+    ckpt_every: int = 200
+    out: Path = WEIGHTS_FILE
+    no_manifest: bool = False
+    eval_only: bool = False  # score the weights at --out on --eval-source, add to manifest
+
+
+def split_sources(spec: str, flag: str = "--source") -> tuple[str, ...]:
+    """The sources of ``spec`` (``"chain+env"``, an alias of :data:`ALIASES`)."""
+    parts = tuple(ALIASES.get(spec, spec).split("+"))
+    for p in parts:
+        if p not in SOURCES:
+            raise ValueError(f"{flag} must be one of {SOURCES} (joined with '+') or "
+                             f"{sorted(ALIASES)}, got {spec!r} (unknown {p!r})")
+    if len(set(parts)) != len(parts):
+        raise ValueError(f"{flag} names a source twice: {spec!r}")
+    return parts
+
+
+def parse_args(argv: list[str] | None = None) -> Args:
+    a = parse_dataclass_args(Args, argv, __doc__.splitlines()[0])
+    split_sources(a.source)
+    if not a.eval_source:
+        a.eval_source = "chain" if a.source == "mixed" else a.source
+    split_sources(a.eval_source, "--eval-source")
+    if min(a.steps, a.batch, a.n_points, a.train_patients, a.val_patients,
+           a.sweeps_per_pattern) < 1 or a.env_random_scans < 0:
+        raise ValueError("--steps, --batch, --n-points, --train-patients, --val-patients and "
+                         "--sweeps-per-pattern must be >= 1, --env-random-scans >= 0")
+    if a.init and not Path(a.init).is_file():
+        raise ValueError(f"--init: no weights at {a.init}")
+    return a
+
+
+def env_scans(a: Args) -> tuple[str, ...]:
+    """The scans of the ``env`` source per patient: every scripted one of
+    :data:`perception.train.data.ENV_SCANS` and ``a.env_random_scans`` random ones."""
+    return tuple(s for s in data.ENV_SCANS if s != "random") + ("random",) * a.env_random_scans
+
+
+def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng([seed, 3])
+    clouds, classes = [], []
+    if source == "env":
+        samples = data.env_samples(seed, rng, env_scans(a), a.n_points)
+        clouds, classes = [p for p, _ in samples], [c for _, c in samples]
+    elif source in ("raycast", "toy_raycast"):
+        if source == "raycast":
+            from envs.world.anatomy import sample_spine
+
+            spine = sample_spine(seed)
+        else:
+            from completion.synthetic import toy_spine
+
+            spine = toy_spine(seed)
+        for _ in range(len(data.SWEEP_PATTERNS) * a.sweeps_per_pattern):
+            p, c = data.raycast_sample(spine, rng, a.n_points)
+            clouds.append(p)
+            classes.append(c)
+    else:
+        segmenter = None
+        if source == "chain_unet":
+            from perception.segmentation import BoneSegmenter
+
+            segmenter = BoneSegmenter.pretrained()
+        phantom = data.make_phantom(seed)
+        for pattern in data.SWEEP_PATTERNS:
+            for _ in range(a.sweeps_per_pattern):
+                p, c = data.chain_sample(phantom, pattern, rng, a.n_points, segmenter)
+                clouds.append(p)
+                classes.append(c)
+    sizes = np.array([len(p) for p in clouds])
+    return {"points": np.concatenate(clouds).astype(np.float32),
+            "classes": np.concatenate(classes).astype(np.int8), "sizes": sizes}
+
+
+def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The labelled clouds of one patient seed (cached outside the repo)."""
+    per = (f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
+           if source == "env" else a.sweeps_per_pattern)
+    f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}.npz",
+                      lambda: _make_clouds(seed, source, a))
+    bounds = np.concatenate([[0], np.cumsum(f["sizes"])])
+    return [(f["points"][s:e].astype(np.float64), f["classes"][s:e].astype(np.int64))
+            for s, e in zip(bounds[:-1], bounds[1:], strict=True) if e - s >= 64]
+
+
+def load_set(seeds: range, sources: tuple[str, ...], a: Args, desc: str):
+    out = []
+    for s in tqdm(seeds, desc=desc, unit="patient"):
+        for src in sources:
+            out += patient_clouds(s, src, a)
+    return out
+
+
+def batch_tensors(clouds, idx, n: int, rng: np.random.Generator, augment: bool):
+    xs, ys = [], []
+    for i in idx:
+        pts, cls = clouds[i]
+        if augment:
+            pts, keep = data.augment_cloud(pts, rng)
+            cls = cls[keep]
+        pick = rng.choice(len(pts), n, replace=len(pts) < n)
+        xs.append(normalize_points(pts[pick]))
+        ys.append(cls[pick])
+    return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
+
+
+def evaluate(clf: LevelClassifier, clouds) -> dict:
+    """Per-point accuracy and the confusion matrix (rows true, columns predicted)."""
+    conf = np.zeros((N_CLASSES, N_CLASSES), dtype=np.int64)
+    per_cloud = []
+    for pts, cls in clouds:
+        pred = clf.predict(pts)
+        np.add.at(conf, (cls, pred), 1)
+        per_cloud.append(float(np.mean(pred == cls)))
+    total = conf.sum()
+    recall = conf.diagonal() / np.maximum(conf.sum(axis=1), 1)
+    return {"accuracy": float(conf.trace() / max(total, 1)),
+            "accuracy_per_cloud_min": float(min(per_cloud)) if per_cloud else float("nan"),
+            "recall": dict(zip(CLASS_NAMES, recall.round(4).tolist(), strict=True)),
+            "confusion_matrix": {"classes": list(CLASS_NAMES), "rows_true_cols_pred":
+                                 conf.tolist()},
+            "clouds": len(clouds), "points": int(total)}
+
+
+def held_out_sets(a: Args) -> dict[str, list]:
+    """The held-out clouds of every ``--eval-source``, by source."""
+    seeds = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
+    return {src: load_set(seeds, (src,), a, f"held-out clouds ({src})")
+            for src in split_sources(a.eval_source, "--eval-source")}
+
+
+def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
+    """Score the weights at ``a.out`` on the held-out clouds of every ``--eval-source``
+    and add the scores to their manifest entry (``held_out_by_source``)."""
+    from envs.core.io import read_manifest
+
+    clf = LevelClassifier.pretrained(a.out, device="cpu")
+    by_source = {src: evaluate(clf, clouds) for src, clouds in held_out_sets(a).items()}
+    if not a.no_manifest:
+        entry = read_manifest().get(WEIGHTS_NAME)
+        if entry is None or entry.get("file") != a.out.name:
+            raise ValueError(f"the manifest has no entry for {a.out.name}; train it first")
+        entry["held_out_by_source"] = {**entry.get("held_out_by_source", {}), **by_source}
+        entry["eval_command"] = command_line(MODULE, argv)
+        update_manifest(WEIGHTS_NAME, entry, created=entry.pop("created", None))
+    print({src: round(s["accuracy"], 4) for src, s in by_source.items()})
+    return by_source
+
+
+def main(argv: list[str] | None = None) -> dict:
+    a = parse_args(argv)
+    rng = seed_run(a.seed, a.threads)
+    if a.eval_only:
+        return evaluate_only(a, argv)
+    sources = split_sources(a.source)
+    train = load_set(range(a.train_patients), sources, a, "train clouds")
+    val = held_out_sets(a)
+    if not train or not all(val.values()):
+        raise RuntimeError("no usable clouds (the sweeps saw too little bone)")
+
+    init_from = init_provenance(a.init, WEIGHTS_FILE, WEIGHTS_NAME)
+    model = (LevelClassifier.pretrained(a.init, device="cpu").model.train() if a.init
+             else PointNetSeg(n_classes=N_CLASSES))
+    opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
+    key = {k: str(v) for k, v in asdict(a).items()
+           if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
+                    "source", "seed", "init", "env_random_scans")}
+    state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
+
+    def batch_loss() -> torch.Tensor:
+        x, y = batch_tensors(train, rng.integers(0, len(train), a.batch), a.n_points, rng, True)
+        return F.cross_entropy(model(x).reshape(-1, N_CLASSES), y.reshape(-1))
+
+    step, losses, train_time = run_steps(
+        model, opt, batch_loss, steps=a.steps, lr=a.lr, max_minutes=a.max_minutes,
+        ckpt_every=a.ckpt_every, state_path=state_path, rng=rng, key=key, desc="train PointNet")
+    clf = LevelClassifier(model.eval(), device="cpu")
+    by_source = {src: evaluate(clf, clouds) for src, clouds in val.items()}
+    scores = next(iter(by_source.values()))
+    report = {"file": str(a.out.name), "command": command_line(MODULE, argv), "source": a.source,
+              "eval_source": a.eval_source, "train_seeds": [0, a.train_patients - 1],
+              "held_out_seeds": [HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients - 1],
+              "train_clouds": len(train), "steps_done": step, "steps": a.steps,
+              "train_time_s": round(train_time, 1), "torch_threads": torch.get_num_threads(),
+              "loss_first_20": float(np.mean(losses[:20])) if losses else None,
+              "loss_last_20": float(np.mean(losses[-20:])) if losses else None,
+              "held_out": scores, "config": model.config, "init": a.init or None,
+              "init_from": init_from}
+    if len(by_source) > 1:
+        report["held_out_by_source"] = by_source
+    clf.save(a.out, scores={k: v for k, v in scores.items() if k != "confusion_matrix"})
+    if not a.no_manifest:
+        update_manifest(WEIGHTS_NAME, report)
+    write_json_atomic(cache_dir("levels") / f"report_{a.source}_{a.seed}.json", report)
+    print({k: report[k] for k in ("steps_done", "loss_first_20", "loss_last_20")},
+          {k: scores[k] for k in ("accuracy", "recall")})
+    return report
+
+
+if __name__ == "__main__":
+    main()
