@@ -16,6 +16,9 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.scripted import PROTOCOLS
+from agents.training import run_training
+
 
 def opt(default, help: str):
     """A config field with its CLI help text."""
@@ -81,8 +84,6 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         if getattr(cfg, name) not in ("oracle", "learned"):
             parser.error(f"--{name.replace('_', '-')} must be 'oracle' or 'learned', "
                          f"got {getattr(cfg, name)!r}")
-    from agents.scripted import PROTOCOLS
-
     if cfg.actions not in ("menu", "box"):
         parser.error(f"--actions must be 'menu' or 'box', got {cfg.actions!r}")
     if cfg.start_protocol not in PROTOCOLS:
@@ -100,12 +101,6 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(argv)
-    try:
-        from agents.training import run_training
-    except ImportError as exc:
-        print(f"train.py: the PPO training pipeline is not available in this checkout ({exc}).",
-              file=sys.stderr)
-        return 2
     run_training(cfg)
     return 0
 

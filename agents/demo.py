@@ -36,8 +36,36 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from envs.core.io import atomic_path, write_json_atomic, write_text_atomic
+from agents.navigation import (
+    DEFAULT_TARGETS,
+    atlas_from_spine,
+    navigate,
+    target_point,
+    transfer_landmarks,
+)
+from agents.record import ScanRecording, verify_rrd
+from agents.render3d import (
+    COMPLETION_RGBA,
+    PARTIAL_RGBA,
+    TRUTH_RGBA,
+    SceneRenderer,
+    qualitative_figure,
+)
+from agents.replay import ScanRecord, overlay_echo_distances_m, physical_probe_poses, replay
+from agents.scripted import linear, operator_points
+from completion.model import ShapeCompleter
+from envs.core.io import WeightsError, atomic_path, write_json_atomic, write_text_atomic
+from envs.core.labels import LUMBAR
+from envs.pipeline import PipelineConfig, ScanPipeline
+from envs.render.overlay import Overlay, cloud_to_mesh, echo_distances_m
+from envs.render.robot_video import write_video
+from envs.world.anatomy import sample_spine
+from envs.world.patients import GelPhantom, SyntheticPatients
+from envs.world.ultrasound import CurvilinearProbe
+from perception.levels import LevelClassifier
+from perception.segmentation import BoneSegmenter
 
 COMPLETIONS = ("network", "truth", "untrained")
 PERCEPTIONS = ("learned", "oracle")
@@ -59,16 +87,12 @@ class Scan:
 
 
 def _patient(seed: int | None, kind: str):
-    from envs.world.patients import GelPhantom, SyntheticPatients
-
     src = GelPhantom(seed=0) if kind == "phantom" else SyntheticPatients([seed], kind="patient")
     return src.get(src.keys()[0])
 
 
 def load_completer(which: str):
     """The completion network: shipped weights, or a fresh untrained one."""
-    from completion.model import ShapeCompleter
-
     if which == "untrained":
         return ShapeCompleter().eval()
     return ShapeCompleter.pretrained()
@@ -85,20 +109,12 @@ def scan_and_complete(patient, completion: str = "network", perception: str = "l
             (the true surfaces stand in: a pipeline check, never a result).
         perception: ``"learned"`` (U-Net + PointNet) or ``"oracle"`` (true masks and
             levels).
-        completer: object with ``complete_many(clouds, levels)``; loaded when None.
+        completer: a :class:`completion.completer.Completer`; loaded when None.
     """
-    from agents.replay import ScanRecord, physical_probe_poses
-    from agents.scripted import linear, operator_points
-    from envs.world.ultrasound import simulate_bmode
-    from perception.compounding import Compounder
-    from perception.levels import level_crops
-    from perception.surface import extract_surface_points
-
     if completion not in COMPLETIONS:
         raise ValueError(f"completion must be one of {COMPLETIONS}, got {completion!r}")
     if perception not in PERCEPTIONS:
         raise ValueError(f"perception must be one of {PERCEPTIONS}, got {perception!r}")
-    t = {}
     t0 = time.perf_counter()
     sim = patient.robot
     start, end = operator_points(patient.spine, "linear", rng=seed)
@@ -109,58 +125,41 @@ def scan_and_complete(patient, completion: str = "network", perception: str = "l
     end[:2] = np.clip(end[:2], lo + 0.01, hi - 0.01)
     traj = linear(start, end)
     sweep = sim.follow(traj, speed_m_s=speed_m_s, frame_rate_hz=frame_rate_hz)
-    t["robot"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res = simulate_bmode(patient.phantom, physical_probe_poses(sim, sweep), seed=seed,
-                         device="cpu")
-    keep = res.in_contact
-    t["bmode"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    if perception == "learned":
-        from perception.segmentation import BoneSegmenter
-
-        masks = BoneSegmenter.pretrained(device="cpu").predict(res.images[keep])
-    else:
-        masks = res.bone_masks[keep]
-    spacing = speed_m_s / frame_rate_hz
-    comp = Compounder(spacing_m=5e-4, slice_thickness_m=max(spacing, 5e-4))
-    comp.add(np.asarray(masks), sweep.T_world_image[keep])
-    pts = extract_surface_points(comp, n=4096)
-    if perception == "learned":
-        from perception.levels import LevelClassifier
-
-        labels = LevelClassifier.pretrained(device="cpu").predict(pts)
-    else:
-        labels = patient.nearest_levels(pts)
-    crops = level_crops(pts, labels)
+    t = {"robot": time.perf_counter() - t0}
+    learned = perception == "learned"
+    pipe = ScanPipeline(
+        patient.phantom,
+        PipelineConfig(slice_thickness_m=max(speed_m_s / frame_rate_hz, 5e-4),
+                       uncertainty_samples=0, speckle_seed=int(seed)),
+        segmenter=BoneSegmenter.pretrained(device="cpu") if learned else None,
+        level_classifier=LevelClassifier.pretrained(device="cpu") if learned else None,
+        completer=None if completion == "truth" else (
+            completer if completer is not None else load_completer(completion)),
+        oracle=patient.levels)
+    est = pipe.scan(physical_probe_poses(sim, sweep), sweep.T_world_image)
     # The completion takes each level's crop (with its neighbours' context, as in
     # training); the record keeps each level's own points, the bone seen of it.
-    crop_pts = {f"L{k}": pts[c.indices] for k, c in sorted(crops.items())}
-    partial = {lv: pts[labels == int(lv[1:])] for lv in crop_pts}
-    t["perception"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    crop_pts = {lv: est.points_m[c.indices] for lv, c in est.crops.items()}
+    partial = {lv: est.points_m[est.labels == LUMBAR.index(lv) + 1] for lv in crop_pts}
     if completion == "truth":
         shapes = {lv: patient.truth_m[lv] for lv in partial if lv in patient.truth_m}
         source = "truth (pipeline check: the true surfaces, not a completion)"
     else:
-        completer = completer if completer is not None else load_completer(completion)
-        levels = list(crop_pts)
-        done = completer.complete_many([crop_pts[lv] for lv in levels], levels) if levels else []
-        shapes = dict(zip(levels, done, strict=True))
+        shapes = {lv: e.completion_m for lv, e in est.levels.items()}
         source = ("network (weights/completion.pt)" if completion == "network"
                   else "untrained network (random weights)")
-    t["completion"] = time.perf_counter() - t0
+    tm = pipe.timings
+    t.update(bmode=tm["bmode"], completion=tm["completion"],
+             perception=sum(tm[k] for k in ("segmentation", "compounding", "surface", "levels")))
     record = ScanRecord(trajectory=traj, shapes=shapes, partial=partial, crops=crop_pts,
                         completion_source=source, speed_m_s=speed_m_s,
                         frame_rate_hz=frame_rate_hz, sweep=sweep)
-    return Scan(record, int(sweep.n_frames), int(len(pts)), t)
+    return Scan(record, int(sweep.n_frames), int(len(est.points_m)), t)
 
 
 def overlay_shapes(record, patient) -> dict:
     """The meshes drawn on the live frames: the true meshes when the record holds the
     truth, else closed surfaces through the completed clouds."""
-    from envs.render.overlay import cloud_to_mesh
-
     if record.completion_source.startswith("truth"):
         return {lv: patient.spine.meshes[lv] for lv in record.shapes}
     return {lv: cloud_to_mesh(p) for lv, p in record.shapes.items()}
@@ -171,8 +170,6 @@ def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.nda
     shapes corrected by the observed bone points (atlas landmarks,
     :func:`agents.navigation.transfer_landmarks`; the true landmarks for a truth record),
     true from the patient's spine."""
-    from agents.navigation import target_point, transfer_landmarks
-
     truth_lm = patient.spine.landmarks
     if record.completion_source.startswith("truth"):
         planned_lm = truth_lm
@@ -191,16 +188,11 @@ def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.nda
 @functools.lru_cache(maxsize=1)
 def _atlases() -> list:
     """``(points, landmarks)`` of the atlas spines (1 mm meshes, about 0.6 s each)."""
-    from envs.world.anatomy import sample_spine
-    from agents.navigation import atlas_from_spine
-
     return [atlas_from_spine(sample_spine(s, spacing_m=1e-3)) for s in ATLAS_SEEDS]
 
 
 def navigate_all(patient, planned, start_m: np.ndarray) -> list:
     """Move to every planned target in turn (each move starts where the last ended)."""
-    from agents.navigation import navigate
-
     results, here = [], np.asarray(start_m, dtype=np.float64)
     for name, p, truth in planned:
         r = navigate(patient.robot, p, here, true_target_m=truth, name=name)
@@ -262,20 +254,6 @@ def _upscale(rgb: np.ndarray, size: int) -> np.ndarray:
 def run_demo(out: Path, completion: str = "network", perception: str = "learned",
              spawn: bool = False, render_every: int = 8) -> dict:
     """The demo on the gel phantom; returns the summary written to ``summary.json``."""
-    from agents.record import ScanRecording, verify_rrd
-    from agents.render3d import (
-        COMPLETION_RGBA,
-        PARTIAL_RGBA,
-        TRUTH_RGBA,
-        SceneRenderer,
-        qualitative_figure,
-    )
-    from agents.replay import overlay_echo_distances_m, replay
-    from agents.navigation import DEFAULT_TARGETS
-    from envs.render.overlay import Overlay
-    from envs.render.robot_video import write_video
-    from envs.world.ultrasound import CurvilinearProbe
-
     out.mkdir(parents=True, exist_ok=True)
     summary: dict = {"patient": "gel phantom (GelPhantom seed 0)", "protocol": "linear",
                      "perception": perception}
@@ -290,9 +268,23 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
     print(f"  {scan.n_frames} frames, levels {list(rec.shapes)}; completion: "
           f"{rec.completion_source}")
     probe = CurvilinearProbe()
-    shapes = overlay_shapes(rec, patient)
-    overlay = Overlay(shapes, fan_mask=probe.fan_mask)
     print("replay with overlay ...")
+    result = _replay_with_overlay(patient, rec, probe, summary)
+    print("3D view and video ...")
+    _write_views(out, patient, rec, result, probe, render_every)
+    print("navigation to 10 targets ...")
+    nav = _navigate_targets(out, patient, rec, result, summary)
+    print("rerun recording ...")
+    _write_rerun(out, patient, rec, result, probe, nav, spawn)
+    summary["files"] = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
+    write_json_atomic(out / "summary.json", summary)
+    return summary
+
+
+def _replay_with_overlay(patient, rec, probe, summary: dict):
+    """Replay the scan with the shapes drawn on the live frames; the timings and the
+    overlay's distances to the true bone echoes go into ``summary``."""
+    overlay = Overlay(overlay_shapes(rec, patient), fan_mask=probe.fan_mask)
     result = replay(patient.robot, patient.phantom, rec, overlay, probe)
     tm = result.timings_s
     d_shape = overlay_echo_distances_m(result.frames, probe)
@@ -309,8 +301,12 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
     print(f"  {tm['n_frames']} frames at {tm['frames_per_s']:.1f} frames/s, overlay "
           f"{tm['overlay_ms_per_frame']:.1f} ms/frame; echo-to-contour median "
           f"{_med_mm(d_truth):.2f} mm (true meshes), {_med_mm(d_shape):.2f} mm (shown shapes)")
+    return result
 
-    print("3D view and video ...")
+
+def _write_views(out: Path, patient, rec, result, probe, render_every: int) -> None:
+    """``replay.mp4`` (live frame beside the 3D view), ``view3d.png``, ``overlay_*.png``,
+    ``video_frame.png`` and ``qualitative.png``."""
     caption = f"completion: {rec.completion_source}"
     clouds_static = [(np.concatenate(list(patient.truth_m.values())), TRUTH_RGBA)]
     if rec.shapes and not rec.completion_source.startswith("truth"):
@@ -337,7 +333,10 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
                        {} if rec.completion_source.startswith("truth") else rec.shapes,
                        patient.truth_m, title=caption)
 
-    print("navigation to 10 targets ...")
+
+def _navigate_targets(out: Path, patient, rec, result, summary: dict) -> list:
+    """Move to the ten clinical targets from where the scan ended; writes
+    ``navigation.md`` / ``navigation.json`` and puts the errors into ``summary``."""
     planned = plan_targets(rec, patient, DEFAULT_TARGETS)
     nav = navigate_all(patient, planned, result.sweep.T_world_probe[-1, :3, 3])
     table = navigation_table(nav, f"Navigation, gel phantom; completion: {rec.completion_source}")
@@ -349,8 +348,12 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
                              "planned_error_mm_max": float(max(r.planned_error_m for r in nav)
                                                            * 1e3)}
     print(table)
+    return nav
 
-    print("rerun recording ...")
+
+def _write_rerun(out: Path, patient, rec, result, probe, nav: list, spawn: bool) -> None:
+    """``scan.rrd``: the scene, every replayed frame and the navigation, checked by
+    loading it back."""
     rr_rec = ScanRecording(out / "scan.rrd", spawn=spawn)
     rr_rec.log_scene(patient.spine.meshes, rec.partial,
                      {} if rec.completion_source.startswith("truth") else rec.shapes,
@@ -361,15 +364,10 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
         rr_rec.log_navigation(r, i)
     rrd = rr_rec.close()
     verify_rrd(rrd)
-    summary["files"] = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
-    write_json_atomic(out / "summary.json", summary)
-    return summary
 
 
 def run_patients(out: Path, seeds: list[int], completion: str, perception: str) -> dict:
     """Scan, complete and navigate on held-out synthetic patients; writes the table."""
-    from agents.navigation import DEFAULT_TARGETS
-
     out.mkdir(parents=True, exist_ok=True)
     completer = None if completion == "truth" else load_completer(completion)
     rows, md = [], ""
@@ -392,8 +390,6 @@ def run_patients(out: Path, seeds: list[int], completion: str, perception: str) 
 
 
 def _echo(contours, frame, probe) -> np.ndarray:
-    from envs.render.overlay import echo_distances_m
-
     return echo_distances_m(contours, frame.bone_depth_m, probe)
 
 
@@ -420,13 +416,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (one is fastest for single frames on few cores)")
     args = p.parse_args(argv)
-    import torch
-
     if args.threads < 1:
         p.error(f"--threads must be >= 1, got {args.threads}")
     torch.set_num_threads(args.threads)
-    from envs.core.io import WeightsError
-
     try:
         if args.patients:
             seeds = [int(s) for s in args.patients.split(",") if s.strip()]

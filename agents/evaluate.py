@@ -24,6 +24,8 @@ completion uses 0-1199, PPO trains on :data:`TRAIN_SEEDS`).
 from __future__ import annotations
 
 import argparse
+import csv
+import io
 import json
 import sys
 import time
@@ -31,11 +33,18 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
+from scipy.stats import wilcoxon
+from stable_baselines3 import PPO
 
 from agents.rollout import METRICS, finite_stats, run_episode
-from agents.scripted import PROTOCOLS
+from agents.scripted import PROTOCOLS, FanFirst
+from agents.segments import MenuPolicy, env_scale_of
+from completion.refine import finetune_patient
 from envs.core.io import WEIGHTS_DIR, save_figure, write_json_atomic, write_text_atomic
 from envs.core.labels import LUMBAR
+from envs.sweep.env import LumbarSweepEnv
+from envs.world.patients import GelPhantom, SyntheticPatients
 
 #: First seed of the held-out evaluation patients.
 EVAL_SEED0 = 300_000
@@ -69,8 +78,6 @@ def load_policy(path: Path | str):
     Raises:
         FileNotFoundError: naming the file and the command that makes it.
     """
-    from stable_baselines3 import PPO
-
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no PPO checkpoint at {path}; train one with `python train.py` "
@@ -80,8 +87,6 @@ def load_policy(path: Path | str):
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
     model = PPO.load(path, device="cpu")
     if meta.get("actions") == "menu":
-        from agents.segments import MenuPolicy, env_scale_of
-
         return MenuPolicy(model, *env_scale_of(meta.get("env_kwargs", {}))), meta
     return model, meta
 
@@ -128,8 +133,6 @@ def best_protocol(rows: list[dict], protocols) -> str:
 def paired_test(rows: list[dict], a: str, b: str, key: str = "cd") -> dict[str, float]:
     """Wilcoxon signed-rank test (one-sided: ``a`` lower than ``b``) of ``key`` over the
     patients both policies ran on; also the mean relative change of ``a`` vs ``b``."""
-    from scipy.stats import wilcoxon
-
     va = {r["patient"]: r[key] for r in rows if r["policy"] == a}
     vb = {r["patient"]: r[key] for r in rows if r["policy"] == b}
     common = sorted(set(va) & set(vb))
@@ -186,7 +189,7 @@ def scan_table(rows: list[dict], policies) -> str:
 
 def bar_chart(rows: list[dict], policies, path: Path) -> None:
     """PNG: mean CD per level (and average) per policy, with SD error bars."""
-    import matplotlib
+    import matplotlib  # optional: matplotlib, only for this figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -210,9 +213,6 @@ def bar_chart(rows: list[dict], policies, path: Path) -> None:
 
 
 def write_csv(rows: list[dict], path: Path) -> None:
-    import csv
-    import io
-
     keys = list(dict.fromkeys(k for r in rows for k in r))
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=keys)
@@ -224,8 +224,6 @@ def write_csv(rows: list[dict], path: Path) -> None:
 def make_env(patients, perception: str, env_kwargs: dict | None = None, **stages):
     """The evaluation env (a plain ``LumbarSweepEnv``); ``stages`` are networks to share
     (``segmenter``, ``level_classifier``, ``completer``), loaded when not given."""
-    from envs.sweep.env import LumbarSweepEnv
-
     return LumbarSweepEnv(patients=patients, perception=perception, **(env_kwargs or {}),
                           **stages)
 
@@ -242,9 +240,6 @@ def table_ii(n_patients: int, perception: str, seed: int, env_kwargs: dict | Non
     """Population network (US) vs patient-refined network (Ref.) on ``n_patients``
     held-out patients, each scanned with the Linear protocol, same seed; ``stages``:
     the networks to use (see :func:`make_env`)."""
-    from completion.refine import finetune_patient
-    from envs.world.patients import SyntheticPatients
-
     source = SyntheticPatients([EVAL_SEED0 + i for i in range(n_patients)])
     base = make_env(source, perception, env_kwargs, **(stages or {}))
     population = base.completer
@@ -267,7 +262,7 @@ def table_ii(n_patients: int, perception: str, seed: int, env_kwargs: dict | Non
     return text, rows
 
 
-def main(argv: list[str] | None = None) -> dict:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     parser.add_argument("--policy", type=Path, default=POLICY_FILE,
@@ -285,47 +280,13 @@ def main(argv: list[str] | None = None) -> dict:
                         "(agents.scripted.FanFirst), a reference beside the paper's protocols")
     parser.add_argument("--seed", type=int, default=0, help="reset seed of every episode")
     parser.add_argument("--out", type=Path, default=Path("results/agents"))
-    args = parser.parse_args(argv)
-    try:
-        protocols = check_protocols(args.protocols.split(","))
-    except ValueError as exc:
-        parser.error(str(exc))
-    if args.patients < 1 or args.refine_patients < 0:
-        parser.error(f"--patients must be >= 1 and --refine-patients >= 0, got "
-                     f"{args.patients} and {args.refine_patients}")
-    import torch
+    return parser
 
-    from envs.world.patients import GelPhantom, SyntheticPatients
 
-    torch.set_num_threads(1)
-    t_start = time.perf_counter()
-    policies: dict[str, Any] = {p: p for p in protocols}
-    meta: dict[str, Any] = {}
-    if str(args.policy).lower() != "none":
-        try:
-            model, meta = load_policy(args.policy)
-        except FileNotFoundError as exc:
-            parser.error(str(exc))
-        policies["ppo"] = model
-    env_kwargs = meta.get("env_kwargs", {})
-    start = meta.get("start_protocol", "linear")
-    source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)])
-    env = make_env(source, args.perception, env_kwargs)
-    if args.fan_reference:
-        from agents.scripted import FanFirst
-
-        policies["linear_fan"] = FanFirst(env)
-    rows = evaluate(env, policies, source.keys(), args.seed, start)
-    names = list(policies)
-    best = best_protocol(rows, protocols) if protocols else None
-    report: dict[str, Any] = {"patients": source.keys(), "perception": args.perception,
-                              "policy": _display_path(args.policy) if "ppo" in policies else None,
-                              "best_protocol": best}
-    md = [f"# Scan policies on {args.patients} held-out patients ({args.perception} perception)",
-          "", "Command: `" + " ".join(["python -m agents.evaluate",
-                                        *(sys.argv[1:] if argv is None else argv)]) + "`", "",
-          metric_table(rows, names, "Completion quality (paper units), mean over patients"),
-          "### Scans", "", scan_table(rows, names)]
+def _ppo_sections(rows: list[dict], policies, best: str | None, report: dict) -> list[str]:
+    """Markdown on PPO against the best protocol and against Linear with a fan first;
+    the tests go into ``report``."""
+    md = []
     if "ppo" in policies and best is not None:
         for key in ("cd", "path_m"):
             report[f"ppo_vs_{best}_{key}"] = paired_test(rows, "ppo", best, key)
@@ -342,9 +303,12 @@ def main(argv: list[str] | None = None) -> dict:
                f"PPO mean CD {t['mean_a']:.2f} vs {t['mean_b']:.2f} "
                f"({100 * t['relative_change']:+.1f} %), Wilcoxon one-sided p = "
                f"{t['p_value']:.3g} over {t['n']} patients.", ""]
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_csv(rows, args.out / "agents.csv")
-    bar_chart(rows, names, args.out / "agents.png")
+    return md
+
+
+def _extra_tables(args, protocols, env, env_kwargs: dict, report: dict) -> None:
+    """Table I (the protocols on the gel phantom) and Table II (population against
+    refined network), as ``args`` asks; their paths go into ``report``."""
     if args.phantom and protocols:
         ph = make_env(GelPhantom(), args.perception, env_kwargs, **stages_of(env))
         ph_rows = evaluate(ph, {p: p for p in protocols}, ph.source.keys(), args.seed)
@@ -359,6 +323,49 @@ def main(argv: list[str] | None = None) -> dict:
         write_text_atomic(args.out / "table_ii.md", text)
         write_csv(t2_rows, args.out / "table_ii.csv")
         report["table_ii"] = str(args.out / "table_ii.md")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    parser = _parser()
+    args = parser.parse_args(argv)
+    try:
+        protocols = check_protocols(args.protocols.split(","))
+    except ValueError as exc:
+        parser.error(str(exc))
+    if args.patients < 1 or args.refine_patients < 0:
+        parser.error(f"--patients must be >= 1 and --refine-patients >= 0, got "
+                     f"{args.patients} and {args.refine_patients}")
+    torch.set_num_threads(1)
+    t_start = time.perf_counter()
+    policies: dict[str, Any] = {p: p for p in protocols}
+    meta: dict[str, Any] = {}
+    if str(args.policy).lower() != "none":
+        try:
+            model, meta = load_policy(args.policy)
+        except FileNotFoundError as exc:
+            parser.error(str(exc))
+        policies["ppo"] = model
+    env_kwargs = meta.get("env_kwargs", {})
+    start = meta.get("start_protocol", "linear")
+    source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)])
+    env = make_env(source, args.perception, env_kwargs)
+    if args.fan_reference:
+        policies["linear_fan"] = FanFirst(env)
+    rows = evaluate(env, policies, source.keys(), args.seed, start)
+    names = list(policies)
+    best = best_protocol(rows, protocols) if protocols else None
+    report: dict[str, Any] = {"patients": source.keys(), "perception": args.perception,
+                              "policy": _display_path(args.policy) if "ppo" in policies else None,
+                              "best_protocol": best}
+    md = [f"# Scan policies on {args.patients} held-out patients ({args.perception} perception)",
+          "", "Command: `" + " ".join(["python -m agents.evaluate",
+                                        *(sys.argv[1:] if argv is None else argv)]) + "`", "",
+          metric_table(rows, names, "Completion quality (paper units), mean over patients"),
+          "### Scans", "", scan_table(rows, names), *_ppo_sections(rows, policies, best, report)]
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_csv(rows, args.out / "agents.csv")
+    bar_chart(rows, names, args.out / "agents.png")
+    _extra_tables(args, protocols, env, env_kwargs, report)
     report["wall_s"] = round(time.perf_counter() - t_start, 1)
     md.append(f"Wall time {report['wall_s']:.0f} s.")
     write_text_atomic(args.out / "agents.md", "\n".join(md) + "\n")

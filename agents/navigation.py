@@ -19,7 +19,7 @@ loop on the tracked probe pose (under 5 N the probe settles a little off the com
 pose on a sloped back). The result reports the planned and the true target's distance
 from the final centre line.
 
-World frame (DESIGN.md), metres: x to the patient's left, y cranial, z up (posterior).
+World frame (DESIGN.md), metres: x to the patient's right, y cranial, z up (posterior).
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.spatial import cKDTree
 
-from envs.core.geometry import apply_transform, similarity_icp, umeyama
+from envs.core.geometry import apply_transform, similarity_icp
+from envs.world.robot import Trajectory
 
 #: Vertebra order (cranial to caudal) for neighbour lookups.
 LEVEL_ORDER = ("T12", "L1", "L2", "L3", "L4", "L5", "L6", "S")
@@ -136,61 +137,91 @@ def transfer_landmarks(shapes: dict[str, np.ndarray],
     """
     if not atlases:
         raise ValueError("need at least one atlas (points, landmarks)")
-    obs_of = {} if observed is None else {
-        lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in observed.items()}
-    local_of = obs_of if observed is None or observed_local is None else {
-        lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in observed_local.items()}
+    obs_of = {} if observed is None else _clouds(observed)
+    local_of = obs_of if observed is None or observed_local is None else _clouds(observed_local)
     counts = {lv: len(obs_of.get(lv, ())) for lv in shapes}
     typical = float(np.median(list(counts.values()))) if counts else 0.0
+    select = select_radius_m if len(atlases) > 1 else None  # one atlas: nothing to select
     votes: dict[str, list[np.ndarray]] = {}
     fit_of: dict[str, list[float]] = {}  # per landmark and atlas: local fit residual (m)
     for atlas_points, atlas_landmarks in atlases:
-        fits: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        for level, pts in shapes.items():
-            if level not in atlas_points:
-                continue
-            src = np.asarray(atlas_points[level], dtype=np.float64)
-            src = src[:: max(1, len(src) // max_points)]
-            pts = np.asarray(pts, dtype=np.float64)
-            T = similarity_icp(src, pts)
-            obs = obs_of.get(level)
-            if obs is not None:
-                C = _observed_fit(obs, apply_transform(T, src))
-                T = T if C is None else C @ T
-            fits[level] = (src, pts, T)
-        borrowed: set[str] = set()
-        if observed is not None:
-            # A level seen far less than the others (e.g. half of L1 outside the sweep)
-            # has a doubtful completion: its atlas takes the pose of the nearest
-            # well-seen neighbour level (adjacent vertebrae move together).
-            strong = [lv for lv in fits if counts[lv] >= weak_fraction * typical]
-            for level in fits:
-                if level in strong or not strong or level not in LEVEL_ORDER:
-                    continue
-                near = min((lv for lv in strong if lv in LEVEL_ORDER),
-                           key=lambda lv: abs(LEVEL_ORDER.index(lv) - LEVEL_ORDER.index(level)),
-                           default=None)
-                if near is not None:
-                    src, pts, _ = fits[level]
-                    fits[level] = (src, pts, fits[near][2])
-                    borrowed.add(level)
-        for level, (src, pts, T) in fits.items():
-            obs = local_of.get(level, np.zeros((0, 3)))
-            moved = apply_transform(T, src)
-            surface = cKDTree(moved) if select_radius_m is not None and len(atlases) > 1 \
-                else None
-            for name, p in atlas_landmarks.items():
-                if name.split("/", 1)[0] != level:
-                    continue
-                p = np.asarray(p, dtype=np.float64)
-                q = apply_transform(T, p)
-                if local_radius_m is not None:
-                    q = _refine_locally(q, p, obs, src, moved, pts, local_radius_m,
-                                        level not in borrowed)
-                votes.setdefault(name, []).append(q)
-                fit_of.setdefault(name, []).append(_local_residual(obs, q, surface,
-                                                                   select_radius_m))
+        fits = _fit_levels(shapes, atlas_points, obs_of, max_points)
+        borrowed = (set() if observed is None
+                    else _borrow_weak_poses(fits, counts, weak_fraction * typical))
+        for name, q, residual in _atlas_votes(fits, atlas_landmarks, local_of, borrowed,
+                                              local_radius_m, select):
+            votes.setdefault(name, []).append(q)
+            fit_of.setdefault(name, []).append(residual)
     return {name: _pick(v, fit_of[name]) for name, v in votes.items()}
+
+
+def _clouds(clouds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """level -> (N, 3) float64 world metres."""
+    return {lv: np.asarray(p, dtype=np.float64).reshape(-1, 3) for lv, p in clouds.items()}
+
+
+def _fit_levels(shapes: dict[str, np.ndarray], atlas_points: dict[str, np.ndarray],
+                obs_of: dict[str, np.ndarray], max_points: int
+                ) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """level -> ``(src, pts, T)``: the atlas level's points (subsampled to about
+    ``max_points``), the shape's points and the (4, 4) fit of the atlas to the shape,
+    corrected by the level's observed points when there are any."""
+    fits: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    for level, pts in shapes.items():
+        if level not in atlas_points:
+            continue
+        src = np.asarray(atlas_points[level], dtype=np.float64)
+        src = src[:: max(1, len(src) // max_points)]
+        pts = np.asarray(pts, dtype=np.float64)
+        T = similarity_icp(src, pts)
+        obs = obs_of.get(level)
+        if obs is not None:
+            C = _observed_fit(obs, apply_transform(T, src))
+            T = T if C is None else C @ T
+        fits[level] = (src, pts, T)
+    return fits
+
+
+def _borrow_weak_poses(fits: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                       counts: dict[str, int], min_count: float) -> set[str]:
+    """Give each level seen by fewer than ``min_count`` points (e.g. half of L1 outside
+    the sweep: a doubtful completion) the atlas pose of the nearest well-seen level
+    (adjacent vertebrae move together), in ``fits``; returns the levels changed."""
+    strong = [lv for lv in fits if counts[lv] >= min_count]
+    borrowed: set[str] = set()
+    for level in fits:
+        if level in strong or not strong or level not in LEVEL_ORDER:
+            continue
+        near = min((lv for lv in strong if lv in LEVEL_ORDER),
+                   key=lambda lv: abs(LEVEL_ORDER.index(lv) - LEVEL_ORDER.index(level)),
+                   default=None)
+        if near is not None:
+            src, pts, _ = fits[level]
+            fits[level] = (src, pts, fits[near][2])
+            borrowed.add(level)
+    return borrowed
+
+
+def _atlas_votes(fits: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 atlas_landmarks: dict[str, np.ndarray], local_of: dict[str, np.ndarray],
+                 borrowed: set[str], local_radius_m: float | None,
+                 select_radius_m: float | None):
+    """``(name, estimate (3,), local residual)`` of every landmark of one atlas on the
+    fitted levels (refined locally within ``local_radius_m``; the residual is NaN
+    without ``select_radius_m``)."""
+    for level, (src, pts, T) in fits.items():
+        obs = local_of.get(level, np.zeros((0, 3)))
+        moved = apply_transform(T, src)
+        surface = cKDTree(moved) if select_radius_m is not None else None
+        for name, p in atlas_landmarks.items():
+            if name.split("/", 1)[0] != level:
+                continue
+            p = np.asarray(p, dtype=np.float64)
+            q = apply_transform(T, p)
+            if local_radius_m is not None:
+                q = _refine_locally(q, p, obs, src, moved, pts, local_radius_m,
+                                    level not in borrowed)
+            yield name, q, _local_residual(obs, q, surface, select_radius_m)
 
 
 def _refine_locally(q: np.ndarray, p: np.ndarray, obs: np.ndarray, src: np.ndarray,
@@ -356,8 +387,6 @@ def navigate(sim, target_m, start_m, *, true_target_m=None, name: str = "point",
         ValueError: bad inputs, a target not reachable from the skin, or a move the
             robot cannot make (off the body, out of reach).
     """
-    from envs.world.robot import Trajectory
-
     t = _finite3(target_m, "target_m")
     start = _finite3(start_m, "start_m")
     truth = None if true_target_m is None else _finite3(true_target_m, "true_target_m")
@@ -379,32 +408,14 @@ def navigate(sim, target_m, start_m, *, true_target_m=None, name: str = "point",
             # stays the same.
             start = skin.copy()
             start[:2] -= APPROACH_M * heading
-        traj = Trajectory(np.stack([start, skin]), (orientation,), "navigate")
-        sweep = sim.follow(traj, speed_m_s=speed_m_s, frame_rate_hz=frame_rate_hz,
-                           force_n=force_n)
-        if sweep.n_frames == 0:
-            raise ValueError(f"the move to {name!r} recorded no pose (stopped: "
-                             f"{sweep.stopped_reason})")
+        sweep = _move(sim, start, skin, name, orientation=orientation, speed_m_s=speed_m_s,
+                      frame_rate_hz=frame_rate_hz, force_n=force_n)
         T = sweep.T_world_probe[-1]
         off = centre_line_offset(T, t)
         if np.hypot(*off[:2]) <= tolerance_m or attempt == int(corrections):
             break
-        # Shift the aim across the beam (probe x, y) to cancel the miss. Under sloping
-        # skin a shift moves the centre line at depth by more than itself (the probe
-        # tilts with the skin normal), so the step comes from a Broyden secant model of
-        # miss change per shift, started at the identity (a full step) and updated from
-        # each move's outcome.
         miss = np.asarray(off[:2], dtype=np.float64)
-        if last is not None:
-            step_prev, miss_prev = last
-            B = B + np.outer((miss_prev - miss) - B @ step_prev, step_prev) / float(
-                step_prev @ step_prev)
-        try:
-            step = np.linalg.solve(B, miss)
-        except np.linalg.LinAlgError:
-            step = miss
-        if np.linalg.norm(step) > 2.0 * np.linalg.norm(miss):  # a doubtful model: full step
-            step, B = miss, np.eye(2)
+        step, B = _secant_step(B, last, miss)
         aim = aim + T[:3, :2] @ step
         last = (step, miss)
     toff = None if truth is None else centre_line_offset(T, truth)
@@ -413,6 +424,39 @@ def navigate(sim, target_m, start_m, *, true_target_m=None, name: str = "point",
         planned_offset_m=off, true_offset_m=toff, planned_error_m=float(np.hypot(*off[:2])),
         true_error_m=None if toff is None else float(np.hypot(*toff[:2])),
         force_n=float(sweep.forces[-1]), stopped_reason=sweep.stopped_reason, sweep=sweep)
+
+
+def _move(sim, start: np.ndarray, end: np.ndarray, name: str, orientation: str, **follow):
+    """The force-controlled slide from ``start`` to ``end`` (one straight segment;
+    ``follow``: :meth:`envs.world.robot.RobotSim.follow` settings); ValueError when it
+    records no pose."""
+    traj = Trajectory(np.stack([start, end]), (orientation,), "navigate")
+    sweep = sim.follow(traj, **follow)
+    if sweep.n_frames == 0:
+        raise ValueError(f"the move to {name!r} recorded no pose (stopped: "
+                         f"{sweep.stopped_reason})")
+    return sweep
+
+
+def _secant_step(B: np.ndarray, last, miss: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(step, B)``: the aim shift across the beam (probe x, y) that cancels ``miss``,
+    and the updated model.
+
+    Under sloping skin a shift moves the centre line at depth by more than itself (the
+    probe tilts with the skin normal), so the step comes from a Broyden secant model
+    ``B`` of miss change per shift, started at the identity (a full step) and updated
+    from the last move's ``(step, miss)`` (``last``; None before the first)."""
+    if last is not None:
+        step_prev, miss_prev = last
+        B = B + np.outer((miss_prev - miss) - B @ step_prev, step_prev) / float(
+            step_prev @ step_prev)
+    try:
+        step = np.linalg.solve(B, miss)
+    except np.linalg.LinAlgError:
+        step = miss
+    if np.linalg.norm(step) > 2.0 * np.linalg.norm(miss):  # a doubtful model: full step
+        step, B = miss, np.eye(2)
+    return step, B
 
 
 #: Length (m) of the straight approach of a corrective move.

@@ -23,13 +23,14 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.render3d import fan_outline_m
 from envs.render.overlay import LEVEL_COLORS
 
 _GREEN, _RED, _BLUE = (40, 200, 60), (230, 40, 40), (40, 90, 240)
 
 
 def _rr():
-    import rerun as rr
+    import rerun as rr  # optional: rerun-sdk (viz extra)
 
     return rr
 
@@ -90,8 +91,6 @@ class ScanRecording:
     # ------------------------------------------------------------------ per frame
     def log_frame(self, frame, probe) -> None:
         """One :class:`agents.replay.ReplayFrame` on the ``frame`` / ``time`` timelines."""
-        from agents.render3d import fan_outline_m
-
         rr = _rr()
         self.rec.set_time("frame", sequence=int(frame.index))
         self.rec.set_time("time", duration=float(frame.time_s))

@@ -21,6 +21,9 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import mujoco  # noqa: E402
 
+from envs.core.io import save_figure  # noqa: E402
+from envs.render.scene import Camera, RobotScene  # noqa: E402
+
 PARTIAL_RGBA = (0.90, 0.15, 0.15, 1.0)
 COMPLETION_RGBA = (0.15, 0.35, 0.95, 1.0)
 TRUTH_RGBA = (0.15, 0.80, 0.25, 0.45)  # translucent: the completion shows through
@@ -42,7 +45,8 @@ def fan_outline_m(T_world_probe: np.ndarray, probe, n_arc: int = 24) -> np.ndarr
 
 
 class SceneRenderer:
-    """Offscreen MuJoCo renderer of the robot over the patient, with clouds added.
+    """Offscreen MuJoCo view (:class:`envs.render.scene.RobotScene`) of the robot over
+    the patient, with clouds and the image plane added.
 
     Args:
         sim: the :class:`envs.world.robot.RobotSim` (its model is copied, not changed).
@@ -63,50 +67,28 @@ class SceneRenderer:
             raise ValueError(f"max_points must be >= 1 and point_radius_m > 0, got "
                              f"{max_points}, {point_radius_m}")
         self.sim = sim
-        self.model = copy.copy(sim.model)
-        back = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "back")
+        model = copy.copy(sim.model)
+        back = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "back")
         if back >= 0:
-            self.model.geom_matid[back] = -1
-            self.model.geom_rgba[back] = (0.93, 0.75, 0.65, SKIN_ALPHA)
-        self.data = mujoco.MjData(self.model)
-        needed = 3 * int(max_points) + 400
-        self.renderer = mujoco.Renderer(self.model, int(height), int(width), max_geom=needed)
-        self.camera = mujoco.MjvCamera()
-        self.camera.lookat[:] = [0.0, 0.0, 0.13] if lookat_m is None else lookat_m
-        self.camera.distance = float(distance_m)
-        self.camera.azimuth = float(azimuth_deg)
-        self.camera.elevation = float(elevation_deg)
+            model.geom_matid[back] = -1
+            model.geom_rgba[back] = (0.93, 0.75, 0.65, SKIN_ALPHA)
+        camera = Camera(lookat=(0.0, 0.0, 0.13) if lookat_m is None else tuple(lookat_m),
+                        distance=distance_m, azimuth=azimuth_deg, elevation=elevation_deg)
+        self.scene = RobotScene(model, int(width), int(height), camera,
+                                max_geom=3 * int(max_points) + 400)
+        self.model, self.data = self.scene.model, self.scene.data
+        self.renderer, self.camera = self.scene.renderer, self.scene.camera
         self.max_points = int(max_points)
         self.point_radius_m = float(point_radius_m)
 
     def close(self) -> None:
-        self.renderer.close()
+        self.scene.close()
 
     def __enter__(self) -> SceneRenderer:
         return self
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-    def _sphere(self, pos, rgba, radius: float) -> None:
-        scene = self.renderer.scene
-        if scene.ngeom >= scene.maxgeom:
-            return
-        mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE,
-                            np.array([radius, 0.0, 0.0]), np.asarray(pos, dtype=np.float64),
-                            np.eye(3).ravel(), np.asarray(rgba, dtype=np.float32))
-        scene.ngeom += 1
-
-    def _polyline(self, pts: np.ndarray, rgba, width_px: float = 3.0) -> None:
-        scene = self.renderer.scene
-        for a, b in zip(pts[:-1], pts[1:], strict=True):
-            if scene.ngeom >= scene.maxgeom:
-                return
-            g = scene.geoms[scene.ngeom]
-            mujoco.mjv_initGeom(g, mujoco.mjtGeom.mjGEOM_LINE, np.zeros(3), np.zeros(3),
-                                np.eye(3).ravel(), np.asarray(rgba, dtype=np.float32))
-            mujoco.mjv_connector(g, mujoco.mjtGeom.mjGEOM_LINE, width_px, a, b)
-            scene.ngeom += 1
 
     def render(self, qpos: np.ndarray, clouds: list[tuple[np.ndarray, tuple]] = (),
                T_world_probe: np.ndarray | None = None, probe=None,
@@ -123,20 +105,18 @@ class SceneRenderer:
         q = np.asarray(qpos, dtype=np.float64).reshape(-1)
         if q.shape != (7,) or not np.isfinite(q).all():
             raise ValueError(f"qpos must be 7 finite joint angles (rad), got {q.shape}")
-        self.data.qpos[:7] = q
-        if self.model.nq > 7:
-            self.data.qpos[7] = -float(compression_m)
-        mujoco.mj_kinematics(self.model, self.data)
-        self.renderer.update_scene(self.data, self.camera)
+        spheres = []
         for pts, rgba in clouds:
             pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
-            for p in pts[:: max(1, int(np.ceil(len(pts) / self.max_points)))]:
-                self._sphere(p, rgba, self.point_radius_m)
+            step = max(1, int(np.ceil(len(pts) / self.max_points)))
+            spheres.append((pts[::step], self.point_radius_m, rgba))
+        polylines = []
         if T_world_probe is not None:
             if probe is None:
                 raise ValueError("drawing the image plane needs the probe geometry")
-            self._polyline(fan_outline_m(T_world_probe, probe), PLANE_RGBA)
-        return self.renderer.render().copy()
+            polylines.append((fan_outline_m(T_world_probe, probe), PLANE_RGBA, 3.0))
+        return self.scene.render(q, compression_m=compression_m, spheres=spheres,
+                                 polylines=polylines)
 
 
 def qualitative_figure(path, partial: dict, completion: dict, truth: dict,
@@ -148,12 +128,10 @@ def qualitative_figure(path, partial: dict, completion: dict, truth: dict,
         partial, completion, truth: level -> (N, 3) world metres (missing levels
             are drawn empty).
     """
-    import matplotlib
+    import matplotlib  # optional: matplotlib, only for this figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from envs.core.io import save_figure
 
     levels = [lv for lv in ("L1", "L2", "L3", "L4", "L5")
               if lv in completion or lv in truth or lv in partial]

@@ -19,7 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from envs.render.overlay import Overlay
+from envs.render.overlay import Overlay, echo_distances_m
+from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
 
 
 @dataclass
@@ -121,8 +122,6 @@ def iter_replay(sim, phantom, record: ScanRecord, overlay: Overlay | None = None
     Raises:
         ValueError: a bad record, or a probe whose image map differs from the robot's.
     """
-    from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
-
     if not isinstance(record, ScanRecord):
         raise ValueError(f"record must be a ScanRecord, got {type(record).__name__}")
     if int(chunk_frames) < 1:
@@ -191,9 +190,6 @@ def replay(sim, phantom, record: ScanRecord, overlay: Overlay | None = None, pro
 def overlay_echo_distances_m(frames: list[ReplayFrame], probe=None) -> np.ndarray:
     """Distances (m) from every live frame's true bone echoes (scan lines in contact)
     to the drawn contours, all frames pooled (see :func:`envs.render.overlay.echo_distances_m`)."""
-    from envs.render.overlay import echo_distances_m
-    from envs.world.ultrasound import CurvilinearProbe
-
     probe = CurvilinearProbe() if probe is None else probe
     parts = [echo_distances_m(f.contours, f.bone_depth_m, probe) for f in frames if f.in_contact]
     parts = [p for p in parts if len(p)]

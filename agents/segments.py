@@ -37,7 +37,8 @@ from collections.abc import Sequence
 import gymnasium as gym
 import numpy as np
 
-from envs.sweep.env import DEFAULT_MAX_TILT_RAD
+from envs.sweep.config import DEFAULT_MAX_TILT_RAD, SweepConfig
+from envs.sweep.env import LumbarSweepEnv
 
 #: The default menu: (dx m, dy m, orientation "transverse" | "sagittal", fan tilt deg)
 #: per entry, and a final stop.
@@ -88,12 +89,8 @@ def menu_for(n_actions: int) -> tuple[tuple[float, float, str, float], ...]:
 
 def env_scale_of(env_kwargs: dict) -> tuple[float, float]:
     """``(max_step_m, max_tilt_rad)`` of a ``LumbarSweepEnv`` made with ``env_kwargs``."""
-    import inspect
-
-    from envs.sweep.env import LumbarSweepEnv
-
-    params = inspect.signature(LumbarSweepEnv).parameters
-    return tuple(float(env_kwargs.get(k, params[k].default))
+    defaults = SweepConfig()
+    return tuple(float(env_kwargs.get(k, getattr(defaults, k)))
                  for k in ("max_step_m", "max_tilt_rad"))
 
 

@@ -24,15 +24,28 @@ count, and trains on to ``cfg.total_timesteps``.
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import shutil
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from agents.evaluate import POLICY_FILE, TRAIN_SEEDS, VAL_SEED0
+import envs  # noqa: F401  (registers RoboUS/LumbarSweep-v1)
+from agents import evaluate as ev
+from agents.evaluate import POLICY_FILE, TRAIN_SEEDS, VAL_SEED0, make_env
+from agents.features import SweepFeatures
+from agents.rollout import finite_stats, run_episode
+from agents.segments import MenuPolicy, SegmentActions
+from envs.core.io import atomic_path, save_figure, update_manifest, write_json_atomic
+from envs.world.patients import CACHE_SIZE, SyntheticPatients
 
 #: Columns of ``eval.csv`` after ``timesteps``: means over the held-out patients.
 EVAL_COLUMNS = ("cd", "emd", "f1", "path_m", "quality", "levels_unseen")
@@ -43,19 +56,10 @@ def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
     """Factory of one training env (runs in the worker process); ``actions="menu"``
     wraps it in :class:`agents.segments.SegmentActions`."""
     def thunk():
-        import torch
-
         torch.set_num_threads(1)
-        import gymnasium as gym
-
-        import envs  # noqa: F401  (registers RoboUS/LumbarSweep-v1)
-        from envs.world.patients import SyntheticPatients
-
         env = gym.make("RoboUS/LumbarSweep-v1", patients=SyntheticPatients(seeds),
                        perception=perception, **env_kwargs)
         if actions == "menu":
-            from agents.segments import SegmentActions
-
             env = SegmentActions(env)
         env.reset(seed=rank)
         return env
@@ -66,8 +70,6 @@ def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
 def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
     """Disjoint slices of the training seeds, one per worker (each fits its patient
     cache, so no worker rebuilds a patient)."""
-    from envs.world.patients import CACHE_SIZE
-
     if n_envs > len(seeds):
         raise ValueError(f"n_envs ({n_envs}) exceeds the {len(seeds)} training patients")
     return [list(seeds[i::n_envs])[:CACHE_SIZE] for i in range(n_envs)]
@@ -75,8 +77,6 @@ def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
 
 def _atomic_save(model, path: Path, meta: dict) -> None:
     """``model.save`` and its JSON sidecar, each through a temporary file and a rename."""
-    from envs.core.io import atomic_path, write_json_atomic
-
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         model.save(f)
     write_json_atomic(path.with_suffix(".json"), meta)
@@ -84,108 +84,105 @@ def _atomic_save(model, path: Path, meta: dict) -> None:
 
 def _read_eval_csv(path: Path) -> list[dict[str, float]]:
     """Rows of ``eval.csv`` (``timesteps`` and :data:`EVAL_COLUMNS`), [] without one."""
-    import csv
-
     if not path.is_file():
         return []
     with path.open() as f:
         return [{k: float(v) for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-def _callbacks(cfg, env_kwargs: dict, meta: dict):
-    from stable_baselines3.common.callbacks import BaseCallback
+class Checkpoint(BaseCallback):
+    """``checkpoints/last.zip`` every ``cfg.checkpoint_every`` steps."""
 
-    from agents.evaluate import make_env
-    from agents.rollout import finite_stats, run_episode
-    from envs.world.patients import SyntheticPatients
+    def __init__(self, cfg, meta: dict) -> None:
+        super().__init__()
+        self.cfg, self.meta = cfg, meta
+        self.last = 0
 
-    class Checkpoint(BaseCallback):
-        """``checkpoints/last.zip`` every ``cfg.checkpoint_every`` steps."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.last = 0
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps - self.last >= cfg.checkpoint_every:
-                self.last = self.num_timesteps
-                _atomic_save(self.model, cfg.out / "checkpoints" / "last.zip",
-                             {**meta, "num_timesteps": int(self.num_timesteps)})
-            return True
-
-    class HeldOutEval(BaseCallback):
-        """The deterministic policy on the validation patients every ``cfg.eval_every`` steps;
-        logs ``eval/*`` to TensorBoard, appends ``eval.csv``, keeps ``best.zip`` (highest
-        mean quality ``Q``, the reward's measure, defined even when a scan sees no level)."""
-
-        def __init__(self) -> None:
-            super().__init__()
-            self.source = SyntheticPatients([VAL_SEED0 + i for i in range(cfg.eval_patients)])
-            self.env = None
-            self.last = -1
-            past = _read_eval_csv(cfg.out / "eval.csv") if cfg.resume else []
-            self.best = max((r["quality"] for r in past), default=-float("inf"))
-
-        def _on_training_start(self) -> None:
-            self.last = self.num_timesteps if cfg.resume else -1
-
-        def _on_step(self) -> bool:
-            if self.last >= 0 and self.num_timesteps - self.last < cfg.eval_every:
-                return True
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self.last >= self.cfg.checkpoint_every:
             self.last = self.num_timesteps
-            self.run()
+            _atomic_save(self.model, self.cfg.out / "checkpoints" / "last.zip",
+                         {**self.meta, "num_timesteps": int(self.num_timesteps)})
+        return True
+
+
+class HeldOutEval(BaseCallback):
+    """The deterministic policy on the validation patients every ``cfg.eval_every`` steps;
+    logs ``eval/*`` to TensorBoard, appends ``eval.csv``, keeps ``best.zip`` (highest
+    mean quality ``Q``, the reward's measure, defined even when a scan sees no level)."""
+
+    def __init__(self, cfg, env_kwargs: dict, meta: dict) -> None:
+        super().__init__()
+        self.cfg, self.env_kwargs, self.meta = cfg, env_kwargs, meta
+        self.source = SyntheticPatients([VAL_SEED0 + i for i in range(cfg.eval_patients)])
+        self.env = None
+        self.last = -1
+        past = _read_eval_csv(cfg.out / "eval.csv") if cfg.resume else []
+        self.best = max((r["quality"] for r in past), default=-float("inf"))
+
+    def _on_training_start(self) -> None:
+        self.last = self.num_timesteps if self.cfg.resume else -1
+
+    def _on_step(self) -> bool:
+        if self.last >= 0 and self.num_timesteps - self.last < self.cfg.eval_every:
             return True
+        self.last = self.num_timesteps
+        self.run()
+        return True
 
-        def run(self) -> dict:
-            if self.env is None:
-                self.env = make_env(self.source, cfg.eval_perception, env_kwargs)
-            t0 = time.perf_counter()
-            policy = self.model
-            if cfg.actions == "menu":
-                from agents.segments import MenuPolicy
+    def run(self) -> dict:
+        cfg = self.cfg
+        if self.env is None:
+            self.env = make_env(self.source, cfg.eval_perception, self.env_kwargs)
+        t0 = time.perf_counter()
+        policy = self.model
+        if cfg.actions == "menu":
+            policy = MenuPolicy(self.model, self.env.unwrapped.max_step_m,
+                                self.env.unwrapped.max_tilt_rad)
+        rows = [run_episode(self.env, policy, patient=k, seed=cfg.seed,
+                            start_protocol=cfg.start_protocol) for k in self.source.keys()]
+        # NaN only when no scan saw any level
+        score = {k: finite_stats([r[k] for r in rows])[0] for k in EVAL_COLUMNS}
+        for k, v in score.items():
+            self.logger.record(f"eval/{k}", v)
+        self.logger.record("eval/wall_s", time.perf_counter() - t0)
+        self._append_csv(score)
+        if score["quality"] > self.best:
+            self.best = score["quality"]
+            _atomic_save(self.model, cfg.out / "best.zip",
+                         {**self.meta, "num_timesteps": int(self.num_timesteps),
+                          "eval": score, "eval_patients": self.source.keys(),
+                          "eval_perception": cfg.eval_perception})
+        if cfg.verbose:
+            print(f"eval @ {self.num_timesteps}: Q {score['quality']:.3f} CD {score['cd']:.2f} "
+                  f"F1 {score['f1']:.3f} "
+                  f"path {score['path_m']:.3f} m ({time.perf_counter() - t0:.0f} s)",
+                  flush=True)
+        return score
 
-                policy = MenuPolicy(self.model, self.env.unwrapped.max_step_m,
-                                    self.env.unwrapped.max_tilt_rad)
-            rows = [run_episode(self.env, policy, patient=k, seed=cfg.seed,
-                                start_protocol=cfg.start_protocol) for k in self.source.keys()]
-            # NaN only when no scan saw any level
-            score = {k: finite_stats([r[k] for r in rows])[0] for k in EVAL_COLUMNS}
-            for k, v in score.items():
-                self.logger.record(f"eval/{k}", v)
-            self.logger.record("eval/wall_s", time.perf_counter() - t0)
-            path = cfg.out / "eval.csv"
-            new = not path.is_file()
-            with path.open("a") as f:
-                if new:
-                    f.write(",".join(("timesteps", *EVAL_COLUMNS)) + "\n")
-                f.write(f"{self.num_timesteps}," + ",".join(f"{score[k]:.6g}" for k in EVAL_COLUMNS)
-                        + "\n")
-            if score["quality"] > self.best:
-                self.best = score["quality"]
-                _atomic_save(self.model, cfg.out / "best.zip",
-                             {**meta, "num_timesteps": int(self.num_timesteps),
-                              "eval": score, "eval_patients": self.source.keys(),
-                              "eval_perception": cfg.eval_perception})
-            if cfg.verbose:
-                print(f"eval @ {self.num_timesteps}: Q {score['quality']:.3f} CD {score['cd']:.2f} "
-                      f"F1 {score['f1']:.3f} "
-                      f"path {score['path_m']:.3f} m ({time.perf_counter() - t0:.0f} s)",
-                      flush=True)
-            return score
+    def _append_csv(self, score: dict) -> None:
+        """One row of ``eval.csv`` (the header first when the file is new)."""
+        path = self.cfg.out / "eval.csv"
+        new = not path.is_file()
+        with path.open("a") as f:
+            if new:
+                f.write(",".join(("timesteps", *EVAL_COLUMNS)) + "\n")
+            f.write(f"{self.num_timesteps}," + ",".join(f"{score[k]:.6g}" for k in EVAL_COLUMNS)
+                    + "\n")
 
-    return Checkpoint(), HeldOutEval()
+
+def _callbacks(cfg, env_kwargs: dict, meta: dict) -> tuple[Checkpoint, HeldOutEval]:
+    return Checkpoint(cfg, meta), HeldOutEval(cfg, env_kwargs, meta)
 
 
 def plot_curve(out: Path, perception: str = "oracle") -> Path | None:
     """``curve.png``: training episode return (``monitor_*.csv``, one per start; the
     training env's ``perception``) and the validation patients' CD (``eval.csv``) against
     environment steps."""
-    import matplotlib
+    import matplotlib  # optional: matplotlib, only for this figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from envs.core.io import save_figure
 
     ret_l, steps_l = [], []
     for mon in sorted(out.glob("monitor_*.monitor.csv")):
@@ -217,8 +214,6 @@ def plot_curve(out: Path, perception: str = "oracle") -> Path | None:
 
 def final_table(cfg, env_kwargs: dict, policy_path: Path) -> Path:
     """``eval_table.md``: the protocols and the policy on the held-out patients."""
-    from agents import evaluate as ev
-
     out = cfg.out / "final_eval"
     ev.main(["--policy", str(policy_path), "--patients", str(cfg.eval_patients),
              "--perception", cfg.eval_perception, "--no-phantom", "--refine-patients", "0",
@@ -230,8 +225,6 @@ def final_table(cfg, env_kwargs: dict, policy_path: Path) -> Path:
 
 def ship(cfg, src: Path, meta: dict) -> None:
     """Copy ``src`` (and its sidecar) to weights/ and record it in the manifest."""
-    from envs.core.io import atomic_path, update_manifest, write_json_atomic
-
     with atomic_path(POLICY_FILE) as tmp:
         shutil.copyfile(src, tmp)
     side = json.loads(src.with_suffix(".json").read_text())
@@ -240,27 +233,23 @@ def ship(cfg, src: Path, meta: dict) -> None:
         k: side.get(k) for k in ("num_timesteps", "eval", "eval_patients", "eval_perception")}})
 
 
-def run_training(cfg) -> dict:
-    """Train (or resume) PPO as configured by ``cfg`` (:class:`train.TrainConfig`)."""
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
-
-    from agents.features import SweepFeatures
-
-    t_start = time.perf_counter()
-    cfg.out.mkdir(parents=True, exist_ok=True)
-    if cfg.resume is not None and not Path(cfg.resume).is_file():
+def _resume_actions(cfg):
+    """``cfg`` with the action set of the run it resumes (sidecars before the menu have
+    no "actions": they are the env's box actions)."""
+    if cfg.resume is None:
+        return cfg
+    if not Path(cfg.resume).is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {cfg.resume}")
-    if cfg.resume is not None:
-        # A run continues with the action set it was trained on (sidecars before the menu
-        # have no "actions": they are the env's box actions).
-        side = Path(cfg.resume).with_suffix(".json")
-        trained = json.loads(side.read_text()).get("actions", "box") if side.is_file() else None
-        if trained is not None and trained != cfg.actions:
-            print(f"resuming a run trained with --actions {trained}; using it")
-            cfg = dataclasses.replace(cfg, actions=trained)
-    torch.set_num_threads(max(1, cfg.torch_threads))
+    side = Path(cfg.resume).with_suffix(".json")
+    trained = json.loads(side.read_text()).get("actions", "box") if side.is_file() else None
+    if trained is not None and trained != cfg.actions:
+        print(f"resuming a run trained with --actions {trained}; using it")
+        cfg = dataclasses.replace(cfg, actions=trained)
+    return cfg
+
+
+def _run_meta(cfg) -> tuple[dict, dict]:
+    """``(env_kwargs, meta)``: the training env's settings and the sidecar's record."""
     env_kwargs = {"protocol": cfg.start_protocol, "path_cost_per_m": cfg.path_cost_per_m}
     if cfg.protocol_budget > 0:
         env_kwargs["protocol_budget"] = cfg.protocol_budget
@@ -270,6 +259,29 @@ def run_training(cfg) -> dict:
             "config": config, "env_kwargs": env_kwargs, "start_protocol": cfg.start_protocol,
             "train_seeds": list(TRAIN_SEEDS), "perception": cfg.perception,
             "actions": cfg.actions}
+    return env_kwargs, meta
+
+
+def _new_model(cfg, venv) -> PPO:
+    """A fresh PPO whose initial policy seldom stops, so that early episodes explore
+    more than one segment: menu, stop logit -2 (P(stop) 1.9 % among 8 choices); box,
+    mean of the stop action -1 (P(stop) 16 %)."""
+    model = PPO("MultiInputPolicy", venv, learning_rate=cfg.learning_rate,
+                n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
+                gamma=cfg.gamma, gae_lambda=0.95, ent_coef=cfg.ent_coef, seed=cfg.seed,
+                policy_kwargs={"features_extractor_class": SweepFeatures,
+                               "net_arch": {"pi": [64, 64], "vf": [64, 64]}},
+                tensorboard_log=str(cfg.out / "tb"), device="cpu", verbose=0)
+    with torch.no_grad():
+        if cfg.actions == "menu":
+            model.policy.action_net.bias[-1] = -2.0
+        else:
+            model.policy.action_net.bias[3] = -1.0
+    return model
+
+
+def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
+    """The PPO (resumed from ``cfg.resume`` or new) on its monitored worker envs."""
     fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i, cfg.actions)
            for i, s in enumerate(worker_seeds(cfg.n_envs))]
     venv = (SubprocVecEnv(fns, start_method="forkserver") if cfg.n_envs > 1
@@ -286,20 +298,13 @@ def run_training(cfg) -> dict:
     if model is not None:
         model.set_env(venv)
     else:
-        model = PPO("MultiInputPolicy", venv, learning_rate=cfg.learning_rate,
-                    n_steps=cfg.n_steps, batch_size=cfg.batch_size, n_epochs=cfg.n_epochs,
-                    gamma=cfg.gamma, gae_lambda=0.95, ent_coef=cfg.ent_coef, seed=cfg.seed,
-                    policy_kwargs={"features_extractor_class": SweepFeatures,
-                                   "net_arch": {"pi": [64, 64], "vf": [64, 64]}},
-                    tensorboard_log=str(cfg.out / "tb"), device="cpu", verbose=0)
-        # Start from a policy that seldom stops, so that early episodes explore more than
-        # one segment: menu, stop logit -2 (P(stop) 1.9 % among 8 choices); box, mean of
-        # the stop action -1 (P(stop) 16 %).
-        with torch.no_grad():
-            if cfg.actions == "menu":
-                model.policy.action_net.bias[-1] = -2.0
-            else:
-                model.policy.action_net.bias[3] = -1.0
+        model = _new_model(cfg, venv)
+    return model, venv
+
+
+def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> HeldOutEval:
+    """Train to ``cfg.total_timesteps``, save ``last.zip`` and evaluate the final policy
+    (unless just evaluated); closes ``venv``. Returns the evaluation callback."""
     remaining = cfg.total_timesteps - model.num_timesteps
     ckpt, held_out = _callbacks(cfg, env_kwargs, meta)
     try:
@@ -314,6 +319,18 @@ def run_training(cfg) -> dict:
             held_out.run()
     finally:
         venv.close()
+    return held_out
+
+
+def run_training(cfg) -> dict:
+    """Train (or resume) PPO as configured by ``cfg`` (:class:`train.TrainConfig`)."""
+    t_start = time.perf_counter()
+    cfg.out.mkdir(parents=True, exist_ok=True)
+    cfg = _resume_actions(cfg)
+    torch.set_num_threads(max(1, cfg.torch_threads))
+    env_kwargs, meta = _run_meta(cfg)
+    model, venv = _model_and_env(cfg, env_kwargs)
+    held_out = _learn(cfg, model, venv, env_kwargs, meta)
     plot_curve(cfg.out, cfg.perception)
     best = cfg.out / "best.zip"
     table = final_table(cfg, env_kwargs, best) if cfg.final_eval else None

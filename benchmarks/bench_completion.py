@@ -14,6 +14,7 @@ import torch
 
 from benchmarks._common import median_time, parse_args, write_report
 from completion.model import LEVELS, WEIGHTS_FILE, ShapeCompleter
+from completion.partial import raycast_partials
 from completion.synthetic import toy_spine
 from envs.core.io import WeightsError
 
@@ -26,8 +27,6 @@ def main() -> None:
     except WeightsError:
         model = ShapeCompleter().eval()
         weights = "random init (no shipped weights)"
-    from completion.partial import raycast_partials
-
     spine = toy_spine(0)
     parts = raycast_partials(spine.meshes, LEVELS, np.random.default_rng(0))
     clouds = [parts[lv] for lv in LEVELS]

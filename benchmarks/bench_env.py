@@ -20,6 +20,14 @@ from __future__ import annotations
 
 import os
 
+import envs  # noqa: F401 - registers the env id
+from completion.model import ShapeCompleter
+from envs.core.io import WeightsError
+from envs.sweep.env import LumbarSweepEnv
+from envs.world.patients import SyntheticPatients
+from perception.levels import LevelClassifier
+from perception.segmentation import BoneSegmenter
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before NumPy loads its BLAS
 
 import argparse  # noqa: E402
@@ -40,10 +48,6 @@ def _components(perception: str) -> dict:
     """The shipped networks where their weights exist, else fresh ones (seeded)."""
     import torch
 
-    from completion.model import ShapeCompleter
-    from envs.core.io import WeightsError
-    from perception.levels import LevelClassifier
-    from perception.segmentation import BoneSegmenter
 
     torch.manual_seed(0)
     out, fresh = {}, []
@@ -66,8 +70,6 @@ def _rss_mb() -> float:
 
 
 def bench_mode(perception: str, source, repeats: int) -> dict:
-    from envs.sweep.env import LumbarSweepEnv
-
     comp = _components(perception)
     env = LumbarSweepEnv(patients=source, perception=perception, **comp["components"])
     rates, per_stage = [], {s: [] for s in STAGES}
@@ -97,8 +99,6 @@ def bench_mode(perception: str, source, repeats: int) -> dict:
 
 
 def robustness(perception: str, source, n_actions: int, seed: int = 0) -> dict:
-    from envs.sweep.env import LumbarSweepEnv
-
     comp = _components(perception)
     env = LumbarSweepEnv(patients=source, perception=perception, **comp["components"])
     env.action_space.seed(seed)
@@ -162,9 +162,6 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    import envs  # noqa: F401 - registers the env id
-    from envs.world.patients import SyntheticPatients
-
     sp = args.spacing_mm * 1e-3
     source = SyntheticPatients([args.seed], spacing_m=sp, mesh_spacing_m=sp)
     t0 = time.perf_counter()

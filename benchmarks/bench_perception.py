@@ -24,10 +24,12 @@ import numpy as np
 import torch
 
 from benchmarks._common import median_time, parse_args, write_report
+from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
 from perception.compounding import Compounder
 from perception.levels import LevelClassifier
 from perception.segmentation import BoneSegmenter
 from perception.surface import extract_surface_points
+from perception.train import data
 from perception.unet import UNet
 
 
@@ -83,8 +85,6 @@ def bench_quality() -> dict[str, float]:
     """Compound true masks of a Linear sweep; distance of the points to the meshes."""
     import trimesh
 
-    from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
-    from perception.train import data
     phantom = data.make_phantom(100_000, kind="patient")
     probe = CurvilinearProbe()
     T_world_probe = data.sweep_poses(phantom, "linear", np.random.default_rng(0))

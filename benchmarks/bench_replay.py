@@ -17,18 +17,17 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from agents.replay import ScanRecord, overlay_echo_distances_m, replay
 from benchmarks._common import median_time, parse_args, write_report
+from envs.render.overlay import Overlay
+from envs.world.patients import GelPhantom
+from envs.world.robot import Trajectory
+from envs.world.ultrasound import CurvilinearProbe
 
 
 def main() -> None:
     args = parse_args(__doc__.splitlines()[0])
     torch.set_num_threads(1)
-    from agents.replay import ScanRecord, overlay_echo_distances_m, replay
-    from envs.render.overlay import Overlay
-    from envs.world.patients import GelPhantom
-    from envs.world.robot import Trajectory
-    from envs.world.ultrasound import CurvilinearProbe
-
     src = GelPhantom()
     patient = src.get(src.keys()[0])
     probe = CurvilinearProbe()

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import os
 
+from envs.world.anatomy import sample_spine
+from envs.world.phantom import Phantom
+
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before NumPy loads its BLAS
 
 import argparse  # noqa: E402
@@ -29,9 +32,6 @@ from envs.world.robot import RobotSim  # noqa: E402
 def _phantom(anatomy_seed: int | None):
     if anatomy_seed is None:
         return synthetic_phantom("patient")
-    from envs.world.anatomy import sample_spine
-    from envs.world.phantom import Phantom
-
     return Phantom.from_spine(sample_spine(anatomy_seed))
 
 

@@ -18,14 +18,15 @@ import numpy as np
 import torch
 
 from benchmarks._common import median_time, parse_args, write_report
+from envs.core import labels as lab
+from envs.world.anatomy import sample_spine
+from envs.world.phantom import Phantom
 from envs.world.ultrasound import CurvilinearProbe, probe_pose_looking_down, simulate_bmode
+from envs.world.us_gallery import skin_point
 
 
 def synthetic_phantom():
     """Skin, fat, muscle over a 10 mm bone plate 45 mm deep (0.5 mm voxels)."""
-    from envs.core import labels as lab
-    from envs.world.phantom import Phantom
-
     sp, top = 0.5e-3, 0.14
     nx, ny, nz = 480, 240, 300
     x = (np.arange(nx) - (nx - 1) / 2) * sp
@@ -41,10 +42,6 @@ def synthetic_phantom():
 
 
 def patient_phantom():
-    from envs.world.anatomy import sample_spine
-    from envs.world.phantom import Phantom
-    from envs.world.us_gallery import skin_point
-
     spine = sample_spine(0)
     ph = Phantom.from_spine(spine, kind="patient")
     tip = spine.landmarks["L3/spinous_tip"]

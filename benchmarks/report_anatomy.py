@@ -16,8 +16,8 @@ import manifold3d as m3
 import numpy as np
 
 from benchmarks._common import DEFAULT_OUT, write_report
-from envs.world.anatomy import sample_spine
 from envs.core.labels import LUMBAR
+from envs.world.anatomy import sample_spine
 from envs.world.morphometry import MEASURES, REFERENCE, disc_gaps_mm, measure_spine
 from envs.world.phantom import Phantom
 

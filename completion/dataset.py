@@ -19,9 +19,12 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from completion.metrics import Normalization
+from completion.baselines import MeanShapeTemplate
+from completion.metrics import Normalization, arch_mask
 from completion.partial import raycast_partials, resample, sample_complete
+from completion.synthetic import toy_spine
 from envs.core.io import atomic_path, cache_dir
+from envs.world.anatomy import sample_spine
 
 LEVELS = ("L1", "L2", "L3", "L4", "L5")
 TRAIN_SEED0 = 1000
@@ -36,11 +39,9 @@ DATA_SPACING_M = 1e-3
 
 
 def spine_source() -> str:
-    """``"anatomy"`` when ``envs.world.anatomy.sample_spine`` exists, else ``"toy"``."""
-    try:
-        from envs.world.anatomy import sample_spine  # noqa: F401
-    except ImportError:
-        return "toy"
+    """What ``source="auto"`` means: ``"anatomy"``, the procedural spines of
+    :func:`envs.world.anatomy.sample_spine` (``"toy"`` is the primitive spine of
+    :mod:`completion.synthetic`, for tests)."""
     return "anatomy"
 
 
@@ -54,11 +55,7 @@ def spine_for_seed(seed: int, source: str = "auto", spacing_m: float = DATA_SPAC
     if source == "auto":
         source = spine_source()
     if source == "anatomy":
-        from envs.world.anatomy import sample_spine
-
         return sample_spine(int(seed), spacing_m=spacing_m)
-    from completion.synthetic import toy_spine
-
     return toy_spine(int(seed))
 
 
@@ -86,8 +83,6 @@ def pairs_from_partials(partials: list[dict[str, np.ndarray]], meshes: dict, lan
     ``scale_per_m`` (P,), ``arch`` (P, n_truth) bool (truth point on the arch).
     Partials with fewer than ``MIN_PARTIAL_POINTS`` points are skipped.
     """
-    from completion.metrics import arch_mask
-
     levels = sorted({lv for view in partials for lv in view}, key=LEVELS.index)
     truth = {lv: sample_complete(meshes[lv], n_truth, seed=int(rng.integers(2**31)))
              for lv in levels}
@@ -189,8 +184,6 @@ class PairDataset(Dataset):
     def mean_shapes(self, max_spines: int = 20):
         """:class:`MeanShapeTemplate` of the complete clouds of the first ``max_spines``
         spines (one truth per spine and level, whatever the views)."""
-        from completion.baselines import MeanShapeTemplate
-
         clouds: dict[str, list[np.ndarray]] = {lv: [] for lv in LEVELS}
         seen: set[tuple[int, int]] = set()
         spines = list(dict.fromkeys(int(s) for s in self.seed))[:max_spines]

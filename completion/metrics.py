@@ -23,6 +23,7 @@ distance ``sqrt((mean d1^2 + mean d2^2) / 2)``, the EMD in mm and F1 at a thresh
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -243,3 +244,46 @@ def split_metrics(pred_m: np.ndarray, truth_m: np.ndarray,
         if sel_t.any() and sel_p.any():
             out[name] = all_metrics(pred[sel_p], truth[sel_t], partial_m, emd_points)
     return out
+
+
+def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int = 256,
+                  truth_tree=None, emd: bool = True) -> dict[str, float | None]:
+    """The figures of :func:`completion.metrics.all_metrics` from one pair of k-d tree
+    queries and one matching.
+
+    The paper's normalisation is a translation and a uniform scale, so distances in its
+    units are the metric distances times ``norm.scale_per_m``; computing them once in
+    metres gives both unit systems at a sixth of the cost.
+
+    Args:
+        pred_m, truth_m: (N, 3) and (M, 3) world metres.
+        norm: the :class:`completion.metrics.Normalization` of the level's partial.
+        emd_points: points per cloud of the exact EMD matching.
+        truth_tree: a ``scipy.spatial.cKDTree`` of ``truth_m``, when already built.
+        emd: compute the EMD (the costliest figure: an exact matching); None without.
+
+    Returns:
+        ``cd``, ``emd``, ``f1`` (paper units) and ``cd_mm``, ``emd_mm``, ``f1_mm``.
+    """
+    d1 = (truth_tree if truth_tree is not None else cKDTree(truth_m)).query(pred_m)[0]
+    d2 = cKDTree(pred_m).query(truth_m)[0]
+    s = float(norm.scale_per_m)
+    sq = float(np.mean(d1**2) + np.mean(d2**2))
+
+    def f1(thr_m: float) -> float:
+        p, r = float(np.mean(d1 < thr_m)), float(np.mean(d2 < thr_m))
+        return 0.0 if p + r == 0 else 2 * p * r / (p + r)
+
+    out = {"cd": sq * s * s * 1e4, "emd": None, "f1": f1(math.sqrt(F1_THRESHOLD_SQ) / s),
+           "cd_mm": math.sqrt(0.5 * sq) * 1e3, "emd_mm": None, "f1_mm": f1(1e-3)}
+    if emd:
+        out.update(level_emd(pred_m, truth_m, s, emd_points))
+    return out
+
+
+def level_emd(pred_m: np.ndarray, truth_m: np.ndarray, scale_per_m: float,
+              emd_points: int = 256) -> dict[str, float]:
+    """``emd`` (paper units, ``scale_per_m`` of the level's normalisation) and ``emd_mm``
+    of one exact matching of ``emd_points`` points per cloud (world metres in)."""
+    matched = float(matched_distances(pred_m, truth_m, emd_points).mean())
+    return {"emd": matched * float(scale_per_m), "emd_mm": matched * 1e3}

@@ -31,8 +31,9 @@ import torch
 from scipy.spatial import cKDTree
 from torch import nn
 
+from completion.baselines import MeanShapeTemplate
 from completion.metrics import Normalization
-from completion.partial import resample
+from completion.partial import fps, resample
 from envs.core.io import WEIGHTS_DIR, load_network
 
 LEVELS = ("L1", "L2", "L3", "L4", "L5")
@@ -212,8 +213,6 @@ class ShapeCompleter(nn.Module):
     def set_templates(self, templates: dict[str, np.ndarray]) -> None:
         """Set the per-level mean shapes ((n, 3) world metres, any centre, n >= n_template),
         e.g. ``MeanShapeTemplate.fit(...).templates`` of training vertebrae."""
-        from completion.partial import fps
-
         c = self.config
         for level, pts in templates.items():
             if level not in LEVELS:
@@ -237,8 +236,6 @@ class ShapeCompleter(nn.Module):
         """(n_coarse, 3) world metres: ``level``'s mean shape fitted to the partial by
         trimmed rigid ICP (:meth:`MeanShapeTemplate.fit_to`, fast path: a strided
         subset of ``icp_points`` partial points, neighbours by a voxel table)."""
-        from completion.baselines import MeanShapeTemplate
-
         c = self.config
         if self._fitter is None:
             self._fitter = MeanShapeTemplate({lv: self.templates[i].double().cpu().numpy()
@@ -413,6 +410,11 @@ class ShapeCompleter(nn.Module):
         """The shipped network (weights/completion.pt), in eval mode on the CPU."""
         model, _ = load_network(path or WEIGHTS_FILE, cls.from_checkpoint, REBUILD_COMMAND)
         return model
+
+    @property
+    def n_in(self) -> int:
+        """Points per partial cloud the network takes (:class:`completion.completer.Completer`)."""
+        return int(self.config.n_in)
 
     def n_parameters(self, inference_only: bool = True) -> int:
         """Parameter count; ``inference_only`` leaves out the training-only prior path."""

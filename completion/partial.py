@@ -7,7 +7,7 @@ other. Hits whose incidence angle (between the beam and the surface normal) is t
 oblique return no specular echo and are dropped, as are hits beyond the imaging depth.
 Gaussian noise then stands in for segmentation and tracking error.
 
-World frame, metres: x to the patient's left, y cranial, z posterior (up).
+World frame, metres: x to the patient's right, y cranial, z posterior (up).
 """
 
 from __future__ import annotations
@@ -15,9 +15,10 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 
-import fpsample
 import numpy as np
 import trimesh
+
+from envs.core.geometry import fps, sample_complete
 
 
 @dataclass(frozen=True)
@@ -50,7 +51,7 @@ class FanProbe:
 
 
 @dataclass(frozen=True)
-class Sweep:
+class RaySweep:
     """A set of parallel longitudinal passes of a transversely held probe.
 
     Attributes:
@@ -91,7 +92,7 @@ def _combined(meshes: dict[str, trimesh.Trimesh]):
     return names, combined, face_level
 
 
-def sweep_rays(meshes: dict[str, trimesh.Trimesh], sweep: Sweep = Sweep(),
+def sweep_rays(meshes: dict[str, trimesh.Trimesh], sweep: RaySweep = RaySweep(),
                probe: FanProbe = FanProbe(), back_surface: trimesh.Trimesh | None = None,
                rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Scan-line rays of a sweep: origins (R, 3) on the transducer arc, unit dirs (R, 3).
@@ -191,17 +192,6 @@ def crop_with_context(hits: RayHits, level: str, margin_m: float = 0.005) -> np.
     return hits.points_m[inside]
 
 
-def fps(points: np.ndarray, n: int) -> np.ndarray:
-    """Farthest point sampling of ``n`` of ``points`` (N >= n, (N, 3))."""
-    pts = np.asarray(points, dtype=np.float64)
-    if n > len(pts):
-        raise ValueError(f"cannot pick {n} points from {len(pts)}")
-    if n == len(pts):
-        return pts.copy()
-    idx = fpsample.bucket_fps_kdline_sampling(pts.astype(np.float32), n, h=5, start_idx=0)
-    return pts[np.asarray(idx, dtype=np.int64)]
-
-
 def resample(points: np.ndarray, n: int, rng: np.random.Generator | None = None,
              warn: bool = False) -> np.ndarray:
     """Exactly ``n`` points: FPS when there are more, repeats (jittered 0) when fewer.
@@ -221,20 +211,6 @@ def resample(points: np.ndarray, n: int, rng: np.random.Generator | None = None,
     rng = np.random.default_rng(0) if rng is None else rng
     extra = rng.choice(len(pts), n - len(pts), replace=True)
     return np.concatenate([pts, pts[extra]])
-
-
-def sample_complete(mesh: trimesh.Trimesh, n: int = 4096, seed: int = 0,
-                    oversample: int = 4) -> np.ndarray:
-    """(n, 3) evenly spread surface samples: dense uniform samples thinned by FPS.
-
-    FPS of a dense uniform sample gives a blue-noise (Poisson-disk-like) spacing.
-    """
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
-        raise ValueError("mesh must be a non-empty trimesh.Trimesh")
-    if n < 1 or oversample < 1:
-        raise ValueError(f"n and oversample must be >= 1, got {n}, {oversample}")
-    dense, _ = trimesh.sample.sample_surface(mesh, n * oversample, seed=seed)
-    return fps(dense, n)
 
 
 def add_noise(points: np.ndarray, sigma_m: float, rng: np.random.Generator,
@@ -269,7 +245,7 @@ def add_noise(points: np.ndarray, sigma_m: float, rng: np.random.Generator,
     return out
 
 
-def random_sweep(rng: np.random.Generator) -> Sweep:
+def random_sweep(rng: np.random.Generator) -> RaySweep:
     """One of the paper's scan families with random offsets and probe roll."""
     kind = rng.integers(3)
     if kind == 0:  # Linear: one pass on the midline
@@ -282,12 +258,12 @@ def random_sweep(rng: np.random.Generator) -> Sweep:
         offsets = (-d, 0.0, d)
     rolls = tuple(float(np.clip(rng.normal(-np.sign(x) * 0.15, 0.1), -0.4, 0.4))
                   for x in offsets)
-    return Sweep(lateral_offsets_m=offsets, roll_rad=rolls, step_m=rng.uniform(0.0012, 0.002),
+    return RaySweep(lateral_offsets_m=offsets, roll_rad=rolls, step_m=rng.uniform(0.0012, 0.002),
                  skin_gap_m=rng.uniform(0.015, 0.03))
 
 
 def raycast_partials(meshes: dict[str, trimesh.Trimesh], levels: tuple[str, ...] | list[str],
-                     rng: np.random.Generator, sweep: Sweep | None = None,
+                     rng: np.random.Generator, sweep: RaySweep | None = None,
                      probe: FanProbe = FanProbe(), back_surface: trimesh.Trimesh | None = None,
                      max_incidence_rad: float = float(np.deg2rad(70.0)),
                      noise_m: float = 0.0005, context_margin_m: float = 0.005,

@@ -7,7 +7,7 @@ dimensions drawn around FACTS.md section 4. It is far simpler than
 posterior arch that shadows the body, neighbours that overlap in the cranio-caudal
 direction, and per-level size changes.
 
-World frame (metres): x to the patient's left, y cranial, z posterior; the L3 body
+World frame (metres): x to the patient's right, y cranial, z posterior; the L3 body
 centre sits at x = y = 0, z = ``BODY_Z_M``.
 """
 
@@ -85,10 +85,10 @@ def toy_vertebra(sizes_mm, rng: np.random.Generator) -> tuple[trimesh.Trimesh, d
         "body_center": np.zeros(3),
         "spinous_tip": sp_tip / 1000.0,
         "lamina_center": np.array([0, 0, lam_z + 3]) / 1000.0,
-        "tp_left": np.array([tp / 2, 3, tp_z]) / 1000.0,
-        "tp_right": np.array([-tp / 2, 3, tp_z]) / 1000.0,
-        "facet_left": np.array([cw / 2 + 2, -9, lam_z - 1]) / 1000.0,
-        "facet_right": np.array([-(cw / 2 + 2), -9, lam_z - 1]) / 1000.0,
+        "tp_right": np.array([tp / 2, 3, tp_z]) / 1000.0,
+        "tp_left": np.array([-tp / 2, 3, tp_z]) / 1000.0,
+        "facet_right": np.array([cw / 2 + 2, -9, lam_z - 1]) / 1000.0,
+        "facet_left": np.array([-(cw / 2 + 2), -9, lam_z - 1]) / 1000.0,
     }
     return mesh, {"height_mm": bh, **lm}
 

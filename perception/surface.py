@@ -6,31 +6,10 @@ its vertices by farthest point sampling; the result is a world-frame point cloud
 
 from __future__ import annotations
 
-import fpsample
 import numpy as np
 
+from envs.core.geometry import farthest_points
 from perception.compounding import Compounder, Volume
-
-
-def farthest_points(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
-    """Indices (n,) of a farthest point sample of ``points`` (P, 3); all of them if P <= n.
-
-    Args:
-        points: (P, 3) float coordinates (any unit).
-        n: number of points wanted (>= 1).
-        start: index of the first sampled point, for reproducibility.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ValueError(f"points must be (P, 3), got shape {points.shape}")
-    if n < 1:
-        raise ValueError(f"n must be >= 1, got {n}")
-    if points.shape[0] <= n:
-        return np.arange(points.shape[0])
-    # The bucket/kd-line variant is near-exact FPS at a fraction of the O(P n) cost.
-    h = int(min(7, max(1, np.log2(points.shape[0]) - 1)))
-    idx = fpsample.bucket_fps_kdline_sampling(points, n, h=h, start_idx=int(start) % len(points))
-    return np.asarray(idx, dtype=np.int64)
 
 
 def _surface_edges(binary: np.ndarray, facing_step: np.ndarray | None

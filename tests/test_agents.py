@@ -101,7 +101,7 @@ def test_features_extractor_fits_the_env_observation(one_torch_thread):
 
     from agents.features import SweepFeatures
     from envs.sweep.maps import CHANNELS
-    from envs.sweep.env import VECTOR_FIELDS
+    from envs.sweep.observation import VECTOR_FIELDS
 
     space = spaces.Dict({"maps": spaces.Box(0, 255, (len(CHANNELS), 96, 48), np.uint8),
                          "vector": spaces.Box(-1, 1, (len(VECTOR_FIELDS),), np.float32)})

@@ -6,8 +6,8 @@ import manifold3d as m3
 import numpy as np
 import pytest
 
-from envs.world.anatomy import main, sample_spine
 from envs.core.labels import LUMBAR
+from envs.world.anatomy import main, sample_spine
 from envs.world.morphometry import (
     MEASURES,
     REFERENCE,
@@ -16,8 +16,8 @@ from envs.world.morphometry import (
     measure_spine,
 )
 
-LANDMARKS = ("body_center", "spinous_tip", "lamina_center", "tp_left", "tp_right",
-             "facet_left", "facet_right")
+LANDMARKS = ("body_center", "spinous_tip", "lamina_center", "tp_right", "tp_left",
+             "facet_right", "facet_left")
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +47,11 @@ def test_levels_landmarks_and_placement(spine0):
         for name in LANDMARKS:
             p = spine0.landmarks[f"{lev}/{name}"]
             assert p.shape == (3,) and np.all(np.isfinite(p))
-        # left is +x, the tip is the most posterior landmark of the level
-        assert spine0.landmarks[f"{lev}/tp_left"][0] > 0 > spine0.landmarks[f"{lev}/tp_right"][0]
+        # the patient's right is +x (right-handed world), the tip is the most
+        # posterior landmark of the level
+        lm = spine0.landmarks
+        assert lm[f"{lev}/tp_right"][0] > 0 > lm[f"{lev}/tp_left"][0]
+        assert lm[f"{lev}/facet_right"][0] > 0 > lm[f"{lev}/facet_left"][0]
         assert spine0.landmarks[f"{lev}/spinous_tip"][2] > spine0.landmarks[f"{lev}/body_center"][2]
     assert {"S/top", "S/crest"} <= set(spine0.landmarks)
     np.testing.assert_allclose(spine0.landmarks["L3/body_center"][:2], 0.0, atol=1e-9)

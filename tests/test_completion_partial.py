@@ -56,7 +56,7 @@ def test_max_range_drops_deep_hits():
 def test_sweep_rays_geometry():
     meshes = {"L1": _slab(0.1)}
     probe = P.FanProbe(n_lines=16, elevation_m=0.0)
-    o, d = P.sweep_rays(meshes, P.Sweep(step_m=0.01, skin_gap_m=0.02), probe,
+    o, d = P.sweep_rays(meshes, P.RaySweep(step_m=0.01, skin_gap_m=0.02), probe,
                         rng=np.random.default_rng(0))
     assert np.allclose(np.linalg.norm(d, axis=1), 1)
     assert np.all(d[:, 2] < 0)  # every beam points into the patient
@@ -71,7 +71,7 @@ def test_sweep_rays_geometry():
 def test_toy_spine_partial_sees_arch_not_body():
     spine = toy_spine(0)
     rng = np.random.default_rng(0)
-    parts = P.raycast_partials(spine.meshes, ["L3"], rng, sweep=P.Sweep(), noise_m=0.0,
+    parts = P.raycast_partials(spine.meshes, ["L3"], rng, sweep=P.RaySweep(), noise_m=0.0,
                                context_margin_m=0.0)
     p = parts["L3"]
     assert len(p) > 200
@@ -88,7 +88,7 @@ def test_toy_spine_partial_sees_arch_not_body():
 def test_context_crop_holds_neighbour_points():
     spine = toy_spine(1)
     rng = np.random.default_rng(1)
-    o, d = P.sweep_rays(spine.meshes, P.Sweep(), rng=rng)
+    o, d = P.sweep_rays(spine.meshes, P.RaySweep(), rng=rng)
     hits = P.first_hits(spine.meshes, o, d)
     crop = P.crop_with_context(hits, "L3", margin_m=0.005)
     own = hits.of_level("L3")
@@ -125,7 +125,7 @@ def test_bad_inputs():
     with pytest.raises(ValueError):
         P.FanProbe(radius_m=-1)
     with pytest.raises(ValueError):
-        P.Sweep(step_m=0)
+        P.RaySweep(step_m=0)
     with pytest.raises(ValueError):
         P.first_hits({}, np.zeros((1, 3)), np.zeros((1, 3)))
     with pytest.raises(ValueError, match="L9"):
@@ -135,18 +135,19 @@ def test_bad_inputs():
 
 @pytest.mark.slow
 def test_chain_partials_lie_on_the_seen_bone():
-    from completion.train.chain import chain_partials, oracle_levels, sweep_poses
+    from completion.train.chain import chain_partials, sweep_poses
+    from envs.world.level_truth import LevelOracle
     from envs.world.phantom import Phantom
 
     spine = toy_spine(2)
     phantom = Phantom.from_spine(spine, spacing_m=2e-3)
-    sweep = P.Sweep(step_m=0.004, y_range_m=(0.02, -0.02))
+    sweep = P.RaySweep(step_m=0.004, y_range_m=(0.02, -0.02))
     poses = sweep_poses(phantom, sweep)
     assert poses.shape == (10, 4, 4)
     assert np.allclose(poses[:, :3, 2], [0, 0, -1])  # beams point down into the back
     parts = chain_partials(phantom, sweep, n_points=1024)
     assert "L3" in parts and len(parts["L3"]) > 100
-    labels = oracle_levels(parts["L3"], spine.meshes)
+    labels = LevelOracle(spine.meshes).predict(parts["L3"])
     assert np.mean(labels == 3) > 0.6  # mostly L3, the rest neighbour context
     # The chain sees the back of the arch, as the ray caster does.
     lamina_z = spine.landmarks["L3/lamina_center"][2]

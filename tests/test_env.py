@@ -7,6 +7,7 @@ networks injected; patients are built at the coarsest spacing the builders allow
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 import sys
 import warnings
@@ -18,9 +19,12 @@ import torch
 
 import envs
 from envs.core.io import WeightsError
+from envs.sweep.actions import trajectory_to_actions
+from envs.sweep.config import SweepConfig
+from envs.sweep.env import LumbarSweepEnv
+from envs.sweep.observation import VECTOR_FIELDS
 from envs.world.patients import SyntheticPatients
 from envs.world.robot import Trajectory
-from envs.sweep.env import VECTOR_FIELDS, LumbarSweepEnv, trajectory_to_actions
 
 #: Settings that keep one env step short: small segments and clouds, few frames.
 FAST = dict(max_steps=6, max_step_m=0.03, speed_m_s=0.04, frame_spacing_m=4e-3,
@@ -148,7 +152,7 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
     oracle_env.reset(seed=1, options={"protocol": "linear"})
     start = oracle_env.start_xy.copy()
     actions = oracle_env.scripted_actions()
-    oracle_env.max_steps = len(actions) + 1
+    oracle_env.config = dataclasses.replace(oracle_env.config, max_steps=len(actions) + 1)
     try:
         total, info = 0.0, None
         for a in actions:
@@ -159,7 +163,7 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
             seen_now = [m for m in info["levels"].values() if m["seen"]]
             assert all(m["emd"] is None and m["cd"] is not None for m in seen_now)
     finally:
-        oracle_env.max_steps = FAST["max_steps"]
+        oracle_env.config = dataclasses.replace(oracle_env.config, max_steps=FAST["max_steps"])
     assert info["end_reason"] == "stop"
     np.testing.assert_allclose(info["probe_xy_m"], oracle_env.end_xy, atol=1e-6)
     assert info["path_m"] == pytest.approx(float(np.linalg.norm(oracle_env.end_xy - start)),
@@ -173,10 +177,11 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
     assert total == pytest.approx(info["quality"] - oracle_env.path_cost_per_m * info["path_m"])
     # the EMD is computed once the episode has ended; the final shapes come from the
     # last surface, whatever recomplete_tol skipped before
-    for lv, crop in oracle_env._crops.items():
-        state = oracle_env.levels_state[lv]
-        assert state["surface_version"] == oracle_env._surface_version
-        assert state["n_points"] == crop.n_level == info["levels"][lv]["n_points"]
+    est = oracle_env.estimate
+    for lv, crop in est.crops.items():
+        level = est.levels[lv]
+        assert level.surface_version == est.surface_version
+        assert level.n_points == crop.n_level == info["levels"][lv]["n_points"]
     assert info["episode_force_max_n"] <= oracle_env.force_limit_n
 
 
@@ -185,7 +190,7 @@ def test_protocol_budget_holds_the_scan_to_the_protocols_path():
     _, info = env.reset(seed=1, options={"protocol": "linear"})
     planned = float(np.linalg.norm(env.end_xy - env.start_xy))
     assert info["path_budget_m"] == pytest.approx(0.5 * planned)
-    env.max_steps = 50
+    env.config = dataclasses.replace(env.config, max_steps=50)
     for a in env.scripted_actions():
         _, _, term, trunc, info = env.step(a)
         if term or trunc:
@@ -452,11 +457,10 @@ def test_skin_stays_level_cranial_of_the_top_level():
 
 
 def test_fan_needs_path_left():
-    """A fan with less than TILT_MIN_BUDGET_M of path left is skipped, so fans never
+    """A fan with less than tilt_min_budget_m of path left is skipped, so fans never
     overrun the path budget; a fan-only step never divides by a zero move."""
-    from envs.sweep.env import TILT_MIN_BUDGET_M
-
-    env = LumbarSweepEnv(**make_kwargs("oracle", path_budget_m=TILT_MIN_BUDGET_M + 0.002))
+    env = LumbarSweepEnv(**make_kwargs("oracle", path_budget_m=SweepConfig().tilt_min_budget_m
+                                       + 0.002))
     env.reset(seed=0, options={"protocol": "linear"})
     _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, -1.0, 1.0]))
     assert info["frames_step"] > 0 and info["path_m"] <= info["path_budget_m"]

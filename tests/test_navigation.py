@@ -23,13 +23,13 @@ from envs.world.robot import RobotSim
 LANDMARKS = {
     "L3/lamina_center": np.array([0.0, 0.0, 0.14]),
     "L4/lamina_center": np.array([0.002, -0.036, 0.142]),
-    "L4/facet_left": np.array([0.02, -0.048, 0.135]),
+    "L4/facet_right": np.array([0.02, -0.048, 0.135]),
     "S/crest": np.array([0.0, -0.12, 0.15]),
 }
 
 
 def back(x, y):
-    """A smooth, tilted back: 0.18 m high, rising 10 % to the left and curving along y."""
+    """A smooth, tilted back: 0.18 m high, rising 10 % to the right (+x) and curving along y."""
     return 0.18 + 0.1 * x + 0.15 * y**2
 
 
@@ -43,8 +43,8 @@ def sim():
 def test_target_names():
     assert np.allclose(target_point("L3-L4 interlaminar", LANDMARKS),
                        [0.001, -0.018, 0.141])
-    assert np.allclose(target_point("l4 FACET_LEFT", LANDMARKS), LANDMARKS["L4/facet_left"])
-    assert np.allclose(target_point("L4/facet_left", LANDMARKS), LANDMARKS["L4/facet_left"])
+    assert np.allclose(target_point("l4 FACET_RIGHT", LANDMARKS), LANDMARKS["L4/facet_right"])
+    assert np.allclose(target_point("L4/facet_right", LANDMARKS), LANDMARKS["L4/facet_right"])
     assert np.allclose(target_point("L4-S interlaminar", LANDMARKS),
                        0.5 * (LANDMARKS["L4/lamina_center"] + LANDMARKS["S/crest"]))
     assert np.allclose(target_point([0.01, 0.02, 0.1], LANDMARKS), [0.01, 0.02, 0.1])
@@ -161,7 +161,7 @@ def test_contact_point_puts_the_target_on_the_normal_line():
     assert abs(skin[2] - hm.height(skin[None, :2])[0]) < 1e-9
     assert np.linalg.norm(np.cross(skin - target, n)) < 1e-5  # target on the probe axis
     assert depth == pytest.approx(np.linalg.norm(skin - target))
-    assert skin[0] < target[0]  # the skin rises to the left, so its normal leans right
+    assert skin[0] < target[0]  # the skin rises to the right, so its normal leans left
     with pytest.raises(ValueError, match="below the skin"):
         contact_for_target(hm, [0.0, 0.0, 0.3])
     with pytest.raises(ValueError, match="not under"):

@@ -10,7 +10,7 @@ from scipy.spatial import cKDTree
 
 from envs.core import labels as L
 from envs.world.anatomy import sample_spine
-from envs.world.nifti_io import read_label_volume, spine_from_nifti
+from envs.world.nifti_io import M_WORLD_RAS, read_label_volume, spine_from_nifti
 from envs.world.phantom import Phantom
 
 H = 1e-3  # 1 mm voxels keep these tests fast; the 0.5 mm default is benchmarked
@@ -127,7 +127,7 @@ def test_nifti_round_trip_same_meshes_within_one_voxel(tmp_path, patient, spine)
 
 
 def test_nifti_world_frame_follows_affine(tmp_path):
-    # an L3 cube 10 voxels in, stored with a LPS-like flipped affine
+    # an L3 cube 10 voxels in, stored with a LPS-like affine
     vol = np.zeros((40, 40, 40), dtype=np.uint8)
     vol[10:20, 5:15, 25:35] = L.L3
     aff = np.diag([-1.0, -1.0, 1.0, 1.0])  # i -> -R (left), j -> -A (posterior)
@@ -135,9 +135,63 @@ def test_nifti_world_frame_follows_affine(tmp_path):
     nib.save(nib.Nifti1Image(vol, aff), str(path))
     sp = spine_from_nifti(path)
     c = sp.meshes["L3"].bounds.mean(0)
-    # world x = -R = i mm, world y = S = k mm, world z = -A = j mm
-    np.testing.assert_allclose(c * 1e3, [14.5, 29.5, 9.5], atol=0.6)
+    # a proper rotation, no mirror: world x = R = -i mm, y = S = k mm, z = -A = j mm
+    assert np.linalg.det(M_WORLD_RAS) == pytest.approx(1.0)
+    np.testing.assert_allclose(c * 1e3, [-14.5, 29.5, 9.5], atol=0.6)
     assert sp.meshes["L3"].volume > 0
+
+
+def _lumbar_stack_with_left_arm(storage: str) -> tuple[np.ndarray, np.ndarray]:
+    """(labels, voxel -> RAS mm affine), 1 mm voxels: L1..L5 as 24 x 20 x 16 mm
+    (R x A x S) blocks 8 mm apart along S, centred on R = 0, and on L3 a 28 mm arm
+    on the patient's left (R from -39.5 to -11.5 mm). ``storage``: ``"ras"`` (voxel
+    i along +R) or ``"las"`` (i along -R: the same anatomy, a left-handed voxel grid)."""
+    vol = np.zeros((90, 40, 130), np.uint8)  # i, j, k along R, A, S
+    for n, level in enumerate(L.LUMBAR):
+        k0 = 110 - 24 * n
+        vol[33:57, 10:30, k0:k0 + 16] = L.LEVEL_LABELS[level]
+    vol[5:33, 12:18, 66:72] = L.L3
+    aff = np.eye(4)
+    aff[:3, 3] = [-44.5, -20.0, -65.0]
+    if storage == "las":
+        vol = np.ascontiguousarray(vol[::-1])
+        aff[0, 0], aff[0, 3] = -1.0, 44.5
+    return vol, aff
+
+
+@pytest.mark.parametrize("storage", ["ras", "las"])
+def test_nifti_left_marker_lands_at_negative_world_x(tmp_path, storage):
+    vol, aff = _lumbar_stack_with_left_arm(storage)
+    path = tmp_path / f"stack_{storage}.nii.gz"
+    nib.save(nib.Nifti1Image(vol, aff), str(path))
+    ph = Phantom.from_nifti(path, spacing_m=2e-3)
+    # the arm on the patient's left (negative R) is at world x < 0; the blocks are
+    # centred on x = 0
+    for level in L.LUMBAR:
+        mesh = ph.spine.meshes[level]
+        assert mesh.is_watertight and mesh.volume > 0, level
+        vox_mm3 = 24 * 20 * 16 + (28 * 6 * 6 if level == "L3" else 0)
+        assert mesh.volume == pytest.approx(vox_mm3 * 1e-9, rel=0.1), level
+        x = ph.index_to_world(np.argwhere(ph.labels == L.LEVEL_LABELS[level]))[:, 0]
+        lo_x = -0.0395 if level == "L3" else -0.012
+        assert x.min() == pytest.approx(lo_x, abs=2.5e-3) and x.max() < 0.0125, level
+    lo, hi = ph.spine.meshes["L3"].bounds
+    np.testing.assert_allclose([lo[0], hi[0]], [-0.0395, 0.0115], atol=1e-3)
+
+    # write -> read: the written affine is proper, keeps the arm at negative R and
+    # maps every voxel to the world point it came from
+    out = tmp_path / "back.nii.gz"
+    ph.to_nifti(out, bones_only=True)
+    data, back_aff = read_label_volume(out)
+    assert np.linalg.det(back_aff[:3, :3]) > 0
+    ijk = np.argwhere(data == L.L3)
+    ras = ijk @ back_aff[:3, :3].T + back_aff[:3, 3]
+    assert ras[:, 0].min() < -35.0 and ras[:, 0].max() < 12.5
+    np.testing.assert_allclose(ras @ M_WORLD_RAS.T * 1e-3, ph.index_to_world(ijk), atol=1e-9)
+    again = spine_from_nifti(out)
+    for level in L.LUMBAR:
+        np.testing.assert_allclose(again.meshes[level].bounds, ph.spine.meshes[level].bounds,
+                                   atol=2e-3)
 
 
 def test_nifti_errors(tmp_path):

@@ -16,6 +16,7 @@ from agents.render3d import (
 )
 from agents.replay import ScanRecord, overlay_echo_distances_m, replay
 from envs.core import labels as lab
+from envs.render.robot_video import write_video
 from envs.world.heightmap import grid_surface_mesh
 from envs.world.phantom import Phantom
 from envs.world.robot import RobotSim, Trajectory
@@ -103,9 +104,7 @@ def test_scene_renderer_draws_clouds_and_plane(scene):
 
 @pytest.mark.slow
 def test_rrd_and_video_load_back(scene, tmp_path):
-    import imageio.v2 as imageio
-
-    from envs.render.robot_video import write_video
+    import imageio.v2 as imageio  # optional: imageio's ffmpeg reader (viz extra)
 
     _, _, mesh, record, result = scene
     rec = ScanRecording(tmp_path / "scan.rrd")
@@ -135,7 +134,7 @@ def pts_of(mesh) -> np.ndarray:
 def test_spawn_starts_the_viewer_and_streams_to_it(tmp_path, monkeypatch):
     """--spawn: the viewer process is started and gets a live gRPC sink beside the file.
     (The viewer and its socket are replaced by a record of the calls and a second file.)"""
-    import rerun as rr
+    import rerun as rr  # optional: rerun-sdk (viz extra)
 
     calls = []
     monkeypatch.setattr(rr.RecordingStream, "spawn",

@@ -13,7 +13,7 @@ from agents.scripted import PROTOCOLS, linear, make, operator_points, u_shape, z
 from envs.world.heightmap import HeightMap, grid_surface_mesh, synthetic_back_height
 from envs.world.iiwa import JOINT_LIMITS_RAD, TORQUE_LIMITS_NM
 from envs.world.phantom import Phantom
-from envs.world.robot import RobotSim, Trajectory
+from envs.world.robot import MAX_TILT_RAD, RobotSim, Trajectory, UnreachableError
 
 # Requirements of the robot issue.
 FORCE_N, FORCE_TOL_N, FORCE_CEIL_N = 5.0, 0.5, 10.0
@@ -45,6 +45,14 @@ def patient_sim():
 @pytest.fixture(scope="module")
 def gel_sim():
     return RobotSim(make_phantom(gel_top, "phantom"), T_probe_image=np.eye(4))
+
+
+@pytest.fixture(scope="module")
+def wide_sim():
+    """A gel top reaching y = +-0.9 m, far beyond the arm (coarse: only IK is needed)."""
+    return RobotSim(Phantom(np.zeros((2, 2, 2), np.uint8), 0.1, np.zeros(3),
+                            back_surface=grid_mesh(gel_top, half_x=0.3, half_y=0.9, step=0.05)),
+                    T_probe_image=np.eye(4), hfield_spacing_m=0.01)
 
 
 def check_sweep_quality(sw):
@@ -267,7 +275,7 @@ def test_nan_waypoint_is_rejected():
         Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, 0.1, 0.0]]), ("oblique",))
 
 
-def test_off_body_and_unreachable_waypoints_are_rejected(gel_sim):
+def test_off_body_and_unreachable_waypoints_are_rejected(gel_sim, wide_sim):
     with pytest.raises(ValueError, match="waypoint 1 .* off the back surface"):
         gel_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.9, 0.0]))
     # Two gel blocks with a 4 cm gap between them: both ends on a block, the path not.
@@ -278,12 +286,25 @@ def test_off_body_and_unreachable_waypoints_are_rejected(gel_sim):
                      T_probe_image=np.eye(4))
     with pytest.raises(ValueError, match="segment 0 leaves the body"):
         split.follow(linear([0.0, 0.1, 0.0], [0.0, -0.1, 0.0]))
-    wide = RobotSim(Phantom(np.zeros((2, 2, 2), np.uint8), 0.1, np.zeros(3),
-                            back_surface=grid_mesh(gel_top, half_x=0.3, half_y=0.9,
-                                                   step=0.05)),
-                    T_probe_image=np.eye(4), hfield_spacing_m=0.01)
     with pytest.raises(ValueError, match="out of the robot's reach"):
-        wide.follow(linear([0.0, 0.0, 0.0], [0.0, 0.85, 0.0]))
+        wide_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.85, 0.0]))
+
+
+def test_out_of_reach_is_unreachable_error_and_bad_input_a_plain_value_error(gel_sim,
+                                                                             wide_sim):
+    """Callers tell "the arm cannot get there" from "the call is wrong": the first is an
+    UnreachableError (still a ValueError for older callers), the second is not."""
+    with pytest.raises(UnreachableError, match="out of the robot's reach"):
+        wide_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.85, 0.0]))
+    assert issubclass(UnreachableError, ValueError)
+    traj = linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0])
+    for bad_call in (lambda: gel_sim.follow(traj, speed_m_s=float("nan")),
+                     lambda: gel_sim.follow(traj, force_limit_n=4.0),
+                     lambda: gel_sim.follow(np.zeros((2, 3))),
+                     lambda: gel_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.9, 0.0]))):
+        with pytest.raises(ValueError) as err:
+            bad_call()
+        assert not isinstance(err.value, UnreachableError), err.value
 
 
 def test_bad_arguments_are_rejected(gel_sim):
@@ -309,8 +330,6 @@ def test_bad_arguments_are_rejected(gel_sim):
 def test_continued_segments_stay_in_contact_without_a_new_approach(patient_sim):
     """Two segments in a row with continue_contact: the second starts where the first
     ended, needs no settling, and holds force, path and orientation as well."""
-    from envs.world.robot import Trajectory
-
     first = Trajectory(np.array([[0.0, 0.04, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
     second = Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, -0.04, 0.0]]), ("transverse",))
     a = patient_sim.follow(first, speed_m_s=0.02, continue_contact=True)
@@ -333,8 +352,6 @@ def test_continued_segments_stay_in_contact_without_a_new_approach(patient_sim):
 def test_tilt_sweep_fans_in_place_under_force(patient_sim, tilt_deg):
     """A fan rocks the probe about its array axis to the asked angle and back, in
     contact at about 5 N, without sliding across the skin, and can be continued."""
-    from envs.world.robot import Trajectory
-
     seg = Trajectory(np.array([[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
     before = patient_sim.follow(seg, speed_m_s=0.02)
     fan = patient_sim.tilt_sweep(np.deg2rad(tilt_deg), frame_rate_hz=30.0)
@@ -360,8 +377,6 @@ def test_tilt_sweep_fans_in_place_under_force(patient_sim, tilt_deg):
 
 
 def test_tilt_sweep_rejects_bad_input(patient_sim, gel_sim):
-    from envs.world.robot import MAX_TILT_RAD, Trajectory
-
     seg = Trajectory(np.array([[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
     patient_sim.follow(seg, speed_m_s=0.02)
     for bad in (0.0, MAX_TILT_RAD + 0.01, float("nan")):

@@ -84,8 +84,8 @@ def hand_made_spine(rng: np.random.Generator, with_t12: bool) -> Spine:
         y = (2 - (k - (1 if with_t12 else 0))) * pitch + rng.normal(0, 0.002)
         half_tp = rng.uniform(0.035, 0.05)
         marks[f"{name}/spinous_tip"] = np.array([rng.normal(0, 0.002), y - 0.005, 0.17])
-        marks[f"{name}/tp_left"] = np.array([half_tp, y + 0.01, 0.125])
-        marks[f"{name}/tp_right"] = np.array([-half_tp, y + 0.01, 0.125])
+        marks[f"{name}/tp_right"] = np.array([half_tp, y + 0.01, 0.125])
+        marks[f"{name}/tp_left"] = np.array([-half_tp, y + 0.01, 0.125])
     y_s = marks["L5/spinous_tip"][1] - pitch
     marks["S/crest"] = np.array([0.0, y_s, 0.165])
     box = trimesh.creation.box((0.03, 0.03, 0.03))
@@ -108,13 +108,13 @@ def test_operator_points_follow_the_anatomy(seed):
         lin.points_m[1, 1]  # covers L1..L5 from the interspace to the sacrum
     for protocol in ("u_shape", "zigzag"):
         s, e = operator_points(spine, protocol, rng=seed, error_m=0.0)
-        np.testing.assert_allclose(s, lm["L1/tp_right"])
-        np.testing.assert_allclose(e, lm["L5/tp_left"])
+        np.testing.assert_allclose(s, lm["L1/tp_left"])  # the robot's side, x < 0
+        np.testing.assert_allclose(e, lm["L5/tp_right"])
         traj = make(protocol, s, e)
         lo, hi = traj.points_m[:, :2].min(0), traj.points_m[:, :2].max(0)
         assert lo[0] < 0 < hi[0]  # both sides of the midline
-        assert lo[1] <= lm["L5/tp_left"][1] and hi[1] >= lm["L1/tp_right"][1]
-    s, e = operator_points(spine, "zigzag", error_m=0.0, start_side="left")
+        assert lo[1] <= lm["L5/tp_right"][1] and hi[1] >= lm["L1/tp_left"][1]
+    s, e = operator_points(spine, "zigzag", error_m=0.0, start_side="right")
     assert s[0] > 0 > e[0]
 
 

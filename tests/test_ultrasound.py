@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
 from envs.core import labels as lab
+from envs.world.acoustics import TISSUES
+from envs.world.anatomy import Spine
 from envs.world.phantom import Phantom
 from envs.world.ultrasound import (
     CurvilinearProbe,
@@ -13,6 +17,7 @@ from envs.world.ultrasound import (
     probe_pose_looking_down,
     simulate_bmode,
 )
+from envs.world.us_gallery import gallery_views, side_by_side, skin_point
 
 SPACING = 0.5e-3
 SKIN_Z = 0.14  # world z of the skin (metres)
@@ -155,10 +160,6 @@ def test_mask_pixels_land_on_the_bone_surface_for_a_tilted_probe(plate):
 
 
 def test_tissue_table_override_changes_the_image(plate):
-    from dataclasses import replace
-
-    from envs.world.acoustics import TISSUES
-
     quiet = {**TISSUES, lab.MUSCLE: replace(TISSUES[lab.MUSCLE], backscatter=0.0)}
     base = simulate_bmode(plate, down()).images[0]
     dark = simulate_bmode(plate, down(), tissues=quiet).images[0]
@@ -297,16 +298,13 @@ def test_invalid_poses(plate):
 
 # --- gallery helpers ----------------------------------------------------------------------
 def test_gallery_views_on_synthetic_landmarks(plate):
-    from envs.world.anatomy import Spine
-    from envs.world.us_gallery import gallery_views, side_by_side, skin_point
-
     np.testing.assert_allclose(skin_point(plate, 0.0, 0.0)[2], SKIN_Z, atol=SPACING)
     marks = {}
     for k, y in (("L3", 0.005), ("L4", -0.005)):
         marks.update({f"{k}/spinous_tip": np.array([0.0, y, SKIN_Z - 0.02]),
                       f"{k}/lamina_center": np.array([0.0, y, SKIN_Z - 0.045]),
-                      f"{k}/facet_left": np.array([0.015, y, SKIN_Z - 0.045]),
-                      f"{k}/facet_right": np.array([-0.015, y, SKIN_Z - 0.045])})
+                      f"{k}/facet_right": np.array([0.015, y, SKIN_Z - 0.045]),
+                      f"{k}/facet_left": np.array([-0.015, y, SKIN_Z - 0.045])})
     ph = Phantom(plate.labels, plate.spacing_m, plate.origin_m,
                  spine=Spine(meshes={}, landmarks=marks))
     views = gallery_views(ph, "L3")

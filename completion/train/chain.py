@@ -2,12 +2,12 @@
 
 phantom -> probe poses on the skin along a sweep -> ``simulate_bmode`` bone masks ->
 ``Compounder`` -> ``extract_surface_points`` -> vertebra levels -> ``level_crops`` with
-neighbour context. The masks are the simulator's true bone masks (the oracle
-segmentation) and the levels are those of the nearest bone mesh (oracle levels) unless
-a segmenter / level classifier is passed in, so this measures the completion on what
-the chain's geometry lets the probe see.
+neighbour context, all by :class:`envs.pipeline.ScanPipeline`. The masks are the
+simulator's true bone masks (the oracle segmentation) and the levels those of the
+nearest bone mesh (oracle levels) unless a segmenter / level classifier is passed in,
+so this measures the completion on what the chain's geometry lets the probe see.
 
-World frame, metres: x to the patient's left, y cranial, z posterior (up).
+World frame, metres: x to the patient's right, y cranial, z posterior (up).
 """
 
 from __future__ import annotations
@@ -15,28 +15,31 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from completion.partial import Sweep
+from completion.dataset import DATA_SPACING_M, pairs_from_partials, spine_for_seed
+from completion.partial import RaySweep
+from envs.core.labels import LUMBAR
+from envs.pipeline import PipelineConfig, ScanPipeline
+from envs.world.level_truth import LevelOracle
+from envs.world.phantom import Phantom
+from envs.world.ultrasound import probe_pose_looking_down
 
-LEVELS = ("L1", "L2", "L3", "L4", "L5")
 #: The paper's Linear scan: one midline pass, a frame every 2 mm.
-LINEAR_SWEEP = Sweep(step_m=0.002)
+LINEAR_SWEEP = RaySweep(step_m=0.002)
 
 
-def sweep_poses(phantom, sweep: Sweep = LINEAR_SWEEP) -> np.ndarray:
+def sweep_poses(phantom, sweep: RaySweep = LINEAR_SWEEP) -> np.ndarray:
     """(N, 4, 4) T_world_probe of a transverse probe on the skin along ``sweep``.
 
     The probe face sits where a vertical line at (x, y) meets the phantom's back
     surface; ``sweep.roll_rad`` tilts it about world y.
     """
-    from envs.world.ultrasound import probe_pose_looking_down
-
     if phantom.back_surface is None:
         raise ValueError("the phantom has no back_surface to place the probe on")
     meshes = phantom.spine.meshes if phantom.spine is not None else None
     if sweep.y_range_m is not None:
         y0, y1 = sweep.y_range_m
     elif meshes:
-        lv = [m for k, m in meshes.items() if k in LEVELS] or list(meshes.values())
+        lv = [m for k, m in meshes.items() if k in LUMBAR] or list(meshes.values())
         y0 = max(m.bounds[1][1] for m in lv)
         y1 = min(m.bounds[0][1] for m in lv)
     else:
@@ -59,74 +62,42 @@ def sweep_poses(phantom, sweep: Sweep = LINEAR_SWEEP) -> np.ndarray:
     return np.asarray(poses)
 
 
-def oracle_levels(points_m: np.ndarray, meshes: dict[str, trimesh.Trimesh],
-                  max_dist_m: float = 0.004, samples: int = 20000) -> np.ndarray:
-    """(N,) 1..5 for L1..L5 of the nearest bone mesh, 0 for others or farther than
-    ``max_dist_m``.
-
-    Distances go to dense surface samples (``samples`` per mesh, k-d trees), which
-    is far faster than exact point-mesh distances and exact to the sample spacing.
-    """
-    from scipy.spatial import cKDTree
-
-    pts = np.asarray(points_m, dtype=np.float64)
-    names = list(meshes)
-    dist = np.stack([cKDTree(trimesh.sample.sample_surface(meshes[n], samples, seed=0)[0])
-                     .query(pts)[0] for n in names])
-    best = dist.argmin(0)
-    out = np.zeros(len(pts), dtype=np.int64)
-    for i, n in enumerate(names):
-        if n in LEVELS:
-            out[(best == i) & (dist[i] <= max_dist_m)] = LEVELS.index(n) + 1
-    return out
-
-
-def chain_partials(phantom, sweep: Sweep = LINEAR_SWEEP, n_points: int = 4096,
+def chain_partials(phantom, sweep: RaySweep = LINEAR_SWEEP, n_points: int = 4096,
                    margin_m: float = 0.005, segmenter=None, level_classifier=None,
-                   device: str | None = "cpu", seed: int = 0) -> dict[str, np.ndarray]:
+                   device: str = "cpu", seed: int = 0) -> dict[str, np.ndarray]:
     """Per-level partial clouds (world metres, with neighbour context) from the chain.
 
+    The probe poses of ``sweep`` go through the one scan pipeline
+    (:class:`envs.pipeline.ScanPipeline`, its default compounding), without completion.
+
     Args:
-        phantom: :class:`envs.world.phantom.Phantom` with a back surface (and a spine for the
-            oracle levels).
+        phantom: :class:`envs.world.phantom.Phantom` with a back surface (and a spine for
+            the true levels).
         sweep: the passes of the probe (transverse, along y).
         n_points: surface points drawn from the compounded volume (FPS).
         margin_m: growth of each level's crop box (metres).
         segmenter: object with ``predict(images) -> masks``; None uses the true masks.
         level_classifier: object with ``predict(points) -> 1..5 / 0``; None uses the
-            nearest mesh of ``phantom.spine``.
+            true levels of ``phantom.spine``'s meshes.
         device: torch device of the simulator.
         seed: speckle seed of the simulator.
     """
-    from envs.world.ultrasound import simulate_bmode
-    from perception.compounding import Compounder
-    from perception.levels import level_crops
-    from perception.surface import extract_surface_points
-
     if level_classifier is None and phantom.spine is None:
-        raise ValueError("oracle levels need phantom.spine; pass a level_classifier")
-    poses = sweep_poses(phantom, sweep)
-    res = simulate_bmode(phantom, poses, seed=seed, device=device)
-    keep = res.in_contact
-    masks = res.bone_masks[keep] if segmenter is None else segmenter.predict(res.images[keep])
-    comp = Compounder(spacing_m=5e-4, slice_thickness_m=max(sweep.step_m, 5e-4))
-    comp.add(np.asarray(masks), res.T_world_image[keep])
-    pts = extract_surface_points(comp, n=n_points)
-    if len(pts) == 0:
-        return {}
-    labels = (oracle_levels(pts, phantom.spine.meshes) if level_classifier is None
-              else np.asarray(level_classifier.predict(pts)))
-    crops = level_crops(pts, labels, margin_m=margin_m)
-    return {LEVELS[k - 1]: pts[c.indices] for k, c in crops.items() if 1 <= k <= 5}
+        raise ValueError("true levels need phantom.spine; pass a level_classifier")
+    config = PipelineConfig(slice_thickness_m=max(sweep.step_m, 5e-4), n_surface_points=n_points,
+                            crop_margin_m=margin_m, speckle_seed=int(seed), device=device)
+    pipe = ScanPipeline(phantom, config, segmenter=segmenter, level_classifier=level_classifier,
+                        oracle=None if level_classifier is not None
+                        else LevelOracle(phantom.spine.meshes))
+    pipe.add_frames(sweep_poses(phantom, sweep))
+    est = pipe.update()
+    return {name: est.points_m[crop.indices] for name, crop in est.crops.items()}
 
 
-def chain_pairs(seed: int, sweeps: tuple[Sweep, ...] = (LINEAR_SWEEP,), n_in: int = 2048,
+def chain_pairs(seed: int, sweeps: tuple[RaySweep, ...] = (LINEAR_SWEEP,), n_in: int = 2048,
                 n_truth: int = 4096, source: str = "auto") -> dict[str, np.ndarray]:
     """Pairs (as :func:`completion.dataset.pairs_from_partials`) of spine ``seed`` whose
     partials come from the chain, one set per sweep."""
-    from completion.dataset import DATA_SPACING_M, pairs_from_partials, spine_for_seed
-    from envs.world.phantom import Phantom
-
     spine = spine_for_seed(seed, source)
     phantom = Phantom.from_spine(spine, spacing_m=DATA_SPACING_M)
     partials = [chain_partials(phantom, sw, seed=int(seed)) for sw in sweeps]

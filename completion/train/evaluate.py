@@ -19,10 +19,25 @@ from pathlib import Path
 import numpy as np
 
 from completion.baselines import MeanShapeTemplate, partial_as_prediction
-from completion.dataset import LEVELS, TEST_SEEDS, TRAIN_SEED0, PairDataset, spine_for_seed
+from completion.dataset import (
+    LEVELS,
+    TEST_SEEDS,
+    TRAIN_SEED0,
+    PairDataset,
+    make_pairs,
+    spine_for_seed,
+)
 from completion.metrics import Normalization, all_metrics, split_metrics
 from completion.model import ShapeCompleter
-from envs.core.io import save_figure, write_json_atomic, write_text_atomic
+from completion.refine import finetune_patient
+from completion.train.chain import chain_pairs
+from envs.core.io import (
+    read_manifest,
+    save_figure,
+    update_manifest,
+    write_json_atomic,
+    write_text_atomic,
+)
 
 METHODS = ("network", "partial", "template")
 KEYS = ("cd", "emd", "f1", "cd_mm", "emd_mm", "f1_mm")
@@ -127,17 +142,12 @@ def refinement_rows(model: ShapeCompleter, patient_seeds, epochs: int = 10, view
     other random ray-cast sweeps (``score_on="raycast"``) or from the simulated chain's
     Linear scan (``"chain"``).
     """
-    from completion.dataset import make_pairs
-    from completion.refine import finetune_patient
-
     if score_on not in ("raycast", "chain"):
         raise ValueError(f"score_on must be 'raycast' or 'chain', got {score_on!r}")
     rows = []
     for seed in patient_seeds:
         spine = spine_for_seed(int(seed), source)
         if score_on == "chain":
-            from completion.train.chain import chain_pairs
-
             test_pairs = chain_pairs(int(seed), n_in=model.config.n_in, source=source)
         else:
             test_pairs = make_pairs(spine.meshes, spine.landmarks,
@@ -191,8 +201,6 @@ def main(argv: list[str] | None = None) -> dict:
             plot_completion(*row["clouds"], a.out / f"completion_{lv}.png",
                             f"{lv} seed {row['seed']}: CD {row['cd']:.1f}, F1 {row['f1']:.2f}")
     if a.chain:
-        from completion.train.chain import chain_pairs
-
         chain = [chain_pairs(int(s), source=a.source) for s in TEST_SEEDS[: a.chain]]
         cds = PairDataset.from_arrays({k: np.concatenate([c[k] for c in chain])
                                        for k in chain[0]})
@@ -218,8 +226,6 @@ def main(argv: list[str] | None = None) -> dict:
 
 def _record_in_manifest(report: dict) -> None:
     """Add the held-out means of the shipped network to its manifest entry."""
-    from envs.core.io import read_manifest, update_manifest
-
     entry = read_manifest().get("completion")
     if entry is None:
         return

@@ -122,16 +122,9 @@ def validate(model: ShapeCompleter, loader: DataLoader) -> dict[str, float]:
     return {"cd": float(torch.cat(cd).mean()), "cd_p": float(torch.cat(cdp).mean())}
 
 
-def main(argv: list[str] | None = None) -> dict:
-    args = parse(argv)
-    torch.set_num_threads(args.threads)
-    torch.manual_seed(args.seed)
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
-    src = spine_source() if args.source == "auto" else args.source
-    train_seeds = range(TRAIN_SEED0, TRAIN_SEED0 + args.train_spines)
-    val_seeds = VAL_SEEDS[: args.val_spines]
+def _loaders(args: TrainArgs, src: str, train_seeds, val_seeds):
+    """``(train_ds, val_ds, train_dl, val_dl, gen)``: the ray-cast pairs, their loaders
+    and the generator that shuffles the training loader."""
     train_ds = PairDataset(train_seeds, args.views, src, truth_points=args.truth_points,
                            mirror=True, progress=True)
     val_ds = PairDataset(val_seeds, args.views, src, progress=True)
@@ -139,7 +132,12 @@ def main(argv: list[str] | None = None) -> dict:
     train_dl = DataLoader(train_ds, batch_size=args.batch, shuffle=True, drop_last=True,
                           generator=gen)
     val_dl = DataLoader(val_ds, batch_size=args.batch)
+    return train_ds, val_ds, train_dl, val_dl, gen
 
+
+def _model_and_optimiser(args: TrainArgs, train_ds: PairDataset, val_ds: PairDataset):
+    """``(model, opt, sched)``: the network with its templates (from ``--init`` when
+    given), Adam and the cosine learning-rate schedule."""
     model = ShapeCompleter(CompleterConfig())
     model.set_templates(train_ds.mean_shapes(args.template_spines).templates)
     if args.init is not None:
@@ -149,8 +147,12 @@ def main(argv: list[str] | None = None) -> dict:
     opt = torch.optim.Adam(model.parameters(), lr=args.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=args.epochs,
                                                        eta_min=args.lr * 0.05)
-    args.run_dir.mkdir(parents=True, exist_ok=True)
-    last, best_path = args.run_dir / "last.pt", args.run_dir / "best.pt"
+    return model, opt, sched
+
+
+def _resume(args: TrainArgs, last: Path, model, opt, sched, gen) -> dict:
+    """The run's state: from checkpoint ``last`` (model, optimiser, schedule and RNGs
+    restored) unless absent or ``--fresh``, else a new one."""
     state = {"epoch": 0, "best_cd": float("inf"), "step": 0, "train_s": 0.0}
     if last.exists() and not args.fresh:
         ck = torch.load(last, map_location="cpu", weights_only=False)
@@ -161,43 +163,57 @@ def main(argv: list[str] | None = None) -> dict:
         torch.set_rng_state(ck["torch_rng"])
         gen.set_state(ck["loader_rng"])
         print(f"resumed {last} at epoch {state['epoch']}", file=sys.stderr)
-    writer = SummaryWriter(str(args.run_dir / "tb"))
-    t_start = time.perf_counter() - state["train_s"]
-    stop = False
-    while state["epoch"] < args.epochs and not stop:
-        model.train()
-        bar = tqdm(train_dl, desc=f"epoch {state['epoch'] + 1}/{args.epochs}", unit="batch")
-        for partial, complete, level, template in bar:
-            terms = loss_terms(model, partial, complete, level, template, args.kl_weight)
-            opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            opt.step()
-            state["step"] += 1
-            for k, v in terms.items():
-                writer.add_scalar(f"train/{k}", float(v.detach()), state["step"])
-            bar.set_postfix(loss=f"{float(terms['loss'].detach()):.4f}",
-                            cd_fine=f"{float(terms['cd_fine'].detach()):.4f}")
-            if args.max_minutes and time.perf_counter() - t_start > 60 * args.max_minutes:
-                stop = True
-                break
-        sched.step()
-        state["epoch"] += 1
-        val = validate(model, val_dl)
-        for k, v in val.items():
-            writer.add_scalar(f"val/{k}", v, state["step"])
-        writer.add_scalar("train/lr", opt.param_groups[0]["lr"], state["step"])
-        print(f"epoch {state['epoch']}: val CD {val['cd']:.2f} (x1e4), cd_p {val['cd_p']:.4f}",
-              file=sys.stderr)
-        state["train_s"] = time.perf_counter() - t_start
-        if val["cd"] < state["best_cd"]:
-            state["best_cd"] = val["cd"]
-            state["best_epoch"] = state["epoch"]
-            save_weights(model.checkpoint(val=val, epoch=state["epoch"]), best_path)
-        save_weights({"model": model.state_dict(), "opt": opt.state_dict(),
-                      "sched": sched.state_dict(), "state": state,
-                      "torch_rng": torch.get_rng_state(), "loader_rng": gen.get_state()}, last)
-    writer.close()
+    return state
 
+
+def _train_epoch(args: TrainArgs, model, opt, train_dl, writer, state: dict,
+                 t_start: float) -> bool:
+    """One pass over ``train_dl`` (``state["step"]`` counts the batches); True when
+    ``--max-minutes`` ran out mid-epoch."""
+    from tqdm import tqdm  # optional: tqdm progress bar, only when training
+
+    model.train()
+    bar = tqdm(train_dl, desc=f"epoch {state['epoch'] + 1}/{args.epochs}", unit="batch")
+    for partial, complete, level, template in bar:
+        terms = loss_terms(model, partial, complete, level, template, args.kl_weight)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        opt.step()
+        state["step"] += 1
+        for k, v in terms.items():
+            writer.add_scalar(f"train/{k}", float(v.detach()), state["step"])
+        bar.set_postfix(loss=f"{float(terms['loss'].detach()):.4f}",
+                        cd_fine=f"{float(terms['cd_fine'].detach()):.4f}")
+        if args.max_minutes and time.perf_counter() - t_start > 60 * args.max_minutes:
+            return True
+    return False
+
+
+def _end_epoch(model, opt, sched, gen, val_dl, writer, state: dict, t_start: float,
+               last: Path, best_path: Path) -> None:
+    """Step the schedule, validate, log, keep the best network and checkpoint the run."""
+    sched.step()
+    state["epoch"] += 1
+    val = validate(model, val_dl)
+    for k, v in val.items():
+        writer.add_scalar(f"val/{k}", v, state["step"])
+    writer.add_scalar("train/lr", opt.param_groups[0]["lr"], state["step"])
+    print(f"epoch {state['epoch']}: val CD {val['cd']:.2f} (x1e4), cd_p {val['cd_p']:.4f}",
+          file=sys.stderr)
+    state["train_s"] = time.perf_counter() - t_start
+    if val["cd"] < state["best_cd"]:
+        state["best_cd"] = val["cd"]
+        state["best_epoch"] = state["epoch"]
+        save_weights(model.checkpoint(val=val, epoch=state["epoch"]), best_path)
+    save_weights({"model": model.state_dict(), "opt": opt.state_dict(),
+                  "sched": sched.state_dict(), "state": state,
+                  "torch_rng": torch.get_rng_state(), "loader_rng": gen.get_state()}, last)
+
+
+def _ship(args: TrainArgs, argv: list[str] | None, src: str, train_seeds, val_seeds,
+          state: dict, n_train_pairs: int, best_path: Path) -> dict:
+    """Write the best network (half precision, with its provenance) to ``--out`` and
+    the manifest; returns the provenance."""
     best = torch.load(best_path, map_location="cpu", weights_only=True)
     best_model = ShapeCompleter.from_checkpoint(best)
     command = "python -m completion.train " + " ".join(shlex.quote(a) for a in
@@ -207,7 +223,7 @@ def main(argv: list[str] | None = None) -> dict:
                                                                    train_seeds[-1]],
         "val_seeds": [val_seeds[0], val_seeds[-1]], "views": args.views,
         "epochs_run": state["epoch"], "best_epoch": state.get("best_epoch"),
-        "train_pairs": len(train_ds), "train_time_s": round(state["train_s"], 1),
+        "train_pairs": n_train_pairs, "train_time_s": round(state["train_s"], 1),
         "threads": args.threads, "seed": args.seed,
         "template_spines": args.template_spines,
         "init": None if args.init is None else str(args.init),
@@ -223,6 +239,30 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"best val CD {best['val']['cd']:.2f} at epoch {state.get('best_epoch')}; "
           f"wrote {args.out}", file=sys.stderr)
     return meta
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse(argv)
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    from torch.utils.tensorboard import SummaryWriter  # optional: tensorboard, training only
+
+    src = spine_source() if args.source == "auto" else args.source
+    train_seeds = range(TRAIN_SEED0, TRAIN_SEED0 + args.train_spines)
+    val_seeds = VAL_SEEDS[: args.val_spines]
+    train_ds, val_ds, train_dl, val_dl, gen = _loaders(args, src, train_seeds, val_seeds)
+    model, opt, sched = _model_and_optimiser(args, train_ds, val_ds)
+    args.run_dir.mkdir(parents=True, exist_ok=True)
+    last, best_path = args.run_dir / "last.pt", args.run_dir / "best.pt"
+    state = _resume(args, last, model, opt, sched, gen)
+    writer = SummaryWriter(str(args.run_dir / "tb"))
+    t_start = time.perf_counter() - state["train_s"]
+    stop = False
+    while state["epoch"] < args.epochs and not stop:
+        stop = _train_epoch(args, model, opt, train_dl, writer, state, t_start)
+        _end_epoch(model, opt, sched, gen, val_dl, writer, state, t_start, last, best_path)
+    writer.close()
+    return _ship(args, argv, src, train_seeds, val_seeds, state, len(train_ds), best_path)
 
 
 if __name__ == "__main__":

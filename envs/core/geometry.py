@@ -6,7 +6,9 @@ transforms are (4, 4) homogeneous matrices ``T_a_b`` taking b coordinates to a.
 
 from __future__ import annotations
 
+import fpsample
 import numpy as np
+import trimesh
 from scipy.spatial import cKDTree
 
 
@@ -77,3 +79,49 @@ def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
     a = np.where(theta > 1e-12, np.sin(theta) / safe, 1.0)
     b = np.where(theta > 1e-12, (1 - np.cos(theta)) / safe**2, 0.5)
     return np.eye(3) + a * k + b * (k @ k)
+
+
+def farthest_points(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
+    """Indices (n,) of a farthest point sample of ``points`` (P, 3); all of them if P <= n.
+
+    Args:
+        points: (P, 3) float coordinates (any unit).
+        n: number of points wanted (>= 1).
+        start: index of the first sampled point, for reproducibility.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"points must be (P, 3), got shape {points.shape}")
+    if n < 1:
+        raise ValueError(f"n must be >= 1, got {n}")
+    if points.shape[0] <= n:
+        return np.arange(points.shape[0])
+    # The bucket/kd-line variant is near-exact FPS at a fraction of the O(P n) cost.
+    h = int(min(7, max(1, np.log2(points.shape[0]) - 1)))
+    idx = fpsample.bucket_fps_kdline_sampling(points, n, h=h, start_idx=int(start) % len(points))
+    return np.asarray(idx, dtype=np.int64)
+
+
+def fps(points: np.ndarray, n: int) -> np.ndarray:
+    """Farthest point sampling of ``n`` of ``points`` (N >= n, (N, 3))."""
+    pts = np.asarray(points, dtype=np.float64)
+    if n > len(pts):
+        raise ValueError(f"cannot pick {n} points from {len(pts)}")
+    if n == len(pts):
+        return pts.copy()
+    idx = fpsample.bucket_fps_kdline_sampling(pts.astype(np.float32), n, h=5, start_idx=0)
+    return pts[np.asarray(idx, dtype=np.int64)]
+
+
+def sample_complete(mesh: trimesh.Trimesh, n: int = 4096, seed: int = 0,
+                    oversample: int = 4) -> np.ndarray:
+    """(n, 3) evenly spread surface samples: dense uniform samples thinned by FPS.
+
+    FPS of a dense uniform sample gives a blue-noise (Poisson-disk-like) spacing.
+    """
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise ValueError("mesh must be a non-empty trimesh.Trimesh")
+    if n < 1 or oversample < 1:
+        raise ValueError(f"n and oversample must be >= 1, got {n}, {oversample}")
+    dense, _ = trimesh.sample.sample_surface(mesh, n * oversample, seed=seed)
+    return fps(dense, n)

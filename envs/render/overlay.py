@@ -16,7 +16,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import trimesh
+from scipy import ndimage
 from scipy.spatial import cKDTree
+from skimage.measure import marching_cubes
 
 #: RGB colour per level (L1..L5 distinct hues, sacrum grey, T12 / L6 muted).
 LEVEL_COLORS: dict[str, tuple[int, int, int]] = {
@@ -337,10 +340,6 @@ def cloud_to_mesh(points_m: np.ndarray, spacing_m: float = 1.0e-3, closing_m: fl
     Raises:
         ValueError: fewer than 16 points, non-finite values or a bad spacing.
     """
-    import trimesh
-    from scipy import ndimage
-    from skimage.measure import marching_cubes
-
     pts = np.asarray(points_m, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 16 or not np.isfinite(pts).all():
         raise ValueError(f"points_m must be finite (N >= 16, 3) world metres, got {pts.shape}")

@@ -19,20 +19,18 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 
+from envs.render.scene import Camera, RobotScene  # noqa: E402
+from envs.world.anatomy import sample_spine  # noqa: E402
+from envs.world.heightmap import synthetic_phantom  # noqa: E402
+from envs.world.phantom import Phantom  # noqa: E402
 from envs.world.protocols import operator_points, zigzag  # noqa: E402
 from envs.world.robot import RobotSim, Sweep  # noqa: E402
 
-
-def _add_sphere(scene: mujoco.MjvScene, pos: np.ndarray, radius: float, rgba) -> None:
-    if scene.ngeom >= scene.maxgeom:
-        return
-    mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE,
-                        np.array([radius, 0, 0]), pos, np.eye(3).ravel(),
-                        np.asarray(rgba, dtype=np.float32))
-    scene.ngeom += 1
+#: The view of the whole arm over the back.
+CAMERA = Camera(lookat=(-0.15, 0.0, 0.3), distance=1.25, azimuth=130.0, elevation=-30.0)
+_RED, _GREEN = (0.9, 0.1, 0.1, 1.0), (0.1, 0.8, 0.2, 1.0)
 
 
 def render_sweep(sim: RobotSim, sweep: Sweep, path_m: np.ndarray, width: int = 640,
@@ -48,34 +46,25 @@ def render_sweep(sim: RobotSim, sweep: Sweep, path_m: np.ndarray, width: int = 6
         raise ValueError("the sweep has no frames to render")
     if not (speedup > 0 and fps > 0):
         raise ValueError(f"speedup and fps must be positive, got {speedup}, {fps}")
-    m = sim.model
-    d = mujoco.MjData(m)
-    cam = mujoco.MjvCamera()
-    cam.lookat[:] = [-0.15, 0.0, 0.3]
-    cam.distance, cam.azimuth, cam.elevation = 1.25, 130.0, -30.0
     times = np.arange(0.0, sweep.times_s[-1], speedup / fps)
     idx = np.searchsorted(sweep.times_s, times).clip(0, sweep.n_frames - 1)
-    tip = m.body("probe_tip").id
+    tip = sim.model.body("probe_tip").id
+    path = (path_m[:: max(1, len(path_m) // 150)] + [0, 0, 0.002], 0.004, _RED)
     frames = []
-    with mujoco.Renderer(m, height, width) as renderer:
+    with RobotScene(sim.model, width, height, CAMERA) as scene:
         for j, i in enumerate(idx):
-            d.qpos[:7] = sweep.qpos[i]
-            d.qpos[7] = -sweep.forces[i] / sim.tissue_stiffness_n_m  # the skin's compression
-            mujoco.mj_kinematics(m, d)
-            renderer.update_scene(d, cam)
-            for p in path_m[:: max(1, len(path_m) // 150)]:
-                _add_sphere(renderer.scene, p + [0, 0, 0.002], 0.004, (0.9, 0.1, 0.1, 1.0))
-            for k in idx[: j + 1: 3]:
-                _add_sphere(renderer.scene, sweep.T_world_probe[k, :3, 3] + [0, 0, 0.003],
-                            0.005, (0.1, 0.8, 0.2, 1.0))
-            _add_sphere(renderer.scene, d.xpos[tip], 0.004, (0.1, 0.8, 0.2, 1.0))
-            frames.append(renderer.render().copy())
+            compression = sweep.forces[i] / sim.tissue_stiffness_n_m
+            scene.pose(sweep.qpos[i], compression)
+            trail = sweep.T_world_probe[idx[: j + 1: 3], :3, 3] + [0, 0, 0.003]
+            frames.append(scene.render(
+                sweep.qpos[i], compression_m=compression,
+                spheres=[path, (trail, 0.005, _GREEN), (scene.data.xpos[tip], 0.004, _GREEN)]))
     return frames
 
 
 def write_video(frames: list[np.ndarray], out: Path | str, fps: float = 20.0) -> Path:
     """Write frames to ``out`` (.mp4 via ffmpeg, or .gif) through a temporary file."""
-    import imageio.v2 as imageio
+    import imageio.v2 as imageio  # optional: imageio's ffmpeg writer (viz extra)
 
     out = Path(out)
     suffix = out.suffix.lower()
@@ -114,14 +103,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--size", type=int, nargs=2, default=(640, 480), metavar=("W", "H"))
     args = p.parse_args(argv)
     if args.anatomy is None:
-        from envs.world.heightmap import synthetic_phantom
-
         phantom = synthetic_phantom("patient")
         start, end = np.array([-0.04, 0.08, 0.0]), np.array([0.05, -0.07, 0.0])
     else:
-        from envs.world.anatomy import sample_spine
-        from envs.world.phantom import Phantom
-
         phantom = Phantom.from_spine(sample_spine(args.anatomy))
         start, end = operator_points(phantom.spine, "zigzag", rng=args.anatomy)
     sim = RobotSim(phantom, T_probe_image=np.eye(4))  # image poses are not drawn here

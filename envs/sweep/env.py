@@ -2,129 +2,36 @@
 completion inside, as a Gymnasium environment (``RoboUS/LumbarSweep-v1``).
 
 World frame (DESIGN.md), metres: patient prone on a table whose top is z = 0, x to the
-patient's left, y cranial, z up (posterior); the L3 body centre at x = y = 0.
+patient's right, y cranial, z up (posterior); the L3 body centre at x = y = 0.
 """
 
 from __future__ import annotations
 
-import math
-import time
-from contextlib import contextmanager
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from envs.sweep.maps import CHANNELS, ScanMaps
+from completion.metrics import level_emd, level_metrics
 from envs.core.labels import LUMBAR
-from envs.world.patients import Patient, PatientSource, make_source
+from envs.core.timing import StageTimes
+from envs.pipeline import STAGES as PIPELINE_STAGES
+from envs.pipeline import ScanEstimate, ScanPipeline, completed_points
+from envs.sweep import observation
+from envs.sweep.actions import check_action, trajectory_to_actions
+from envs.sweep.components import load_components
+from envs.sweep.config import SweepConfig
+from envs.sweep.maps import CHANNELS, ScanMaps
+from envs.sweep.observation import VECTOR_FIELDS
+from envs.sweep.render import bmode_panel, scene_panel
+from envs.world.patients import Patient, make_source
+from envs.world.protocols import PROTOCOLS, make, operator_points
+from envs.world.robot import Trajectory, UnreachableError
+from envs.world.ultrasound import CurvilinearProbe, env_probe
 
-PERCEPTION_MODES = ("learned", "oracle")
-REWARD_METRICS = ("cd", "f1")
-#: Index of each entry of the observation vector.
-VECTOR_FIELDS = (
-    "probe_x", "probe_y", "orientation", "force_mean", "path_used", "path_left", "steps_used",
-    "start_x", "start_y", "end_x", "end_y",
-    *(f"points_{lv}" for lv in LUMBAR), *(f"uncertainty_{lv}" for lv in LUMBAR), "force_max",
-)
-#: Displacements shorter than this (m) move nothing: the step only sets the orientation.
-MIN_MOVE_M = 1e-3
-#: Default largest fan tilt (rad) of the env's fifth action (30 deg).
-DEFAULT_MAX_TILT_RAD = float(np.deg2rad(30.0))
-#: Tilts smaller than this (rad) do not fan.
-MIN_TILT_RAD = float(np.deg2rad(1.0))
-#: Depth (m) below the face at which a fan's image plane moves at the probe speed and
-#: frames are taken ``frame_spacing_m`` apart.
-TILT_DEPTH_M = 0.04
-#: Path budget (m) a fan needs left (the most its face slides), else it is skipped.
-TILT_MIN_BUDGET_M = 0.012
-#: Length (m) of the gliding approach that makes contact at the start point on reset.
-SETTLE_GLIDE_M = 2e-3
-_STAGES = ("robot", "bmode", "segmentation", "compounding", "surface", "levels", "completion",
-           "uncertainty", "metrics", "maps")
-
-
-def trajectory_to_actions(trajectory, max_step_m: float = 0.04, stop: bool = True
-                          ) -> np.ndarray:
-    """The env actions that drive ``trajectory`` (an :class:`envs.world.robot.Trajectory`).
-
-    Each segment is split into the fewest equal pieces whose x and y displacement are
-    both within ``max_step_m``; a piece becomes the action
-    ``(dx / max_step_m, dy / max_step_m, +1 sagittal | -1 transverse, -1, 0)`` (no
-    tilt). With
-    ``stop``, a final stop action ``(0, 0, 0, 1, 0)`` ends the episode. The env must start
-    at ``trajectory.points_m[0]`` (true after ``reset`` for the protocols of
-    :mod:`envs.world.protocols` built from the episode's operator points).
-
-    Returns:
-        (n, 5) float32 actions in [-1, 1].
-    """
-    from envs.world.robot import Trajectory
-
-    if not isinstance(trajectory, Trajectory):
-        raise ValueError(f"trajectory must be an envs.world.robot.Trajectory, got "
-                         f"{type(trajectory).__name__}")
-    if not (np.isfinite(max_step_m) and max_step_m > 0):
-        raise ValueError(f"max_step_m must be positive, got {max_step_m}")
-    rows = []
-    for vec, ori in zip(trajectory.segment_vectors_m, trajectory.orientations, strict=True):
-        n = max(1, math.ceil(float(np.abs(vec).max()) / max_step_m - 1e-9))
-        piece = vec / n / max_step_m
-        rot = 1.0 if ori == "sagittal" else -1.0
-        rows.extend([[piece[0], piece[1], rot, -1.0, 0.0]] * n)
-    if stop:
-        rows.append([0.0, 0.0, 0.0, 1.0, 0.0])
-    return np.clip(np.asarray(rows, dtype=np.float32), -1.0, 1.0)
-
-
-def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int = 256,
-                  truth_tree=None, emd: bool = True) -> dict[str, float | None]:
-    """The figures of :func:`completion.metrics.all_metrics` from one pair of k-d tree
-    queries and one matching.
-
-    The paper's normalisation is a translation and a uniform scale, so distances in its
-    units are the metric distances times ``norm.scale_per_m``; computing them once in
-    metres gives both unit systems at a sixth of the cost.
-
-    Args:
-        pred_m, truth_m: (N, 3) and (M, 3) world metres.
-        norm: the :class:`completion.metrics.Normalization` of the level's partial.
-        emd_points: points per cloud of the exact EMD matching.
-        truth_tree: a ``scipy.spatial.cKDTree`` of ``truth_m``, when already built.
-        emd: compute the EMD (the costliest figure: an exact matching); None without.
-
-    Returns:
-        ``cd``, ``emd``, ``f1`` (paper units) and ``cd_mm``, ``emd_mm``, ``f1_mm``.
-    """
-    from scipy.spatial import cKDTree
-
-    from completion.metrics import F1_THRESHOLD_SQ
-
-    d1 = (truth_tree if truth_tree is not None else cKDTree(truth_m)).query(pred_m)[0]
-    d2 = cKDTree(pred_m).query(truth_m)[0]
-    s = float(norm.scale_per_m)
-    sq = float(np.mean(d1**2) + np.mean(d2**2))
-
-    def f1(thr_m: float) -> float:
-        p, r = float(np.mean(d1 < thr_m)), float(np.mean(d2 < thr_m))
-        return 0.0 if p + r == 0 else 2 * p * r / (p + r)
-
-    out = {"cd": sq * s * s * 1e4, "emd": None, "f1": f1(math.sqrt(F1_THRESHOLD_SQ) / s),
-           "cd_mm": math.sqrt(0.5 * sq) * 1e3, "emd_mm": None, "f1_mm": f1(1e-3)}
-    if emd:
-        out.update(level_emd(pred_m, truth_m, s, emd_points))
-    return out
-
-
-def level_emd(pred_m: np.ndarray, truth_m: np.ndarray, scale_per_m: float,
-              emd_points: int = 256) -> dict[str, float]:
-    """``emd`` (paper units, ``scale_per_m`` of the level's normalisation) and ``emd_mm``
-    of one exact matching of ``emd_points`` points per cloud (world metres in)."""
-    from completion.metrics import matched_distances
-
-    matched = float(matched_distances(pred_m, truth_m, emd_points).mean())
-    return {"emd": matched * float(scale_per_m), "emd_mm": matched * 1e3}
+#: Stages of ``env.timings`` (seconds of the last step).
+STAGES = ("robot", *PIPELINE_STAGES, "metrics", "maps")
 
 
 class LumbarSweepEnv(gym.Env):
@@ -149,7 +56,7 @@ class LumbarSweepEnv(gym.Env):
 
     | Num | Action                                    | Min | Max | Unit                 |
     |-----|-------------------------------------------|-----|-----|----------------------|
-    | 0   | displacement along world x (to the left)  | -1  | 1   | x ``max_step_m`` (m) |
+    | 0   | displacement along world x (to the right) | -1  | 1   | x ``max_step_m`` (m) |
     | 1   | displacement along world y (cranial)      | -1  | 1   | x ``max_step_m`` (m) |
     | 2   | probe orientation: > 0 sagittal, else transverse | -1 | 1 | -              |
     | 3   | stop: > 0 ends the episode without moving | -1  | 1   | -                    |
@@ -167,14 +74,15 @@ class LumbarSweepEnv(gym.Env):
     A displacement shorter than 1 mm moves nothing (the step only sets the
     orientation). A segment that would leave the scan region is cut at its edge and
     ends the episode; one longer than the path left is cut to it.
-    :func:`trajectory_to_actions` turns a scripted :class:`envs.world.robot.Trajectory`
-    into actions (and :meth:`scripted_actions` the protocol of the episode).
+    :func:`envs.sweep.actions.trajectory_to_actions` turns a scripted
+    :class:`envs.world.robot.Trajectory` into actions (and :meth:`scripted_actions`
+    the protocol of the episode).
 
     ## Observation Space
     ``Dict`` (usable by stable-baselines3's ``MultiInputPolicy``):
 
     - ``"maps"``: ``Box(0, 255, (4, H, W), uint8)``, ``H, W = map_shape``, top-down
-      over the scan region (row 0 cranial, column 0 the patient's right), see
+      over the scan region (row 0 cranial, column 0 the patient's left: smallest x), see
       :mod:`envs.sweep.maps`:
 
       | Channel | Map                   | Encoding                                       |
@@ -184,7 +92,8 @@ class LumbarSweepEnv(gym.Env):
       | 2       | completed shape       | same encoding                                  |
       | 3       | completion uncertainty| spread of sampled completions, 1..255 over 5 mm |
 
-    - ``"vector"``: ``Box(-1, 1, (22,), float32)`` (fields in :data:`VECTOR_FIELDS`):
+    - ``"vector"``: ``Box(-1, 1, (22,), float32)`` (fields in
+      :data:`envs.sweep.observation.VECTOR_FIELDS`):
 
       | Num   | Observation                                  | Unit / scale                 |
       |-------|----------------------------------------------|------------------------------|
@@ -237,17 +146,24 @@ class LumbarSweepEnv(gym.Env):
     (simulated time of the motion along the segments, s), ``step_path_m``, ``steps``,
     ``frames``, ``frames_step``, ``force_mean_n``, ``force_max_n``, ``force_min_n`` (last segment),
     ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``. The wall time per
-    stage of the last step is ``env.unwrapped.timings`` (seconds; with a completer that
-    has ``complete_with_uncertainty`` (the shipped one: posterior draws through its
-    coarse decoder) or ``complete_and_sample`` the uncertainty draws are timed under
-    ``completion`` and ``uncertainty`` stays 0); it enters ``info``
-    as ``timings_s`` only with ``timings_in_info=True`` because it differs between
+    stage of the last step is ``env.unwrapped.timings`` (seconds; the posterior draws
+    of the shipped completer are timed under ``completion``); it enters ``info`` as
+    ``timings_s`` only with ``timings_in_info=True`` because it differs between
     identical runs.
 
+    ## Perception chain
+    One :class:`envs.pipeline.ScanPipeline` per episode does the frames, masks, volume,
+    points, levels and completions; ``env.unwrapped.estimate`` is its last
+    :class:`envs.pipeline.ScanEstimate` (ground truth never enters it).
+
     ## Arguments
+    Every setting is a field of :class:`envs.sweep.config.SweepConfig`; pass them as
+    keywords or as one ``config=SweepConfig(...)``. The table lists each field (a test
+    checks it against the dataclass) and the objects that are not settings.
+
     | Argument | Type | Default | Meaning |
     |---|---|---|---|
-    | ``patients`` | source, "synthetic", "phantom", paths | "synthetic" | :mod:`envs.world.patients` |
+    | ``patients`` | source, "synthetic", "phantom", paths | "synthetic" | see ``make_source`` |
     | ``perception`` | str | "learned" | "learned" (U-Net, PointNet) or "oracle" (truth) |
     | ``protocol`` | str | "zigzag" | whose operator points start the episode |
     | ``probe`` | CurvilinearProbe | 64 lines, 128 x 128 | probe and image size |
@@ -259,7 +175,8 @@ class LumbarSweepEnv(gym.Env):
     | ``speed_m_s`` | float | 0.03 | probe speed along the skin (m/s) |
     | ``accel_m_s2`` | float | 0.1 | acceleration at segment ends (m/s^2) |
     | ``frame_spacing_m`` | float | 0.002 | distance between acquired frames (m) |
-    | ``force_n``, ``force_limit_n`` | float | 5, 15 | contact force and its limit (N) |
+    | ``force_n`` | float | 5.0 | contact force (N) |
+    | ``force_limit_n`` | float | 15.0 | force that ends the episode (N) |
     | ``quality_weight`` | float | 1.0 | weight of the quality gain |
     | ``path_cost_per_m`` | float | 0.2 | cost per metre of path |
     | ``reward_metric`` | str | "cd" | "cd" or "f1" |
@@ -271,13 +188,29 @@ class LumbarSweepEnv(gym.Env):
     | ``compound_spacing_m`` | float | 0.001 | voxel size of the compounded volume (m) |
     | ``operator_error_m`` | float | 0.003 | std of the operator's placement error (m) |
     | ``tracking_noise_m`` | float | 0.0 | std of the tracked-pose noise (m) |
-    | ``segmenter``, ``level_classifier``, ``completer`` | | ``.pretrained()`` | stages |
+    | ``segmenter`` | object | ``BoneSegmenter.pretrained()`` | ``predict(images) -> masks`` |
+    | ``level_classifier`` | object | ``LevelClassifier.pretrained()`` | ``predict(points)`` |
+    | ``completer`` | Completer | ``ShapeCompleter.pretrained()`` | :mod:`completion.completer` |
+    | ``config`` | SweepConfig | None | all settings at once (instead of keywords) |
     | ``device`` | str | "cpu" | torch device of simulator and networks |
     | ``render_mode`` | str | None | "rgb_array": B-mode with overlay beside a 3D view |
     | ``render_size`` | int | 256 | height and width (px) of each panel |
     | ``timings_in_info`` | bool | False | add ``timings_s`` to ``info`` |
     | ``emd_points`` | int | 256 | points of the exact EMD matching |
     | ``speckle_seed`` | int | 0 | scatterer texture of the simulator |
+    | ``min_move_m`` | float | 0.001 | shorter displacements move nothing (m) |
+    | ``min_tilt_rad`` | float | 0.017 | smaller tilts do not fan (rad, 1 deg) |
+    | ``tilt_depth_m`` | float | 0.04 | depth where a fan's plane moves at probe speed (m) |
+    | ``tilt_min_budget_m`` | float | 0.012 | path a fan needs left, else skipped (m) |
+    | ``settle_glide_m`` | float | 0.002 | glide that makes contact on reset (m) |
+    | ``depth_scale_m`` | float | 0.12 | depth at the top of the depth maps (m) |
+    | ``spread_scale_mm`` | float | 5.0 | spread at the top of the uncertainty map and vector (mm) |
+
+    ## Example
+    >>> import gymnasium as gym, envs
+    >>> env = gym.make("RoboUS/LumbarSweep-v1", perception="oracle", protocol="linear")
+    >>> obs, info = env.reset(seed=0)
+    >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
     ## Version History
     - v0: first version.
@@ -287,222 +220,127 @@ class LumbarSweepEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
 
-    def __init__(self, patients: PatientSource | str | list = "synthetic",
-                 perception: str = "learned", protocol: str = "zigzag", probe=None,
-                 max_step_m: float = 0.04, max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,
-                 max_steps: int = 50, path_budget_m: float = 1.0,
-                 protocol_budget: float | None = None,
-                 speed_m_s: float = 0.03, accel_m_s2: float = 0.1,
-                 frame_spacing_m: float = 2e-3,
-                 force_n: float = 5.0, force_limit_n: float = 15.0,
-                 quality_weight: float = 1.0, path_cost_per_m: float = 0.2,
-                 reward_metric: str = "cd", cd_scale_mm: float = 5.0,
-                 n_surface_points: int = 4096, uncertainty_samples: int = 2,
-                 recomplete_tol: float = 0.2, map_shape: tuple[int, int] = (96, 48),
-                 compound_spacing_m: float = 1e-3, operator_error_m: float = 0.003,
-                 tracking_noise_m: float = 0.0, segmenter=None, level_classifier=None,
-                 completer=None, device: str = "cpu", render_mode: str | None = None,
-                 render_size: int = 256, timings_in_info: bool = False,
-                 emd_points: int = 256, speckle_seed: int = 0) -> None:
-        from envs.world.protocols import PROTOCOLS
-        from envs.world.robot import MAX_TILT_RAD
-        from envs.world.ultrasound import CurvilinearProbe, env_probe
-
-        if perception not in PERCEPTION_MODES:
-            raise ValueError(f"perception must be one of {PERCEPTION_MODES}, got {perception!r}")
-        if protocol not in PROTOCOLS:
-            raise ValueError(f"protocol must be one of {PROTOCOLS}, got {protocol!r}")
-        if reward_metric not in REWARD_METRICS:
-            raise ValueError(f"reward_metric must be one of {REWARD_METRICS}, "
-                             f"got {reward_metric!r}")
+    def __init__(self, patients="synthetic", *, probe: CurvilinearProbe | None = None,
+                 segmenter=None, level_classifier=None, completer=None,
+                 render_mode: str | None = None, config: SweepConfig | None = None,
+                 **settings: Any) -> None:
+        self.config = _make_config(config, settings)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of "
                              f"{self.metadata['render_modes']}, got {render_mode!r}")
-        for name, val, lo, hi in (("max_step_m", max_step_m, 0.0, 0.2),
-                                  ("max_tilt_rad", max_tilt_rad, 0.0, MAX_TILT_RAD),
-                                  ("path_budget_m", path_budget_m, 0.0, 20.0),
-                                  ("speed_m_s", speed_m_s, 0.0, 0.1),
-                                  ("accel_m_s2", accel_m_s2, 0.0, 10.0),
-                                  ("frame_spacing_m", frame_spacing_m, 0.0, 0.02),
-                                  ("force_n", force_n, 0.0, 30.0),
-                                  ("cd_scale_mm", cd_scale_mm, 0.0, 1e3),
-                                  ("compound_spacing_m", compound_spacing_m, 0.0, 0.005)):
-            if not (np.isfinite(val) and lo < val <= hi):
-                raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
-        if protocol_budget is not None and not (
-                isinstance(protocol_budget, (int, float, np.floating))
-                and not isinstance(protocol_budget, bool) and np.isfinite(protocol_budget)
-                and 0 < protocol_budget <= 10):
-            raise ValueError(f"protocol_budget must be None or in (0, 10], got "
-                             f"{protocol_budget!r}")
-        if not (np.isfinite(force_limit_n) and force_limit_n > force_n):
-            raise ValueError(f"force_limit_n ({force_limit_n}) must exceed force_n ({force_n})")
-        for name, val in (("quality_weight", quality_weight),
-                          ("path_cost_per_m", path_cost_per_m),
-                          ("operator_error_m", operator_error_m),
-                          ("tracking_noise_m", tracking_noise_m),
-                          ("recomplete_tol", recomplete_tol)):
-            if not (np.isfinite(val) and val >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {val}")
-        for name, val, lo in (("max_steps", max_steps, 1), ("n_surface_points",
-                              n_surface_points, 64), ("uncertainty_samples",
-                              uncertainty_samples, 0), ("render_size", render_size, 32),
-                              ("emd_points", emd_points, 8)):
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
-                raise ValueError(f"{name} must be an integer >= {lo}, got {val!r}")
-        if uncertainty_samples == 1:
-            raise ValueError("uncertainty_samples must be 0 or >= 2 (a spread needs two draws)")
-        map_shape = tuple(int(v) for v in map_shape)
-        if len(map_shape) != 2 or min(map_shape) < 36:
-            raise ValueError(f"map_shape must be two integers >= 36 (the CNN's smallest "
-                             f"input), got {map_shape}")
         probe = env_probe() if probe is None else probe
         if not isinstance(probe, CurvilinearProbe):
             raise ValueError(f"probe must be an envs.world.ultrasound.CurvilinearProbe, got "
                              f"{type(probe).__name__}")
-
         self.source = make_source(patients)
-        self.perception, self.protocol, self.probe = perception, protocol, probe
-        self.max_step_m, self.max_steps = float(max_step_m), int(max_steps)
-        self.max_tilt_rad = float(max_tilt_rad)
-        self.path_budget_m, self.speed_m_s = float(path_budget_m), float(speed_m_s)
-        self.protocol_budget = None if protocol_budget is None else float(protocol_budget)
-        self.budget_m = self.path_budget_m
-        self.accel_m_s2 = float(accel_m_s2)
-        self.frame_spacing_m = float(frame_spacing_m)
-        self.force_n, self.force_limit_n = float(force_n), float(force_limit_n)
-        self.quality_weight, self.path_cost_per_m = float(quality_weight), float(path_cost_per_m)
-        self.reward_metric, self.cd_scale_mm = reward_metric, float(cd_scale_mm)
-        self.n_surface_points = int(n_surface_points)
-        self.uncertainty_samples = int(uncertainty_samples)
-        self.recomplete_tol, self.map_shape = float(recomplete_tol), map_shape
-        self.compound_spacing_m = float(compound_spacing_m)
-        self.operator_error_m, self.tracking_noise_m = float(operator_error_m), \
-            float(tracking_noise_m)
-        self.device, self.render_mode, self.render_size = device, render_mode, int(render_size)
-        self.timings_in_info, self.emd_points = bool(timings_in_info), int(emd_points)
-        self.speckle_seed = int(speckle_seed)
-        self.segmenter, self.level_classifier, self.completer = self._components(
-            segmenter, level_classifier, completer)
-
+        self.probe, self.render_mode = probe, render_mode
+        self.segmenter, self.level_classifier, self.completer = load_components(
+            self.config.perception, self.config.device, segmenter, level_classifier, completer)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(5,), dtype=np.float32)
         self.observation_space = spaces.Dict({
-            "maps": spaces.Box(0, 255, shape=(len(CHANNELS), *map_shape), dtype=np.uint8),
+            "maps": spaces.Box(0, 255, shape=(len(CHANNELS), *self.config.map_shape),
+                               dtype=np.uint8),
             "vector": spaces.Box(-1.0, 1.0, shape=(len(VECTOR_FIELDS),), dtype=np.float32),
         })
-        self._fan_px = self._fan_pixels()
+        self._fan_px = _fan_pixels(probe)
         self._renderer = None
-        self.timings: dict[str, float] = dict.fromkeys(_STAGES, 0.0)
+        self.timings = StageTimes(STAGES)
         self.patient: Patient | None = None
+        self.pipeline: ScanPipeline | None = None
 
-    # ------------------------------------------------------------------ set-up
-    def _components(self, segmenter, level_classifier, completer):
-        """The injected stages, or the shipped ones (a clear error when their weights are
-        missing)."""
-        from envs.core.io import WeightsError
+    def __getattr__(self, name: str):
+        """The settings read as attributes (``env.max_steps`` is ``env.config.max_steps``)."""
+        config = self.__dict__.get("config")
+        if config is not None and name in SweepConfig.field_names():
+            return getattr(config, name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
-        def load(what: str, kwarg: str, loader):
-            try:
-                return loader()
-            except WeightsError as exc:
-                raise WeightsError(f"LumbarSweepEnv needs the trained {what}: {exc}. Train it, "
-                                   f"or pass {kwarg}=... (any object with the same "
-                                   f"methods).") from exc
+    def __setattr__(self, name: str, value) -> None:
+        if name in SweepConfig.field_names():
+            raise AttributeError(f"{name} is a setting of env.config (a frozen SweepConfig); "
+                                 f"change it with env.config = dataclasses.replace(env.config, "
+                                 f"{name}=...)")
+        super().__setattr__(name, value)
 
-        if completer is None:
-            from completion.model import ShapeCompleter
+    # ------------------------------------------------------------------ state views
+    @property
+    def estimate(self) -> ScanEstimate:
+        """The scan pipeline's last estimate (empty before the first frames)."""
+        return ScanEstimate() if self.pipeline is None else self.pipeline.estimate
 
-            completer = load("shape-completion network", "completer", ShapeCompleter.pretrained)
-        if self.perception == "learned":
-            if segmenter is None:
-                from perception.segmentation import BoneSegmenter
+    @property
+    def points_m(self) -> np.ndarray:
+        """(N, 3) surface points of the compounded volume, world metres."""
+        return self.estimate.points_m
 
-                segmenter = load("bone segmentation U-Net", "segmenter",
-                                 lambda: BoneSegmenter.pretrained(device=self.device))
-            if level_classifier is None:
-                from perception.levels import LevelClassifier
-
-                level_classifier = load("vertebra level PointNet", "level_classifier",
-                                        lambda: LevelClassifier.pretrained(device=self.device))
-        for name, obj, meth in (("completer", completer, "complete"),
-                                ("segmenter", segmenter, "predict"),
-                                ("level_classifier", level_classifier, "predict")):
-            if obj is not None and not callable(getattr(obj, meth, None)):
-                raise ValueError(f"{name} must have a {meth}() method, got {type(obj).__name__}")
-        return segmenter, level_classifier, completer
-
-    def _fan_pixels(self) -> np.ndarray:
-        """(4, P) homogeneous (col, row, 0, 1) image pixels spread over the fan, whose
-        top-down footprint marks the coverage map."""
-        mask = np.asarray(self.probe.fan_mask, dtype=bool)
-        rows, cols = np.nonzero(mask[::8, ::8])
-        px = np.stack([cols * 8.0, rows * 8.0, np.zeros(len(rows)), np.ones(len(rows))])
-        return px
+    @property
+    def frames(self) -> int:
+        """Frames compounded this episode."""
+        return 0 if self.pipeline is None else self.pipeline.frames
 
     # ------------------------------------------------------------------ reset
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        from envs.world.protocols import PROTOCOLS, operator_points
-        from perception.compounding import Compounder
-
         super().reset(seed=seed)
         options = dict(options or {})
         unknown = set(options) - {"patient", "protocol"}
         if unknown:
             raise ValueError(f"unknown reset options {sorted(unknown)}; use 'patient', "
                              f"'protocol'")
-        protocol = options.get("protocol", self.protocol)
+        protocol = options.get("protocol", self.config.protocol)
         if protocol not in PROTOCOLS:
             raise ValueError(f"options['protocol'] must be one of {PROTOCOLS}, got {protocol!r}")
         self.patient = (self.source.get(options["patient"]) if "patient" in options
                         else self.source.draw(self.np_random))
         self.episode_protocol = protocol
-        region = self.patient.region_m
-        start, end = operator_points(self.patient.spine, protocol, rng=self.np_random,
-                                     error_m=self.operator_error_m)
-        self.start_xy = np.clip(start[:2], region[0], region[1])
-        self.end_xy = np.clip(end[:2], region[0], region[1])
-        self.xy = self.start_xy.copy()
-        self.budget_m = self.path_budget_m
-        if self.protocol_budget is not None:
-            from envs.world.protocols import make
-
-            planned = make(protocol, [*self.start_xy, 0.0], [*self.end_xy, 0.0]).length_m
-            self.budget_m = min(self.path_budget_m, self.protocol_budget * planned)
+        self._place_operator_points(protocol)
         self.orientation = "transverse"
         sweep = self._settle()
         self.z_ref_m = float(sweep.T_world_probe[-1, 2, 3])
-        self.maps = ScanMaps(region, self.map_shape, self.z_ref_m)
-        self.compounder = Compounder(spacing_m=self.compound_spacing_m,
-                                     slice_thickness_m=self.frame_spacing_m)
-        self.points_m = np.zeros((0, 3))
-        self._crops: dict[str, Any] = {}  # level name -> LevelCrop of the last surface
-        self._surface_version = 0  # surfaces extracted this episode
-        self.levels_state: dict[str, dict[str, Any]] = {}
-        self.quality = 0.0
-        self.path_m, self.steps, self.frames = 0.0, 0, 0
-        self.scan_time_s = 0.0
+        cfg = self.config
+        self.maps = ScanMaps(self.patient.region_m, cfg.map_shape, self.z_ref_m,
+                             cfg.depth_scale_m, cfg.spread_scale_mm * 1e-3)
+        learned = cfg.perception == "learned"  # oracle: the true masks and levels
+        self.pipeline = ScanPipeline(
+            self.patient.phantom, cfg.pipeline(), probe=self.probe,
+            segmenter=self.segmenter if learned else None,
+            level_classifier=self.level_classifier if learned else None,
+            completer=self.completer, oracle=self.patient.levels,
+            levels=tuple(self.patient.truth_m))
+        self.scores: dict[str, dict[str, float | None]] = {}
+        self.quality, self.path_m, self.steps, self.scan_time_s = 0.0, 0.0, 0, 0.0
         self.last_force = (sweep.force_mean_n, sweep.force_max_n, sweep.force_min_n)
         self.episode_force_max_n = float(sweep.force_max_n)
         self.last_qpos = sweep.qpos[-1].copy()
         self.last_image: np.ndarray | None = None
         self.last_T_world_image: np.ndarray | None = None
         self.end_reason: str | None = None
-        self.timings = dict.fromkeys(_STAGES, 0.0)
-        return self._obs(), self._info(0.0, 0.0, 0.0, 0)
+        self.timings.zero()
+        return observation_dict(self), observation.info(self, 0.0, 0.0, 0.0, 0)
+
+    def _place_operator_points(self, protocol: str) -> None:
+        """The operator's start and end points (clipped to the region) and the budget."""
+        region = self.patient.region_m
+        start, end = operator_points(self.patient.spine, protocol, rng=self.np_random,
+                                     error_m=self.config.operator_error_m)
+        self.start_xy = np.clip(start[:2], region[0], region[1])
+        self.end_xy = np.clip(end[:2], region[0], region[1])
+        self.xy = self.start_xy.copy()
+        self.budget_m = self.config.path_budget_m
+        if self.config.protocol_budget is not None:
+            planned = make(protocol, [*self.start_xy, 0.0], [*self.end_xy, 0.0]).length_m
+            self.budget_m = min(self.budget_m, self.config.protocol_budget * planned)
 
     def _settle(self):
         """Make contact at the start point: a short glide that ends on it."""
-        from envs.world.robot import Trajectory
-
-        region = self.patient.region_m
+        region, glide = self.patient.region_m, self.config.settle_glide_m
         toward = self.end_xy - self.start_xy
         norm = float(np.linalg.norm(toward))
         direction = toward / norm if norm > 1e-6 else np.array([0.0, -1.0])
-        before = np.clip(self.start_xy - SETTLE_GLIDE_M * direction, region[0], region[1])
+        before = np.clip(self.start_xy - glide * direction, region[0], region[1])
         if np.linalg.norm(before - self.start_xy) < 5e-4:
-            before = np.clip(self.start_xy + SETTLE_GLIDE_M * direction, region[0], region[1])
+            before = np.clip(self.start_xy + glide * direction, region[0], region[1])
             self.xy = self.start_xy = before.copy()
-            before = np.clip(before + SETTLE_GLIDE_M * direction, region[0], region[1])
+            before = np.clip(before + glide * direction, region[0], region[1])
         traj = Trajectory(np.array([[*before, 0.0], [*self.start_xy, 0.0]]), ("transverse",))
         sweep = self._follow(traj)
         if sweep.stopped_reason is not None or sweep.n_frames == 0:
@@ -511,81 +349,112 @@ class LumbarSweepEnv(gym.Env):
                                f"{self.patient.key} ({sweep.stopped_reason})")
         return sweep
 
-    def _follow(self, traj, continue_contact: bool = False):
-        """Sweep ``traj``; with ``continue_contact`` the robot goes on from the contact
-        of the previous segment (no lift-off between segments) when the segment starts
-        where that one ended in the same orientation."""
-        return self.patient.robot.follow(
-            traj, speed_m_s=self.speed_m_s, frame_rate_hz=self._frame_rate_hz(),
-            accel_m_s2=self.accel_m_s2,
-            force_n=self.force_n,
-            force_limit_n=self.force_limit_n, tracking_noise_m=self.tracking_noise_m,
-            rng=int(self.np_random.integers(2**31)), continue_contact=continue_contact)
-
-    def _frame_rate_hz(self) -> float:
-        """Rate (Hz) at which the robot records poses: two per ``frame_spacing_m`` at the
-        probe speed, so that :meth:`_acquire` finds a frame in every spacing."""
-        return min(self.patient.robot.control_hz, 2.0 * self.speed_m_s / self.frame_spacing_m)
-
     # ------------------------------------------------------------------ step
     def step(self, action):
         if self.patient is None:
             raise RuntimeError("call reset() before step()")
         if self.end_reason is not None:
             raise RuntimeError(f"the episode has ended ({self.end_reason}); call reset()")
-        self.timings = dict.fromkeys(_STAGES, 0.0)
-        a = self._check_action(action)
+        self.timings.zero()
+        for stage in PIPELINE_STAGES:
+            self.pipeline.timings[stage] = 0.0
+        a = check_action(action)
         self.steps += 1
-        step_path, frames_step, reason = 0.0, 0, None
-        if a[3] > 0:
-            reason = "stop"
-        else:
-            step_path, frames_step, reason = self._tilt(a[4] * self.max_tilt_rad)
-            if reason is None:
-                path, frames, reason = self._sweep_segment(a)
-                step_path, frames_step = step_path + path, frames_step + frames
-            if frames_step:
-                self._update_shape()
-        truncated = False
-        if reason is None:
-            if self.budget_m - self.path_m < MIN_MOVE_M:  # no move can be made any more
-                reason, truncated = "path_budget", True
-            elif self.steps >= self.max_steps:
-                reason, truncated = "step_budget", True
+        step_path, frames, reason = self._act(a)
+        if frames:
+            self._observe_shapes(self.pipeline.update(self.np_random))
+        reason, truncated = self._budget_end(reason)
         if reason is not None:
-            self._recomplete(final=True)
-            self._final_emd()
+            self._observe_shapes(self.pipeline.finish(), final=True)
         q_prev, self.quality = self.quality, self._total_quality()
-        r_quality = self.quality_weight * (self.quality - q_prev)
-        r_path = -self.path_cost_per_m * step_path
-        terminated = reason is not None and not truncated
+        r_quality = self.config.quality_weight * (self.quality - q_prev)
+        r_path = -self.config.path_cost_per_m * step_path
         self.end_reason = reason
-        info = self._info(r_quality, r_path, step_path, frames_step)
-        return self._obs(), float(r_quality + r_path), terminated, truncated, info
+        self.timings.update({k: self.pipeline.timings[k] for k in PIPELINE_STAGES})
+        info = observation.info(self, r_quality, r_path, step_path, frames)
+        terminated = reason is not None and not truncated
+        return observation_dict(self), float(r_quality + r_path), terminated, truncated, info
 
-    def _check_action(self, action) -> np.ndarray:
-        a = np.asarray(action, dtype=np.float64)
-        if a.shape != (5,):
-            raise ValueError(f"action must have shape (5,), got {a.shape}")
-        if not np.isfinite(a).all():
-            raise ValueError(f"action must be finite, got {a.tolist()}")
-        return np.clip(a, -1.0, 1.0)
+    def _act(self, a: np.ndarray) -> tuple[float, int, str | None]:
+        """Stop, or fan then sweep the segment: (path m, frames, end reason or None)."""
+        if a[3] > 0:
+            return 0.0, 0, "stop"
+        path, frames, reason = self._tilt(a[4] * self.config.max_tilt_rad)
+        if reason is None:
+            seg_path, seg_frames, reason = self._sweep_segment(a)
+            path, frames = path + seg_path, frames + seg_frames
+        return path, frames, reason
+
+    def _budget_end(self, reason: str | None) -> tuple[str | None, bool]:
+        """(end reason, truncated): a spent path or step budget truncates."""
+        if reason is not None:
+            return reason, False
+        if self.budget_m - self.path_m < self.config.min_move_m:  # no move is left
+            return "path_budget", True
+        if self.steps >= self.config.max_steps:
+            return "step_budget", True
+        return None, False
+
+    def _observe_shapes(self, est: ScanEstimate, final: bool = False) -> None:
+        """Score the levels the pipeline completed again and redraw the maps; with
+        ``final``, the EMD of every final shape (the costliest figure, which the reward
+        does not use)."""
+        truth, cfg = self.patient, self.config
+        with self.timings.timed("metrics"):
+            for name in est.changed:
+                lv = est.levels[name]
+                m = level_metrics(lv.completion_m, truth.truth_m[name], lv.normalization,
+                                  cfg.emd_points, truth_tree=truth.truth_tree[name], emd=False)
+                self.scores[name] = {k: None if v is None else float(v) for k, v in m.items()}
+            if final:
+                for name, m in self.scores.items():
+                    if m["emd"] is None:
+                        lv = est.levels[name]
+                        m.update(level_emd(lv.completion_m, truth.truth_m[name],
+                                           lv.normalization.scale_per_m, cfg.emd_points))
+        with self.timings.timed("maps"):
+            if not final:
+                self.maps.set_surface(est.points_m)
+            if est.changed:
+                self.maps.set_completion(*completed_points(est))
+
+    def _total_quality(self) -> float:
+        cfg = self.config
+        return float(np.mean([observation.level_quality(self.scores.get(lv), cfg.reward_metric,
+                                                        cfg.cd_scale_mm) for lv in LUMBAR]))
+
+    # ------------------------------------------------------------------ robot motion
+    def _follow(self, traj, continue_contact: bool = False):
+        """Sweep ``traj``; with ``continue_contact`` the robot goes on from the contact
+        of the previous segment (no lift-off between segments) when the segment starts
+        where that one ended in the same orientation."""
+        cfg = self.config
+        return self.patient.robot.follow(
+            traj, speed_m_s=cfg.speed_m_s, frame_rate_hz=self._frame_rate_hz(),
+            accel_m_s2=cfg.accel_m_s2, force_n=cfg.force_n, force_limit_n=cfg.force_limit_n,
+            tracking_noise_m=cfg.tracking_noise_m, rng=int(self.np_random.integers(2**31)),
+            continue_contact=continue_contact)
+
+    def _frame_rate_hz(self) -> float:
+        """Rate (Hz) at which the robot records poses: two per ``frame_spacing_m`` at the
+        probe speed, so that :meth:`_acquire` finds a frame in every spacing."""
+        return min(self.patient.robot.control_hz,
+                   2.0 * self.config.speed_m_s / self.config.frame_spacing_m)
 
     def _tilt(self, angle_rad: float) -> tuple[float, int, str | None]:
-        """Fan in place by ``angle_rad`` (nothing below :data:`MIN_TILT_RAD`); returns
-        (path m the face rolled, frames, end reason)."""
-        if abs(angle_rad) < MIN_TILT_RAD or self.budget_m - self.path_m < TILT_MIN_BUDGET_M:
+        """Fan in place by ``angle_rad`` (nothing below ``min_tilt_rad``); returns (path m
+        the face rolled, frames, end reason)."""
+        cfg = self.config
+        if abs(angle_rad) < cfg.min_tilt_rad or self.budget_m - self.path_m < cfg.tilt_min_budget_m:
             return 0.0, 0, None
-        t0 = time.perf_counter()
         try:
-            sweep = self.patient.robot.tilt_sweep(
-                angle_rad, frame_rate_hz=self._frame_rate_hz(),
-                rate_rad_s=self.speed_m_s / TILT_DEPTH_M, tracking_noise_m=self.tracking_noise_m,
-                rng=int(self.np_random.integers(2**31)))
-        except ValueError:
-            self.timings["robot"] += time.perf_counter() - t0
+            with self.timings.timed("robot"):
+                sweep = self.patient.robot.tilt_sweep(
+                    angle_rad, frame_rate_hz=self._frame_rate_hz(),
+                    rate_rad_s=cfg.speed_m_s / cfg.tilt_depth_m,
+                    tracking_noise_m=cfg.tracking_noise_m, rng=int(self.np_random.integers(2**31)))
+        except UnreachableError:
             return 0.0, 0, "unreachable"
-        self.timings["robot"] += time.perf_counter() - t0
         reason = self._record_forces(sweep)
         if sweep.n_frames == 0:
             return 0.0, 0, reason
@@ -595,8 +464,8 @@ class LumbarSweepEnv(gym.Env):
         moved = 2.0 * float(np.linalg.norm(pos[:, :2] - pos[0, :2], axis=1).max())
         self.path_m += moved
         self.scan_time_s += float(sweep.times_s[-1])
-        # Frames one frame_spacing_m apart where the image plane moves: at TILT_DEPTH_M.
-        deep = pos + TILT_DEPTH_M * sweep.T_world_probe[:, :3, 2]
+        # Frames one frame_spacing_m apart where the image plane moves: at tilt_depth_m.
+        deep = pos + cfg.tilt_depth_m * sweep.T_world_probe[:, :3, 2]
         return moved, self._acquire(sweep, deep), reason
 
     def _record_forces(self, sweep) -> str | None:
@@ -607,13 +476,10 @@ class LumbarSweepEnv(gym.Env):
             self.last_qpos = sweep.qpos[-1].copy()
         return sweep.stopped_reason
 
-    def _sweep_segment(self, a: np.ndarray) -> tuple[float, int, str | None]:
-        """Move along the commanded segment; returns (path m, frames, end reason)."""
-        from envs.world.robot import Trajectory
-
-        self.orientation = "sagittal" if a[2] > 0 else "transverse"
+    def _segment_target(self, a: np.ndarray) -> tuple[np.ndarray, float, str | None]:
+        """(displacement m, its length cut to the path left, "left_region" or None)."""
         region = self.patient.region_m
-        target = self.xy + a[:2] * self.max_step_m
+        target = self.xy + a[:2] * self.config.max_step_m
         clipped = np.clip(target, region[0], region[1])
         reason = "left_region" if np.linalg.norm(clipped - target) > 1e-9 else None
         d = clipped - self.xy
@@ -622,289 +488,67 @@ class LumbarSweepEnv(gym.Env):
         if length > left:
             length = max(left, 0.0)
             d *= length / max(float(np.linalg.norm(d)), 1e-12)
-        if length < MIN_MOVE_M:
+        return d, length, reason
+
+    def _sweep_segment(self, a: np.ndarray) -> tuple[float, int, str | None]:
+        """Move along the commanded segment; returns (path m, frames, end reason)."""
+        self.orientation = "sagittal" if a[2] > 0 else "transverse"
+        d, length, reason = self._segment_target(a)
+        if length < self.config.min_move_m:
             return 0.0, 0, reason
         target = self.xy + d
         traj = Trajectory(np.array([[*self.xy, 0.0], [*target, 0.0]]), (self.orientation,))
-        t0 = time.perf_counter()
         try:
-            sweep = self._follow(traj, continue_contact=True)
-        except ValueError:
-            self.timings["robot"] += time.perf_counter() - t0
+            with self.timings.timed("robot"):
+                sweep = self._follow(traj, continue_contact=True)
+        except UnreachableError:
             return 0.0, 0, "unreachable"
-        self.timings["robot"] += time.perf_counter() - t0
         self._record_forces(sweep)
         if sweep.stopped_reason is None:
             moved, self.xy = length, target
         else:
-            reason = sweep.stopped_reason
+            reason, moved = sweep.stopped_reason, 0.0
             if sweep.n_frames:
                 pos = sweep.T_world_probe[-1, :2, 3]
                 moved = float(np.linalg.norm(pos - self.xy))
+                region = self.patient.region_m
                 self.xy = np.clip(pos, region[0], region[1])
-            else:
-                moved = 0.0
         self.path_m += moved
         if sweep.n_frames:
             self.scan_time_s += float(sweep.times_s[-1])
-        frames = self._acquire(sweep)
-        return moved, frames, reason
+        return moved, self._acquire(sweep), reason
 
     def _acquire(self, sweep, along: np.ndarray | None = None) -> int:
-        """Simulate, segment and compound the frames one ``frame_spacing_m`` apart along
-        ``along`` ((N, 3) world points per recorded frame; default the probe origin)."""
-        from envs.world.ultrasound import simulate_bmode
-
+        """Hand the pipeline the frames one ``frame_spacing_m`` apart along ``along``
+        ((N, 3) world points per recorded pose; default the probe origin), in contact;
+        returns how many it compounded."""
         if sweep.n_frames == 0:
             return 0
         pos = sweep.T_world_probe[:, :3, 3] if along is None else along
         s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
-        bins = np.floor(s / self.frame_spacing_m)
+        bins = np.floor(s / self.config.frame_spacing_m)
         sel = np.flatnonzero(np.diff(np.concatenate([[-1.0], bins])) > 0)
         sel = sel[sweep.in_contact[sel]]
         if len(sel) == 0:
             return 0
-        t0 = time.perf_counter()
-        # Oracle perception reads the true masks: the B-mode pixels are then made only
-        # for the last frame (render_mode and last_image); pixels do not change masks.
-        oracle = self.perception == "oracle"
-        res = simulate_bmode(self.patient.phantom, sweep.T_world_probe[sel], self.probe,
-                             seed=self.speckle_seed, device=self.device, pixels=not oracle)
-        keep = res.in_contact
-        if not keep.any():
-            self.timings["bmode"] += time.perf_counter() - t0
+        got = self.pipeline.add_frames(sweep.T_world_probe[sel])
+        if got.n == 0:
             return 0
-        images, T_img = res.images[keep], res.T_world_image[keep]
-        if oracle:
-            last = sel[np.flatnonzero(keep)[-1]]
-            images[-1] = simulate_bmode(self.patient.phantom, sweep.T_world_probe[last],
-                                        self.probe, seed=self.speckle_seed,
-                                        device=self.device).images[0]
-        t1 = time.perf_counter()
-        masks = (res.bone_masks[keep] if oracle
-                 else np.asarray(self.segmenter.predict(images), dtype=bool))
-        t2 = time.perf_counter()
-        self.compounder.add(masks, T_img)
-        t3 = time.perf_counter()
-        foot = np.einsum("nij,jp->npi", T_img[:, :3], self._fan_px)
-        self.maps.add_coverage(foot[..., :2].reshape(-1, 2))
-        for stage, dt in (("bmode", t1 - t0), ("segmentation", t2 - t1),
-                          ("compounding", t3 - t2), ("maps", time.perf_counter() - t3)):
-            self.timings[stage] += dt
-        self.last_image, self.last_T_world_image = images[-1].copy(), T_img[-1].copy()
-        self.frames += int(keep.sum())
-        return int(keep.sum())
+        with self.timings.timed("maps"):
+            foot = np.einsum("nij,jp->npi", got.T_world_image[:, :3], self._fan_px)
+            self.maps.add_coverage(foot[..., :2].reshape(-1, 2))
+        self.last_image, self.last_T_world_image = got.last_image, got.T_world_image[-1].copy()
+        return got.n
 
-    # ------------------------------------------------------------------ perception
-    def _update_shape(self) -> None:
-        """Surface points, levels, and completion of the levels whose partial changed by
-        more than ``recomplete_tol`` of its points."""
-        from perception.levels import level_crops
-        from perception.surface import extract_surface_points
-
-        t0 = time.perf_counter()
-        pts = extract_surface_points(self.compounder, n=self.n_surface_points)
-        t1 = time.perf_counter()
-        self.timings["surface"] = t1 - t0
-        self.points_m = pts
-        if len(pts) == 0:
-            return
-        labels = (self.patient.nearest_levels(pts) if self.perception == "oracle"
-                  else np.asarray(self.level_classifier.predict(pts), dtype=np.int64))
-        self._crops = {LUMBAR[k - 1]: crop for k, crop in level_crops(pts, labels).items()
-                       if LUMBAR[k - 1] in self.patient.truth_m}
-        self._surface_version += 1
-        self.timings["levels"] = time.perf_counter() - t1
-        self._recomplete(final=False)
-        t2 = time.perf_counter()
-        self.maps.set_surface(pts)
-        self.timings["maps"] += time.perf_counter() - t2
-
-    def _final_emd(self) -> None:
-        """The EMD of every level's final shape (left out during the episode: the reward
-        does not use it, and its exact matching is the costliest figure)."""
-        t0 = time.perf_counter()
-        for name, state in self.levels_state.items():
-            if state["metrics"]["emd"] is None:
-                state["metrics"].update(level_emd(state["completion"], self.patient.truth_m[name],
-                                                  state["scale_per_m"], self.emd_points))
-        self.timings["metrics"] += time.perf_counter() - t0
-
-    def _recomplete(self, final: bool) -> None:
-        """Complete the levels of the last surface whose partial changed by more than
-        ``recomplete_tol`` of its points, or with ``final`` every level completed from
-        an earlier surface (the episode's final shapes use all the data)."""
-        changed: list[tuple[str, np.ndarray, int]] = []
-        for name, crop in self._crops.items():
-            prev = self.levels_state.get(name)
-            stale = prev is None or (prev["surface_version"] != self._surface_version if final
-                                     else abs(crop.n_level - prev["n_points"])
-                                     > self.recomplete_tol * max(prev["n_points"], 1))
-            if stale:
-                changed.append((name, self.points_m[crop.indices], crop.n_level))
-        if not changed:
-            return
-        self._complete(changed, sample=not final)
-        t0 = time.perf_counter()
-        done = list(self.levels_state.values())
-        self.maps.set_completion(np.concatenate([s["completion"] for s in done]),
-                                 np.concatenate([s["spread"] for s in done]))
-        self.timings["maps"] += time.perf_counter() - t0
-
-    def _complete(self, changed: list[tuple[str, np.ndarray, int]], sample: bool = True
-                  ) -> None:
-        """Complete the ``changed`` levels ((name, partial world m, own points)) and score
-        them; without ``sample`` no posterior draws are made and each level keeps the
-        spread of its previous completion (the final pass of an episode, whose
-        observation no action follows)."""
-        from completion.metrics import Normalization
-        from completion.partial import resample
-
-        t0 = time.perf_counter()
-        n_in = getattr(getattr(self.completer, "config", None), "n_in", None)
-        partials = [p if n_in is None else resample(p, n_in, np.random.default_rng(0))
-                    for _, p, _ in changed]
-        names = [c[0] for c in changed]
-        k = self.uncertainty_samples if sample else 0
-        t1 = None
-        draws: list = [None] * len(changed)
-        spreads: list | None = None
-        if k and callable(getattr(self.completer, "complete_with_uncertainty", None)):
-            # One encoder pass; the draws through the coarse decoder only.
-            with self._seeded_torch():
-                outs, spreads = self.completer.complete_with_uncertainty(partials, names, k)
-        elif k and callable(getattr(self.completer, "complete_and_sample", None)):
-            # One encoder pass and one decoder batch for means and draws.
-            with self._seeded_torch():
-                outs, draws = self.completer.complete_and_sample(partials, names, k)
-        else:
-            if callable(getattr(self.completer, "complete_many", None)):
-                outs = self.completer.complete_many(partials, names)
-            else:
-                outs = [self.completer.complete(p, lv)
-                        for p, lv in zip(partials, names, strict=True)]
-            t1 = time.perf_counter()
-            if k and callable(getattr(self.completer, "sample", None)):
-                with self._seeded_torch():
-                    draws = [self.completer.sample(p, k, level=lv)
-                             for p, lv in zip(partials, names, strict=True)]
-        if spreads is None:
-            spreads = []
-            for out, d in zip(outs, draws, strict=True):
-                d = None if d is None else np.asarray(d)
-                spreads.append(np.linalg.norm(d.std(axis=0), axis=1)
-                               if d is not None and d.shape[1:] == np.shape(out)
-                               else np.zeros(len(out)))
-            if not sample:
-                for i, (name, _, _) in enumerate(changed):
-                    prev = self.levels_state.get(name)
-                    if prev is not None and len(prev["spread"]) == len(spreads[i]):
-                        spreads[i] = prev["spread"]
-        t1 = time.perf_counter() if t1 is None else t1
-        t2 = time.perf_counter()
-        for (name, partial, n_level), out, spread in zip(changed, outs, spreads, strict=True):
-            out = np.asarray(out, dtype=np.float64)
-            if out.ndim != 2 or out.shape[1] != 3 or not np.isfinite(out).all() or not len(out):
-                raise RuntimeError(f"the completer returned an invalid cloud for {name}: "
-                                   f"shape {out.shape}")
-            norm = Normalization.from_partial(partial)
-            m = level_metrics(out, self.patient.truth_m[name], norm, self.emd_points,
-                              truth_tree=self.patient.truth_tree[name], emd=False)
-            self.levels_state[name] = {
-                "n_points": int(n_level), "completion": out, "spread": spread,
-                "surface_version": self._surface_version,
-                "scale_per_m": float(norm.scale_per_m),
-                "metrics": {k: None if v is None else float(v) for k, v in m.items()},
-                "uncertainty_mm": float(spread.mean() * 1e3)}
-        for stage, dt in (("completion", t1 - t0), ("uncertainty", t2 - t1),
-                          ("metrics", time.perf_counter() - t2)):
-            self.timings[stage] += dt
-
-    @contextmanager
-    def _seeded_torch(self):
-        """Torch's global generator, which the completer draws from, seeded from the
-        episode's generator (so that equal seeds give equal observations) and restored
-        afterwards."""
-        import torch
-
-        with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(int(self.np_random.integers(2**31)))
-            yield
-
-    def _level_quality(self, name: str) -> float:
-        state = self.levels_state.get(name)
-        if state is None:
-            return 0.0
-        m = state["metrics"]
-        if self.reward_metric == "f1":
-            return float(m["f1"])
-        return float(math.exp(-m["cd_mm"] / self.cd_scale_mm))
-
-    def _total_quality(self) -> float:
-        return float(np.mean([self._level_quality(lv) for lv in LUMBAR]))
-
-    # ------------------------------------------------------------------ outputs
-    def _norm_xy(self, xy: np.ndarray) -> np.ndarray:
-        lo, hi = self.patient.region_m
-        return 2.0 * (np.asarray(xy) - lo) / (hi - lo) - 1.0
-
-    def _obs(self) -> dict[str, np.ndarray]:
-        lim = self.force_limit_n
-        counts = [self.levels_state[lv]["n_points"] / self.n_surface_points
-                  if lv in self.levels_state else 0.0 for lv in LUMBAR]
-        spread = [self.levels_state[lv]["uncertainty_mm"] / 5.0 if lv in self.levels_state
-                  else 1.0 for lv in LUMBAR]
-        f_mean, f_max, _ = (0.0 if not np.isfinite(v) else v for v in self.last_force)
-        vec = np.array([*self._norm_xy(self.xy), 1.0 if self.orientation == "sagittal" else -1.0,
-                        f_mean / lim, self.path_m / self.budget_m,
-                        (self.budget_m - self.path_m) / self.budget_m,
-                        self.steps / self.max_steps, *self._norm_xy(self.start_xy),
-                        *self._norm_xy(self.end_xy), *counts, *spread, f_max / lim])
-        vec = np.clip(np.nan_to_num(vec, nan=0.0, posinf=1.0, neginf=-1.0), -1.0, 1.0)
-        return {"maps": self.maps.observation(), "vector": vec.astype(np.float32)}
-
-    def _info(self, r_quality: float, r_path: float, step_path: float, frames: int) -> dict:
-        levels = {}
-        for lv in LUMBAR:
-            state = self.levels_state.get(lv)
-            if state is None:
-                levels[lv] = {"seen": False, "quality": 0.0, "n_points": 0,
-                              "uncertainty_mm": None,
-                              **dict.fromkeys(("cd", "emd", "f1", "cd_mm", "emd_mm", "f1_mm"))}
-            else:
-                levels[lv] = {"seen": True, "quality": self._level_quality(lv),
-                              "n_points": state["n_points"],
-                              "uncertainty_mm": state["uncertainty_mm"], **state["metrics"]}
-        finite = lambda v: float(v) if np.isfinite(v) else None
-        info = {
-            "levels": levels, "quality": float(self.quality),
-            "reward_quality": float(r_quality), "reward_path": float(r_path),
-            "path_m": float(self.path_m), "path_left_m": float(self.budget_m - self.path_m),
-            "path_budget_m": float(self.budget_m),
-            "scan_time_s": float(self.scan_time_s),
-            "step_path_m": float(step_path), "steps": int(self.steps),
-            "frames": int(self.frames), "frames_step": int(frames),
-            "force_mean_n": finite(self.last_force[0]), "force_max_n": finite(self.last_force[1]),
-            "force_min_n": finite(self.last_force[2]),
-            "episode_force_max_n": float(self.episode_force_max_n),
-            "end_reason": self.end_reason, "patient": self.patient.key,
-            "protocol": self.episode_protocol,
-            "probe_xy_m": [float(v) for v in self.xy], "orientation": self.orientation,
-        }
-        if self.timings_in_info:
-            info["timings_s"] = dict(self.timings)
-        return info
-
+    # ------------------------------------------------------------------ helpers
     def scripted_actions(self, protocol: str | None = None, stop: bool = True) -> np.ndarray:
         """(n, 5) actions that run ``protocol`` (default: the episode's) from the
-        episode's operator points (see :func:`trajectory_to_actions`)."""
-        from envs.world.protocols import make
-
+        episode's operator points (see :func:`envs.sweep.actions.trajectory_to_actions`)."""
         if self.patient is None:
             raise RuntimeError("call reset() before scripted_actions()")
         protocol = self.episode_protocol if protocol is None else protocol
         traj = make(protocol, [*self.start_xy, 0.0], [*self.end_xy, 0.0])
-        return trajectory_to_actions(traj, self.max_step_m, stop=stop)
+        return trajectory_to_actions(traj, self.config.max_step_m, stop=stop)
 
     # ------------------------------------------------------------------ render
     def render(self):
@@ -914,13 +558,39 @@ class LumbarSweepEnv(gym.Env):
             return None
         if self.patient is None:
             raise RuntimeError("call reset() before render()")
-        from envs.sweep.render import bmode_panel, scene_panel
-
-        left = bmode_panel(self, self.render_size)
-        right = scene_panel(self, self.render_size)
-        return np.concatenate([left, right], axis=1)
+        size = self.config.render_size
+        return np.concatenate([bmode_panel(self, size), scene_panel(self, size)], axis=1)
 
     def close(self) -> None:
         if self._renderer is not None:
-            self._renderer[1].close()
+            self._renderer.close()
             self._renderer = None
+
+
+def observation_dict(env: LumbarSweepEnv) -> dict[str, np.ndarray]:
+    """The env's observation: ``maps`` (4, H, W) uint8 and ``vector`` (22,) float32."""
+    return {"maps": env.maps.observation(), "vector": observation.vector(env)}
+
+
+def _make_config(config: SweepConfig | None, settings: dict) -> SweepConfig:
+    if config is not None:
+        if settings:
+            raise ValueError(f"pass the settings either as config= or as keywords, not both "
+                             f"(got config and {sorted(settings)})")
+        if not isinstance(config, SweepConfig):
+            raise ValueError(f"config must be an envs.sweep.config.SweepConfig, got "
+                             f"{type(config).__name__}")
+        return config
+    unknown = sorted(set(settings) - set(SweepConfig.field_names()))
+    if unknown:
+        raise ValueError(f"unknown LumbarSweepEnv argument(s) {unknown}; the settings are "
+                         f"{list(SweepConfig.field_names())}")
+    return SweepConfig(**settings)
+
+
+def _fan_pixels(probe: CurvilinearProbe) -> np.ndarray:
+    """(4, P) homogeneous (col, row, 0, 1) image pixels spread over the fan, whose
+    top-down footprint marks the coverage map."""
+    mask = np.asarray(probe.fan_mask, dtype=bool)
+    rows, cols = np.nonzero(mask[::8, ::8])
+    return np.stack([cols * 8.0, rows * 8.0, np.zeros(len(rows)), np.ones(len(rows))])

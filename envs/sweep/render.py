@@ -9,12 +9,17 @@ from __future__ import annotations
 
 import numpy as np
 
+from envs.pipeline import completed_points
 from envs.render.overlay import to_image
+from envs.render.scene import Camera, RobotScene
 
 #: Distance (m) from the image plane within which points are drawn on the B-mode.
 PLANE_TOLERANCE_M = 2e-3
 #: Completed points drawn as spheres in the 3D view.
 SCENE_POINTS = 600
+#: Opacity of the skin in the 3D view (the completed vertebrae lie under it).
+SKIN_ALPHA = 0.35
+_POINT = (0.0025, (0.95, 0.95, 0.8, 1.0))  # radius (m), RGBA of a completed point
 
 
 def _resize_nearest(img: np.ndarray, size: int) -> np.ndarray:
@@ -31,8 +36,8 @@ def bmode_panel(env, size: int) -> np.ndarray:
     rgb = np.repeat(img[..., None], 3, axis=2)
     if env.last_T_world_image is not None:
         layers = [(env.points_m, (230, 40, 40))]
-        if env.levels_state:
-            comp = np.concatenate([s["completion"] for s in env.levels_state.values()])
+        if env.estimate.levels:
+            comp = completed_points(env.estimate)[0]
             layers.insert(0, (comp, (40, 230, 80)))
         for pts, color in layers:
             if len(pts) == 0:
@@ -45,38 +50,29 @@ def bmode_panel(env, size: int) -> np.ndarray:
     return np.ascontiguousarray(_resize_nearest(rgb, size))
 
 
-def scene_panel(env, size: int) -> np.ndarray:
-    """(size, size, 3) uint8: the robot at its last posture over the back, in 3D."""
-    import mujoco
+def scene_camera(env) -> Camera:
+    """The 3D view's camera: over the table, level with the probe along the spine."""
+    return Camera(lookat=(0.0, float(env.xy[1]), 0.15), distance=0.8, azimuth=200.0,
+                  elevation=-25.0)
 
-    sim = env.patient.robot
-    model = sim.model
-    if env._renderer is None or env._renderer[0] is not model:
-        env.close()
-        env._renderer = (model, mujoco.Renderer(model, size, size), mujoco.MjData(model))
-    _, renderer, data = env._renderer
-    data.qpos[:7] = env.last_qpos
-    mujoco.mj_kinematics(model, data)
-    cam = mujoco.MjvCamera()
-    cam.lookat[:] = [0.0, float(env.xy[1]), 0.15]
-    cam.distance, cam.azimuth, cam.elevation = 0.8, 200.0, -25.0
-    # The completed vertebrae lie under the skin: draw the skin translucent (colour
-    # only, so the physics of the shared model is untouched).
-    skin = model.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD
-    alpha = model.geom_rgba[skin, 3].copy()
-    model.geom_rgba[skin, 3] = 0.35
-    try:
-        renderer.update_scene(data, cam)
-    finally:
-        model.geom_rgba[skin, 3] = alpha
-    scene = renderer.scene
-    if env.levels_state:
-        pts = np.concatenate([s["completion"] for s in env.levels_state.values()])
-        for p in pts[:: max(1, len(pts) // SCENE_POINTS)]:
-            if scene.ngeom >= scene.maxgeom:
-                break
-            mujoco.mjv_initGeom(scene.geoms[scene.ngeom], mujoco.mjtGeom.mjGEOM_SPHERE,
-                                np.array([0.0025, 0, 0]), p, np.eye(3).ravel(),
-                                np.array([0.95, 0.95, 0.8, 1.0], dtype=np.float32))
-            scene.ngeom += 1
-    return renderer.render().copy()
+
+def scene_panel(env, size: int) -> np.ndarray:
+    """(size, size, 3) uint8: the robot at its last posture over the back, in 3D.
+
+    The :class:`envs.render.scene.RobotScene` is kept in ``env._renderer`` (made again
+    when the patient's robot model changes); ``env.close()`` closes it."""
+    model = env.patient.robot.model
+    if env._renderer is None or env._renderer.model is not model:
+        if env._renderer is not None:
+            env._renderer.close()
+            env._renderer = None
+        env._renderer = RobotScene(model, size, size, scene_camera(env))
+    scene = env._renderer
+    scene.set_camera(scene_camera(env))
+    spheres = []
+    if env.estimate.levels:
+        pts = completed_points(env.estimate)[0]
+        spheres.append((pts[:: max(1, len(pts) // SCENE_POINTS)], *_POINT))
+    # The completed vertebrae lie under the skin: draw it translucent (colour only, so
+    # the physics of the shared model is untouched).
+    return scene.render(env.last_qpos, spheres=spheres, skin_alpha=SKIN_ALPHA)

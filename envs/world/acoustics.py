@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from envs.core import labels
+
+
 @dataclass(frozen=True)
 class Tissue:
     """Acoustic parameters of one tissue class.

@@ -1,7 +1,7 @@
 """Procedural lumbar spine (L1-L5, sacrum, optional T12) as watertight meshes.
 
-World frame (DESIGN.md), metres: x to the patient's left, y cranial, z posterior (up,
-the patient lies prone). The centre of the L3 body sits at x = y = 0.
+World frame (DESIGN.md), metres: x to the patient's right, y cranial, z posterior (up,
+the patient lies prone), right-handed. The centre of the L3 body sits at x = y = 0.
 
 Each vertebra is a signed distance field (:mod:`envs.world.vertebra_shape`) meshed by
 marching cubes on the world lattice of spacing ``spacing_m`` (nodes at integer
@@ -26,9 +26,17 @@ import numpy as np
 import trimesh
 from skimage.measure import marching_cubes
 
-from envs.world import sdf
+from envs.core.io import atomic_path
 from envs.core.labels import LUMBAR
-from envs.world.vertebra_shape import BLEND_MM, Joint, arch_geometry, sacrum_program, vertebra_program
+from envs.world import sdf
+from envs.world.spine_views import save_views
+from envs.world.vertebra_shape import (
+    BLEND_MM,
+    Joint,
+    arch_geometry,
+    sacrum_program,
+    vertebra_program,
+)
 
 
 @dataclass
@@ -41,14 +49,15 @@ class Spine:
         landmarks: name -> (3,) world metres. Per lumbar level ``Lk``:
             ``Lk/body_center``, ``Lk/spinous_tip`` (posterior tip of the spinous
             process), ``Lk/lamina_center`` (posterior midline of the lamina),
-            ``Lk/tp_left``, ``Lk/tp_right`` (transverse-process tips),
-            ``Lk/facet_left``, ``Lk/facet_right`` (inferior facet joint centres);
+            ``Lk/tp_right``, ``Lk/tp_left`` (transverse-process tips at world
+            +x / -x), ``Lk/facet_right``, ``Lk/facet_left`` (inferior facet joint
+            centres, +x / -x);
             sacrum: ``S/top`` (centre of the S1 endplate), ``S/crest`` (top of the
             median sacral crest).
         seed: the seed that made it (None for loaded spines).
         params: the sampled parameters (mm / degrees), for provenance; ``"frames"``
             holds per level the body frame as a 4x4 world transform (metres),
-            local x lateral (left), y along the body axis, z posterior.
+            local x lateral (right), y along the body axis, z posterior.
     """
 
     meshes: dict[str, trimesh.Trimesh]
@@ -128,10 +137,10 @@ def _sample_params(rng: np.random.Generator, with_t12: bool) -> dict[str, Any]:
         P["Ha"] = P["Hp"] + float(np.clip(WEDGE_MM[i] + rng.normal(0.0, 0.8), WEDGE_MM[i] - 2.0,
                                           WEDGE_MM[i] + 2.0))
         asym = rng.normal(0.0, [1.0, 0.5], size=(2,))
-        P["TP_l"] = P["TPS"] / 2.0 + asym[0]
-        P["TP_r"] = P["TPS"] / 2.0 - asym[0]
-        P["PW_l"] = P["PW"] + asym[1]
-        P["PW_r"] = P["PW"] - asym[1]
+        P["TP_l"] = P["TPS"] / 2.0 - asym[0]
+        P["TP_r"] = P["TPS"] / 2.0 + asym[0]
+        P["PW_l"] = P["PW"] - asym[1]
+        P["PW_r"] = P["PW"] + asym[1]
         P["Lp"] = float(np.clip(rng.normal(9.0, 0.8) * scale, 7.0, 11.0))
         P["lam_t"] = float(np.clip(rng.normal(6.0, 0.5), 5.0, 7.0))
         P["tp_back"] = float(rng.normal(12.0, 3.0))
@@ -236,13 +245,13 @@ def _joint(Ru, Cu, Pu, Rl, Cl, Pl, angle_deg: tuple[float, float], sacral: bool)
     u, _, vt = np.linalg.svd(Ravg)
     Ravg = u @ vt
     for s, ang in zip((1, -1), angle_deg, strict=True):
-        PWu = Pu["PW_l"] if s > 0 else Pu["PW_r"]
+        PWu = Pu["PW_r"] if s > 0 else Pu["PW_l"]
         up = np.array([s * (Pu["CW"] / 2.0 + 0.5 * PWu + 1.0), -Pu["Hp"] / 2.0 - 1.5,
                        Pu["D"] / 2.0 + Pu["Lp"] + 4.0])
         if sacral:
             lo = np.array([s * (Pl["CW"] / 2.0 + 4.0), Pl["H"] / 2.0 + 1.5, Pl["D"] / 2.0 + 12.0])
         else:
-            PWl = Pl["PW_l"] if s > 0 else Pl["PW_r"]
+            PWl = Pl["PW_r"] if s > 0 else Pl["PW_l"]
             lo = np.array([s * (Pl["CW"] / 2.0 + 0.5 * PWl + 2.0), Pl["Hp"] / 2.0 + 1.5,
                            Pl["D"] / 2.0 + Pl["Lp"] + 3.0])
         c = 0.5 * ((Cu + Ru @ up) + (Cl + Rl @ lo))
@@ -432,10 +441,11 @@ def sample_spine(seed: int, spacing_m: float = DEFAULT_SPACING_M, with_t12: bool
         landmarks[f"{n}/body_center"] = lv.C.copy()
         landmarks[f"{n}/spinous_tip"] = lv.to_world(lv.keys["sp_tip"])
         landmarks[f"{n}/lamina_center"] = lv.to_world(lv.keys["lamina_center"])
-        landmarks[f"{n}/tp_left"] = lv.to_world(lv.keys["tp"][1])
-        landmarks[f"{n}/tp_right"] = lv.to_world(lv.keys["tp"][-1])
-        landmarks[f"{n}/facet_left"] = lv.keys["facet"][1]
-        landmarks[f"{n}/facet_right"] = lv.keys["facet"][-1]
+        # side s = +1 is local (and world) +x: the patient's right
+        landmarks[f"{n}/tp_left"] = lv.to_world(lv.keys["tp"][-1])
+        landmarks[f"{n}/tp_right"] = lv.to_world(lv.keys["tp"][1])
+        landmarks[f"{n}/facet_left"] = lv.keys["facet"][-1]
+        landmarks[f"{n}/facet_right"] = lv.keys["facet"][1]
     frames = {}
     for lv in levels:
         T = np.eye(4)
@@ -452,8 +462,6 @@ def sample_spine(seed: int, spacing_m: float = DEFAULT_SPACING_M, with_t12: bool
 
 def write_meshes(spine: Spine, out_dir: Path | str, fmt: str = "ply") -> dict[str, Path]:
     """Write each level's mesh to ``out_dir/<level>.<fmt>`` (``ply`` or ``stl``, metres)."""
-    from envs.core.io import atomic_path
-
     if fmt not in ("ply", "stl"):
         raise ValueError(f"fmt must be 'ply' or 'stl', got {fmt!r}")
     out = {}
@@ -475,8 +483,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--t12", action="store_true", help="also build T12")
     p.add_argument("--no-meshes", action="store_true", help="write the PNG only")
     a = p.parse_args(argv)
-    from envs.world.spine_views import save_views
-
     spine = sample_spine(a.seed, spacing_m=a.spacing_mm * 1e-3, with_t12=a.t12)
     paths = {} if a.no_meshes else write_meshes(spine, a.out, a.format)
     png = save_views(spine, Path(a.out) / f"spine_seed{a.seed}.png")

@@ -4,7 +4,7 @@ MuJoCo collides a mesh geom as its convex hull, so the robot collides with this 
 map (as an ``hfield``) instead of the back-surface mesh. The same grid gives the robot's
 planner the skin height and normal under any x-y point.
 
-World frame (DESIGN.md): x to the patient's left, y cranial, z up out of the back.
+World frame (DESIGN.md): x to the patient's right, y cranial, z up out of the back.
 Grid node ``[r, c]`` (row along y, column along x) sits at
 ``(x0_m + c * spacing_m, y0_m + r * spacing_m)``.
 """
@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt, gaussian_filter
+
+from envs.world.phantom import Phantom
 
 
 @dataclass(frozen=True)
@@ -189,8 +191,6 @@ def synthetic_phantom(kind: str = "patient"):
 
     The label volume is a placeholder of air; use it to exercise the robot alone.
     """
-    from envs.world.phantom import Phantom
-
     mesh = grid_surface_mesh(lambda x, y: synthetic_back_height(x, y, kind))
     return Phantom(np.zeros((2, 2, 2), np.uint8), 0.1, np.zeros(3), back_surface=mesh,
                    kind=kind, meta={"source": f"synthetic_back_height({kind!r})"})

@@ -51,6 +51,8 @@ CONTACT_RADIUS_M = 0.006
 def tip_springref_m(tissue_stiffness_n_m: float) -> float:
     """Rest position (m) of the face's slide: its weight's deflection, probe down."""
     return -9.81 * TIP_MASS_KG / tissue_stiffness_n_m
+
+
 #: Default calibration: the probe origin (centre of the face) 0.16 m along the flange z,
 #: probe x opposite the flange x, so that a transverse probe over the table needs joint 7
 #: near zero rather than at its +-175 deg limit.
@@ -168,14 +170,24 @@ def iiwa_probe_xml(
         The MJCF as a string; the height-field elevations are filled in afterwards
         through ``model.hfield_data``.
     """
-    q_base = _quat_wxyz(T_world_base[:3, :3])
     chain = _probe_xml(T_ee_probe, T_ee_probe @ calibration_error, tissue_stiffness_n_m,
                        tissue_damping_ns_m)
     chain = f'<site name="flange" pos="0 0 {_FLANGE_Z}" size="0.005"/>' + chain
     for i in reversed(range(7)):
         chain = _link_xml(i, chain)
+    contact = (friction, contact_solref, contact_solimp)
+    return (_head_xml(timestep_s, hfield_shape, hfield_size, contact)
+            + _worldbody_xml(T_world_base, chain, hfield_pos, contact, table_extent_m)
+            + _actuators_and_sensors_xml())
+
+
+def _head_xml(timestep_s: float, hfield_shape: tuple[int, int],
+              hfield_size: tuple[float, float, float, float], contact: tuple) -> str:
+    """The scene's opening: compiler, physics step (s), visuals, assets (the height field
+    asset, ``hfield_shape`` rows x columns, ``hfield_size`` in m) and the geom defaults,
+    the probe face's with ``contact`` = (friction, solref, solimp)."""
     nrow, ncol = hfield_shape
-    base_z = float(T_world_base[2, 3])
+    friction, contact_solref, contact_solimp = contact
     return f"""<mujoco model="iiwa14_probe">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="{timestep_s}" integrator="implicitfast" gravity="0 0 -9.81"/>
@@ -197,7 +209,18 @@ def iiwa_probe_xml(
             solref="{_fmt(contact_solref)}" solimp="{_fmt(contact_solimp)}" group="1"/>
     </default>
   </default>
-  <worldbody>
+"""
+
+
+def _worldbody_xml(T_world_base: np.ndarray, chain: str, hfield_pos: np.ndarray,
+                   contact: tuple, table_extent_m: tuple[float, float]) -> str:
+    """Light, floor, table, the back's height field at ``hfield_pos`` (world m, with
+    ``contact`` = (friction, solref, solimp)), and the pedestal with the arm ``chain`` on
+    the base at ``T_world_base`` (m)."""
+    friction, contact_solref, contact_solimp = contact
+    q_base = _quat_wxyz(T_world_base[:3, :3])
+    base_z = float(T_world_base[2, 3])
+    return f"""  <worldbody>
     <light pos="0 -1 2.5" dir="0 0.4 -1" directional="true"/>
     <geom name="floor" type="plane" size="3 3 0.1" pos="0 0 -0.75" material="floor"
           contype="0" conaffinity="0"/>
@@ -215,7 +238,13 @@ def iiwa_probe_xml(
       {chain}
     </body>
   </worldbody>
-  <actuator>
+"""
+
+
+def _actuators_and_sensors_xml() -> str:
+    """The joint torque motors (``ctrlrange`` at the torque limits, N m), the flange F/T
+    sensor, and the scene's closing tag."""
+    return f"""  <actuator>
     {"".join(f'<motor name="m{i + 1}" joint="j{i + 1}" ctrlrange="{-t} {t}"/>'
              for i, t in enumerate(TORQUE_LIMITS_NM))}
   </actuator>

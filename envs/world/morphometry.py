@@ -21,6 +21,7 @@ import numpy as np
 import trimesh
 
 from envs.core.labels import LUMBAR
+from envs.world.soft_tissue import estimate_frames
 
 MEASURES = ("body_width", "body_depth", "body_height", "interpedicular", "canal_depth",
             "tp_span", "sp_length")
@@ -95,10 +96,10 @@ def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[st
     hh = _first_hits(mesh, fr.pts([[0, 0, zp]] * 2), fr.dirs([[0, 1, 0], [0, -1, 0]])) * 1e3
     ys = np.arange(-12.0, 14.01, 1.0)
     zc = z_post + 4.0
-    left = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc)], [1, 0, 0])
-    right = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc)], [-1, 0, 0])
-    ipw = left + right
-    ipw[(left > 25) | (right > 25)] = np.nan
+    right = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc)], [1, 0, 0])
+    left = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc)], [-1, 0, 0])
+    ipw = right + left
+    ipw[(right > 25) | (left > 25)] = np.nan
     zc2 = z_post + 0.5
     back = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc2)], [0, 0, 1])
     back[back > 35] = np.nan
@@ -126,8 +127,6 @@ def measure_spine(spine) -> dict[str, dict[str, float]]:
     """Morphometry (mm) of every lumbar level of ``spine``: level -> measure -> value."""
     frames = spine.params.get("frames")
     if frames is None:
-        from envs.world.soft_tissue import estimate_frames
-
         est = estimate_frames(spine.meshes)
         frames = {}
         for n, f in est.items():

@@ -1,10 +1,13 @@
 """VerSe-style label NIfTI: read vertebra masks into meshes, write phantom labels.
 
-NIfTI world coordinates are RAS millimetres (+x to the subject's right,
-anterior, superior). This project's world is x = patient's left, y cranial,
-z posterior, metres: ``world = M @ ras / 1000`` with ``M`` below. The map is a
-reflection (det -1) because the project's world, read anatomically, is left-handed;
-meshes are re-oriented outward after the map.
+NIfTI world coordinates are RAS millimetres (+x to the subject's right, anterior,
+superior). This project's world (DESIGN.md) is right-handed, metres: x to the
+patient's right, y cranial, z posterior (up, the patient lies prone), so
+``world = M_WORLD_RAS @ ras / 1000`` with the proper rotation ``M_WORLD_RAS``
+(det +1, a quarter turn about R): no side is mirrored. Marching-cubes faces are
+oriented in voxel space; a voxel grid stored in a left-handed order (affine det < 0,
+e.g. LAS) turns them inside out, and :func:`envs.world.anatomy.clean_mesh` orients
+every mesh outward.
 """
 
 from __future__ import annotations
@@ -15,8 +18,11 @@ from pathlib import Path
 import numpy as np
 
 from envs.core import labels as L
-#: RAS (mm) -> world axes: x = -R (left), y = S (cranial), z = -A (posterior)
-M_WORLD_RAS = np.array([[-1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+from envs.core.io import atomic_path
+from envs.world.anatomy import Spine, clean_mesh
+
+#: RAS (mm) -> world axes: x = R (right), y = S (cranial), z = -A (posterior); det +1
+M_WORLD_RAS = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
 KEPT = ("L1", "L2", "L3", "L4", "L5", "S")
 
 
@@ -57,7 +63,8 @@ def spine_from_nifti(path, smooth_vox: float = 0.5):
     """:class:`envs.world.anatomy.Spine` of L1-L5 and the sacrum of a VerSe label NIfTI.
 
     Each kept level is meshed by marching cubes on its (lightly smoothed) mask in
-    voxel space and mapped to world metres through the affine.
+    voxel space and mapped to world metres through the affine and
+    :data:`M_WORLD_RAS` (the patient's right at world +x), outward facing.
 
     Raises:
         ValueError: see :func:`read_label_volume`; also when no L1-L5 label is present
@@ -66,11 +73,7 @@ def spine_from_nifti(path, smooth_vox: float = 0.5):
     from scipy import ndimage
     from skimage.measure import marching_cubes
 
-    from envs.world.anatomy import Spine, clean_mesh
-
     data, affine = read_label_volume(path)
-    from scipy import ndimage as ndi
-
     if data.max() < 2**20:
         found = [int(v) for v in np.flatnonzero(np.bincount(data.ravel()))]
     else:
@@ -83,7 +86,7 @@ def spine_from_nifti(path, smooth_vox: float = 0.5):
     A = M_WORLD_RAS @ affine[:3, :3] * 1e-3
     b = M_WORLD_RAS @ affine[:3, 3] * 1e-3
     meshes = {}
-    boxes = ndi.find_objects(np.where(data <= max(L.VERSE_LEVELS), data, 0).astype(np.uint8))
+    boxes = ndimage.find_objects(np.where(data <= max(L.VERSE_LEVELS), data, 0).astype(np.uint8))
     for name in KEPT:
         lab = L.LEVEL_LABELS[name]
         if lab not in found:
@@ -106,12 +109,13 @@ def spine_from_nifti(path, smooth_vox: float = 0.5):
 def write_label_nifti(path, labels: np.ndarray, origin_m, spacing_m: float) -> Path:
     """Write a world-aligned uint8 label volume as NIfTI (RAS mm affine).
 
-    ``origin_m``: world position of voxel (0, 0, 0); ``spacing_m``: isotropic voxel
-    size. ``.nii`` or ``.nii.gz`` by the file name; written through a temporary file.
+    ``origin_m``: world position (metres) of voxel (0, 0, 0); ``spacing_m``: isotropic
+    voxel size (metres). Voxel axes i, j, k run along world x, y, z, i.e. R, S and
+    posterior (the inverse of :data:`M_WORLD_RAS`, det +1), so
+    :func:`spine_from_nifti` reads the same world coordinates back. ``.nii`` or
+    ``.nii.gz`` by the file name; written through a temporary file.
     """
     import nibabel as nib
-
-    from envs.core.io import atomic_path
 
     path = Path(path)
     if not (path.name.endswith(".nii") or path.name.endswith(".nii.gz")):

@@ -7,7 +7,7 @@ k-d tree of bone surface samples (the oracle's vertebra levels) and the scan reg
 Building one takes seconds, so built patients are kept in an in-process cache shared
 by every source and environment of the process (least recently used first out).
 
-World frame (DESIGN.md), metres: x to the patient's left, y cranial, z up; the centre
+World frame (DESIGN.md), metres: x to the patient's right, y cranial, z up; the centre
 of the L3 body at x = y = 0.
 """
 
@@ -22,7 +22,10 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial import cKDTree
 
+from envs.core.geometry import sample_complete
 from envs.core.labels import LUMBAR
+from envs.world.level_truth import LevelOracle
+from envs.world.robot import RobotSim
 
 #: Built patients kept per process (each holds a label volume and a MuJoCo model).
 CACHE_SIZE = 8
@@ -52,8 +55,7 @@ class Patient:
         truth_m: lumbar level name -> (TRUTH_POINTS, 3) world points of its complete
             surface (evenly spread).
         region_m: (2, 2) [[xmin, ymin], [xmax, ymax]] world x-y (m) of the scan region.
-        bone_tree: k-d tree over bone surface samples (world metres) of every mesh.
-        bone_level: (S,) int64 level of each sample, 1..5 for L1..L5, 0 otherwise.
+        levels: the true level of any world point (the oracle's levels).
         truth_tree: lumbar level name -> k-d tree of ``truth_m[level]``.
     """
 
@@ -62,8 +64,7 @@ class Patient:
     robot: object
     truth_m: dict[str, np.ndarray]
     region_m: np.ndarray
-    bone_tree: cKDTree
-    bone_level: np.ndarray
+    levels: LevelOracle
     truth_tree: dict[str, cKDTree]
 
     @property
@@ -73,11 +74,7 @@ class Patient:
     def nearest_levels(self, points_m: np.ndarray, max_dist_m: float = 0.004) -> np.ndarray:
         """(N,) int64 level (1..5 = L1..L5, 0 other) of the nearest bone surface sample of
         each (N, 3) world point; 0 beyond ``max_dist_m``."""
-        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-        if len(pts) == 0:
-            return np.zeros(0, dtype=np.int64)
-        dist, idx = self.bone_tree.query(pts)
-        return np.where(dist <= max_dist_m, self.bone_level[idx], 0).astype(np.int64)
+        return self.levels.predict(points_m, max_dist_m)
 
 
 def _lumbar_center(spine) -> np.ndarray:
@@ -98,11 +95,6 @@ def build_patient(phantom, key: str, half_x_m: float = REGION_HALF_X_M,
     Raises:
         ValueError: no spine, no back surface, no lumbar mesh, or an empty region.
     """
-    import trimesh
-
-    from completion.partial import sample_complete
-    from envs.world.robot import RobotSim
-
     spine = getattr(phantom, "spine", None)
     if spine is None:
         raise ValueError("the phantom has no spine: the environment needs the true vertebrae")
@@ -113,11 +105,6 @@ def build_patient(phantom, key: str, half_x_m: float = REGION_HALF_X_M,
         raise ValueError(f"the spine has no lumbar level (levels: {sorted(spine.meshes)})")
     robot = RobotSim(phantom, **robot_kwargs)
     truth = {lv: sample_complete(spine.meshes[lv], TRUTH_POINTS, seed=0) for lv in lumbar}
-    samples, levels = [], []
-    for name, mesh in spine.meshes.items():
-        pts, _ = trimesh.sample.sample_surface(mesh, LEVEL_SAMPLES, seed=0)
-        samples.append(pts)
-        levels.append(np.full(len(pts), LUMBAR.index(name) + 1 if name in LUMBAR else 0))
     c = _lumbar_center(spine)[:2]
     lo_hm, hi_hm = robot.heightmap.bounds_xy
     lo = np.maximum(c - [half_x_m, half_y_m], lo_hm + EDGE_MARGIN_M)
@@ -126,8 +113,8 @@ def build_patient(phantom, key: str, half_x_m: float = REGION_HALF_X_M,
         raise ValueError(f"the scan region of {key} is too small: x {lo[0]:.3f}..{hi[0]:.3f}, "
                          f"y {lo[1]:.3f}..{hi[1]:.3f} m")
     return Patient(key=key, phantom=phantom, robot=robot, truth_m=truth,
-                   region_m=np.stack([lo, hi]), bone_tree=cKDTree(np.concatenate(samples)),
-                   bone_level=np.concatenate(levels).astype(np.int64),
+                   region_m=np.stack([lo, hi]),
+                   levels=LevelOracle(spine.meshes, LEVEL_SAMPLES),
                    truth_tree={lv: cKDTree(p) for lv, p in truth.items()})
 
 
@@ -135,8 +122,9 @@ def landmarks_from_meshes(meshes: dict) -> dict[str, np.ndarray]:
     """Approximate operator landmarks of a spine known only by its meshes.
 
     Per lumbar level: ``spinous_tip`` = the most posterior vertex within 1 cm of the
-    level's midline, ``tp_left`` / ``tp_right`` = the vertices farthest to each side,
-    ``body_center`` = the mesh centroid; ``S/crest`` = the most posterior sacrum vertex.
+    level's midline, ``tp_right`` / ``tp_left`` = the vertices of largest / smallest
+    world x (x points to the patient's right), ``body_center`` = the mesh centroid;
+    ``S/crest`` = the most posterior sacrum vertex.
     """
     out: dict[str, np.ndarray] = {}
     for name, mesh in meshes.items():
@@ -150,8 +138,8 @@ def landmarks_from_meshes(meshes: dict) -> dict[str, np.ndarray]:
         mid = v[np.abs(v[:, 0] - cx) < 0.01]
         out[f"{name}/spinous_tip"] = (mid if len(mid) else v)[np.argmax((mid if len(mid)
                                                                           else v)[:, 2])]
-        out[f"{name}/tp_left"] = v[np.argmax(v[:, 0])]
-        out[f"{name}/tp_right"] = v[np.argmin(v[:, 0])]
+        out[f"{name}/tp_right"] = v[np.argmax(v[:, 0])]
+        out[f"{name}/tp_left"] = v[np.argmin(v[:, 0])]
         out[f"{name}/body_center"] = np.asarray(mesh.centroid, dtype=np.float64)
     return out
 

@@ -1,8 +1,8 @@
 """Phantom: a label volume of the back (world frame, metres) plus the skin surface.
 
-World frame (DESIGN.md): patient prone on a table, x to the patient's left, y cranial,
-z up out of the back. The volume is axis-aligned with the world and isotropic:
-voxel ``labels[i, j, k]`` has its centre at ``origin_m + spacing_m * (i, j, k)``.
+World frame (DESIGN.md), right-handed: patient prone on a table, x to the patient's
+right, y cranial, z up out of the back. The volume is axis-aligned with the world and
+isotropic: voxel ``labels[i, j, k]`` has its centre at ``origin_m + spacing_m * (i, j, k)``.
 Labels are those of :mod:`envs.core.labels`:
 
 ====  ==========  =====================================================
@@ -27,14 +27,15 @@ NIfTI); writers :meth:`Phantom.to_nifti` and :meth:`Phantom.write_meshes`.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+import trimesh
 
-if TYPE_CHECKING:  # pragma: no cover
-    import trimesh
-
-    from envs.world.anatomy import Spine
+from envs.core.labels import BONE_LABELS
+from envs.world.anatomy import Spine, write_meshes
+from envs.world.nifti_io import spine_from_nifti, write_label_nifti
+from envs.world.phantom_build import build_phantom, spine_from_meshes
 
 
 @dataclass
@@ -132,8 +133,6 @@ class Phantom:
             y from above the top level to 4 cm below the sacrum top, z from below
             the bodies to above the skin); above the skin / gel top is AIR.
         """
-        from envs.world.phantom_build import build_phantom
-
         return build_phantom(cls, spine, kind, spacing_m, seed, half_width_m)
 
     @classmethod
@@ -145,8 +144,6 @@ class Phantom:
         watertight. Soft tissue as in :meth:`from_spine` (no ligaments: there are no
         landmarks; discs from estimated body frames).
         """
-        from envs.world.phantom_build import spine_from_meshes
-
         return cls.from_spine(spine_from_meshes(meshes), kind=kind, spacing_m=spacing_m,
                               seed=seed)
 
@@ -156,8 +153,9 @@ class Phantom:
         """Phantom from a VerSe-style vertebra label NIfTI (19 T12, 20-24 L1-L5, 25 L6,
         26 sacrum; other labels ignored).
 
-        The affine decides the world frame: NIfTI world is RAS millimetres, mapped to
-        this project's world (x = patient's left, y cranial, z posterior). L1-L5 and
+        The affine decides the world frame: NIfTI world is RAS millimetres, rotated
+        (never mirrored) into this project's world (x = R, the patient's right;
+        y = S, cranial; z = -A, posterior; see :mod:`envs.world.nifti_io`). L1-L5 and
         the sacrum are meshed (marching cubes) and soft tissue is built around them as
         for a sampled spine (``tissue``: ``"patient"`` or ``"phantom"``); the result
         has ``kind="nifti"``.
@@ -166,8 +164,6 @@ class Phantom:
             ValueError: not a 3-D volume, non-integer labels, or no lumbar label
                 (the message lists the labels found).
         """
-        from envs.world.nifti_io import spine_from_nifti
-
         spine = spine_from_nifti(path)
         ph = cls.from_spine(spine, kind=tissue, spacing_m=spacing_m, seed=seed)
         ph.kind = "nifti"
@@ -177,22 +173,17 @@ class Phantom:
 
     # ------------------------------------------------------------------ writers
     def to_nifti(self, path, bones_only: bool = False) -> None:
-        """Write the labels as a uint8 NIfTI with a RAS-millimetre affine.
+        """Write the labels as a uint8 NIfTI with a RAS-millimetre affine (voxel axes
+        along R, S and posterior: world x, y, z).
 
         ``bones_only`` keeps only the vertebra labels (a VerSe-style mask)."""
-        from envs.world.nifti_io import write_label_nifti
-
         labels = self.labels
         if bones_only:
-            from envs.core.labels import BONE_LABELS
-
             labels = np.where(np.isin(labels, list(BONE_LABELS)), labels, 0).astype(np.uint8)
         write_label_nifti(path, labels, self.origin_m, self.spacing_m)
 
     def write_meshes(self, out_dir, fmt: str = "ply") -> dict:
         """Write the spine's per-level meshes (``<level>.ply`` / ``.stl``, metres)."""
-        from envs.world.anatomy import write_meshes
-
         if self.spine is None:
             raise ValueError("this phantom has no spine meshes to write")
         return write_meshes(self.spine, out_dir, fmt)

@@ -10,8 +10,10 @@ from pathlib import Path
 
 import numpy as np
 import trimesh
+from scipy.interpolate import RegularGridInterpolator
 
 from envs.core import labels as L
+from envs.world.anatomy import Spine
 from envs.world.soft_tissue import (
     add_canal,
     add_discs,
@@ -31,8 +33,6 @@ SURFACE_GRID_M = 2e-3  #: node spacing of the back-surface height field
 
 def spine_from_meshes(meshes: dict):
     """A :class:`envs.world.anatomy.Spine` (no landmarks) from ``{level: trimesh or path}``."""
-    from envs.world.anatomy import Spine
-
     if not isinstance(meshes, dict) or not meshes:
         raise ValueError(f"meshes must be a non-empty dict level -> mesh, got {type(meshes)}")
     known = set(L.LEVEL_LABELS)
@@ -86,6 +86,43 @@ def _crop(spine, spacing: float, half_width: float) -> tuple[np.ndarray, np.ndar
 
 
 def build_phantom(cls, spine, kind: str, spacing_m: float, seed, half_width_m: float):
+    """The :class:`envs.world.phantom.Phantom` (``cls``) of ``spine``; arguments and
+    result as in :meth:`envs.world.phantom.Phantom.from_spine` (world frame, metres)."""
+    seed = _checked_seed(spine, kind, spacing_m, seed, half_width_m)
+    h = float(spacing_m)
+    rng = np.random.default_rng([0 if seed is None else int(seed), 7])
+    draw = _tissue_draw(rng)
+    lo, hi = _crop(spine, h, half_width_m)
+    # room above the highest bone for the tissue / gel (trimmed once the top is known)
+    hi[2] += 0.09
+    shape = tuple(int(v) for v in np.rint((hi - lo) / h).astype(int) + 1)
+    labels, odd_total = _bone_labels(spine, lo, h, shape)
+    frames = frames_from_params(spine.params) if "frames" in spine.params else \
+        estimate_frames(spine.meshes)
+    # the gel top / skin from the midline bone envelope
+    env = midline_envelope(labels >= min(L.BONE_LABELS), lo, h)
+    xs = lo[0] + h * np.arange(shape[0])
+    ys = lo[1] + h * np.arange(shape[1])
+    meta = {"seed": seed, "spacing_m": h, "tissue": draw, "odd_columns": odd_total}
+    top = _surface_top(spine, kind, draw, env, xs, ys)
+    # trim the volume 1 cm above the highest surface point
+    nz = min(shape[2], int(np.ceil((top.max() + 10e-3 - lo[2]) / h)) + 1)
+    labels = np.ascontiguousarray(labels[:, :, :nz])
+    _fill_soft_tissue(labels, spine, kind, draw, frames, top, lo, h)
+    meta["skin_to_lamina_m"] = {}
+    grid = _surface_grid(xs, ys, top, lo, h, labels.shape)
+    surface = heightfield_mesh(grid["x"], grid["y"], grid["z"])
+    ph = cls(labels=labels, spacing_m=h, origin_m=lo, back_surface=surface, spine=spine,
+             kind=kind, meta=meta, surface_grid=grid)
+    for lev in L.LUMBAR:
+        if f"{lev}/lamina_center" in spine.landmarks:
+            meta["skin_to_lamina_m"][lev] = ph.skin_to_lamina_m(lev)
+    return ph
+
+
+def _checked_seed(spine, kind: str, spacing_m: float, seed, half_width_m: float):
+    """The soft-tissue seed (``spine.seed`` when ``seed`` is None; may stay None) after
+    checking the arguments of :func:`build_phantom` (metres); ValueError when bad."""
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     if not (np.isfinite(spacing_m) and 0.2e-3 <= spacing_m <= 2e-3):
@@ -94,17 +131,19 @@ def build_phantom(cls, spine, kind: str, spacing_m: float, seed, half_width_m: f
         raise ValueError(f"half_width_m must be in [0.05, 0.3] metres, got {half_width_m}")
     if not getattr(spine, "meshes", None):
         raise ValueError("spine has no meshes")
-    h = float(spacing_m)
     seed = spine.seed if seed is None else seed
     if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))
                              or seed < 0):
         raise ValueError(f"seed must be a non-negative integer or None, got {seed!r}")
-    rng = np.random.default_rng([0 if seed is None else int(seed), 7])
-    draw = _tissue_draw(rng)
-    lo, hi = _crop(spine, h, half_width_m)
-    # room above the highest bone for the tissue / gel (trimmed once the top is known)
-    hi[2] += 0.09
-    shape = tuple(int(v) for v in np.rint((hi - lo) / h).astype(int) + 1)
+    return seed
+
+
+def _bone_labels(spine, lo: np.ndarray, h: float, shape: tuple[int, int, int]
+                 ) -> tuple[np.ndarray, int]:
+    """(labels, odd columns): a uint8 volume of ``shape`` (voxel (0, 0, 0) centred at
+    world ``lo``, spacing ``h`` metres) holding each level's voxelized mesh under its
+    VerSe label (the first level in T12..S order keeps a shared voxel), and the count
+    of voxel columns the voxelizer found odd."""
     labels = np.zeros(shape, dtype=np.uint8)
     odd_total = 0
     order = [n for n in ("T12", *L.LUMBAR, "L6", "S") if n in spine.meshes]
@@ -119,59 +158,62 @@ def build_phantom(cls, spine, kind: str, spacing_m: float, seed, half_width_m: f
         view = labels[b0[0]:b1[0], b0[1]:b1[1], b0[2]:b1[2]]
         free = sub & (view == 0)
         view[free] = L.LEVEL_LABELS[name]
-    frames = frames_from_params(spine.params) if "frames" in spine.params else \
-        estimate_frames(spine.meshes)
-    # the gel top / skin from the midline bone envelope
-    env = midline_envelope(labels >= min(L.BONE_LABELS), lo, h)
-    xs = lo[0] + h * np.arange(shape[0])
-    ys = lo[1] + h * np.arange(shape[1])
-    meta = {"seed": seed, "spacing_m": h, "tissue": draw, "odd_columns": odd_total}
-    if kind == "patient":
-        # thickness over the spinous tips so that the skin-to-lamina depth at L3 is the
-        # drawn one (with landmarks), else the drawn soft tissue over the tips
-        over_tip = draw["skin_m"] + draw["fat_m"] + draw["tip_muscle_m"]
-        lam = spine.landmarks.get("L3/lamina_center")
-        if lam is not None:
-            env_l3 = float(np.interp(lam[1], ys, env))
-            over_tip = draw["skin_to_lamina_m"] - (env_l3 - lam[2])
-            min_over = draw["skin_m"] + 5e-3 + 2e-3
-            if over_tip < min_over:
-                over_tip = min_over
-            fat = over_tip - draw["skin_m"] - draw["tip_muscle_m"]
-            draw["fat_m"] = float(np.clip(fat, 5e-3, 30e-3))
-        top = env[None, :] + over_tip + back_profile(xs, draw["groove_m"], draw["drop_m"])[:, None]
-    else:
-        top = np.full((shape[0], shape[1]), env.max() + draw["gel_above_m"])
-    # trim the volume 1 cm above the highest surface point
-    nz = min(shape[2], int(np.ceil((top.max() + 10e-3 - lo[2]) / h)) + 1)
-    labels = np.ascontiguousarray(labels[:, :, :nz])
-    shape = labels.shape
+    return labels, odd_total
+
+
+def _surface_top(spine, kind: str, draw: dict, env: np.ndarray, xs: np.ndarray,
+                 ys: np.ndarray) -> np.ndarray:
+    """(nx, ny) world z (metres) of the back surface over the voxel columns at ``xs``,
+    ``ys``: for ``"patient"`` the midline bone envelope ``env`` (ny,) plus the soft
+    tissue over the spinous tips and the back's profile across x (sets
+    ``draw["fat_m"]`` when the L3 lamina landmark fixes the skin-to-lamina depth); for
+    ``"phantom"`` a flat gel top ``draw["gel_above_m"]`` above the highest bone."""
+    if kind != "patient":
+        return np.full((len(xs), len(ys)), env.max() + draw["gel_above_m"])
+    # thickness over the spinous tips so that the skin-to-lamina depth at L3 is the
+    # drawn one (with landmarks), else the drawn soft tissue over the tips
+    over_tip = draw["skin_m"] + draw["fat_m"] + draw["tip_muscle_m"]
+    lam = spine.landmarks.get("L3/lamina_center")
+    if lam is not None:
+        env_l3 = float(np.interp(lam[1], ys, env))
+        over_tip = draw["skin_to_lamina_m"] - (env_l3 - lam[2])
+        min_over = draw["skin_m"] + 5e-3 + 2e-3
+        if over_tip < min_over:
+            over_tip = min_over
+        fat = over_tip - draw["skin_m"] - draw["tip_muscle_m"]
+        draw["fat_m"] = float(np.clip(fat, 5e-3, 30e-3))
+    return env[None, :] + over_tip + back_profile(xs, draw["groove_m"], draw["drop_m"])[:, None]
+
+
+def _fill_soft_tissue(labels: np.ndarray, spine, kind: str, draw: dict, frames: dict,
+                      top: np.ndarray, lo: np.ndarray, h: float) -> None:
+    """Fill ``labels`` (voxel (0, 0, 0) at world ``lo``, spacing ``h`` metres) in place
+    below the surface ``top`` (nx, ny) world z: discs, canal, ligaments (with
+    landmarks), skin, fat and muscle for ``"patient"``; gel for ``"phantom"``."""
     k_top = np.floor((top - lo[2]) / h).astype(np.int64)  # last voxel below the surface
-    if kind == "patient":
-        add_discs(labels, frames, lo, h, L.DISC)
-        add_canal(labels, frames, canal_nodes(frames, spine.params), lo, h, L.CANAL)
-        if spine.landmarks:
-            add_ligaments(labels, spine.landmarks, lo, h, L.LIGAMENT)
-        k_skin = np.floor((top - draw["skin_m"] - lo[2]) / h).astype(np.int64)
-        k_fat = np.floor((top - draw["skin_m"] - draw["fat_m"] - lo[2]) / h).astype(np.int64)
-        fill_columns(labels, k_top, k_skin, k_fat, L.MUSCLE, 0)
-    else:
+    if kind != "patient":
         fill_columns(labels, k_top, k_top, k_top, L.GEL, L.GEL)
-    meta["skin_to_lamina_m"] = {}
+        return
+    add_discs(labels, frames, lo, h, L.DISC)
+    add_canal(labels, frames, canal_nodes(frames, spine.params), lo, h, L.CANAL)
+    if spine.landmarks:
+        add_ligaments(labels, spine.landmarks, lo, h, L.LIGAMENT)
+    k_skin = np.floor((top - draw["skin_m"] - lo[2]) / h).astype(np.int64)
+    k_fat = np.floor((top - draw["skin_m"] - draw["fat_m"] - lo[2]) / h).astype(np.int64)
+    fill_columns(labels, k_top, k_skin, k_fat, L.MUSCLE, 0)
+
+
+def _surface_grid(xs: np.ndarray, ys: np.ndarray, top: np.ndarray, lo: np.ndarray, h: float,
+                  shape: tuple[int, int, int]) -> dict[str, np.ndarray]:
+    """The back surface ``top`` (world z over the voxel columns ``xs`` x ``ys``)
+    resampled as a height field of node spacing :data:`SURFACE_GRID_M` over the
+    volume: ``{"x": (gx,), "y": (gy,), "z": (gx, gy)}`` metres."""
     grid_x = np.arange(lo[0], lo[0] + h * (shape[0] - 1) + 1e-9, SURFACE_GRID_M)
     grid_y = np.arange(lo[1], lo[1] + h * (shape[1] - 1) + 1e-9, SURFACE_GRID_M)
-    from scipy.interpolate import RegularGridInterpolator
-
     f = RegularGridInterpolator((xs, ys), top, bounds_error=False, fill_value=None)
     gx, gy = np.meshgrid(grid_x, grid_y, indexing="ij")
     gz = f(np.c_[gx.ravel(), gy.ravel()]).reshape(gx.shape)
-    surface = heightfield_mesh(grid_x, grid_y, gz)
-    ph = cls(labels=labels, spacing_m=h, origin_m=lo, back_surface=surface, spine=spine,
-             kind=kind, meta=meta, surface_grid={"x": grid_x, "y": grid_y, "z": gz})
-    for lev in L.LUMBAR:
-        if f"{lev}/lamina_center" in spine.landmarks:
-            meta["skin_to_lamina_m"][lev] = ph.skin_to_lamina_m(lev)
-    return ph
+    return {"x": grid_x, "y": grid_y, "z": gz}
 
 
 def heightfield_mesh(xs: np.ndarray, ys: np.ndarray, z: np.ndarray) -> trimesh.Trimesh:

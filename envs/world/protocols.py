@@ -1,6 +1,6 @@
 """The paper's scan protocols (Linear, U-shape, Zig-Zag) from two operator-set points.
 
-World frame (DESIGN.md), metres: x to the patient's left, y cranial, z up. Each protocol
+World frame (DESIGN.md), metres: x to the patient's right, y cranial, z up. Each protocol
 turns a start and an end point into a :class:`envs.world.robot.Trajectory`; only their x, y
 matter (the robot projects every segment straight down onto the skin). "Longitudinal"
 segments run along y (the spine), "transverse" ones along x.
@@ -105,7 +105,7 @@ def _landmark(spine, name: str) -> np.ndarray:
 
 
 def operator_points(spine, protocol: str, rng: np.random.Generator | int | None = None,
-                    error_m: float = 0.003, start_side: str = "right"
+                    error_m: float = 0.003, start_side: str = "left"
                     ) -> tuple[np.ndarray, np.ndarray]:
     """Emulate the operator's two manually set points from the spine's landmarks.
 
@@ -113,8 +113,8 @@ def operator_points(spine, protocol: str, rng: np.random.Generator | int | None 
       L1 spinous tips; without T12, half the L1-L2 spacing above L1), end over the
       sacrum (``S/crest``).
     - ``u_shape`` / ``zigzag``: start over the L1 transverse-process tip of
-      ``start_side`` (``"right"``: the patient's right, x < 0), end over the L5 tip on
-      the other side.
+      ``start_side`` (``"left"``: the patient's left, world x < 0, the side the robot
+      stands on by default; ``"right"``: x > 0), end over the L5 tip on the other side.
 
     Each point gets isotropic Gaussian x-y error of std ``error_m`` (the operator's
     hand); z is the landmark's (the robot projects the points onto the skin).
@@ -124,7 +124,7 @@ def operator_points(spine, protocol: str, rng: np.random.Generator | int | None 
         protocol: one of :data:`PROTOCOLS`.
         rng: generator or seed of the human error.
         error_m: std (m) of the placement error, >= 0.
-        start_side: ``"right"`` or ``"left"``.
+        start_side: ``"left"`` (x < 0) or ``"right"`` (x > 0), the patient's side.
 
     Returns:
         ``(start, end)``, two (3,) world points (m).

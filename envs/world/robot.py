@@ -1,12 +1,13 @@
 """MuJoCo iiwa 14 with a force-controlled curvilinear probe sweeping over the back.
 
 World frame (DESIGN.md): patient prone on a table whose top is z = 0, x to the patient's
-left, y cranial, z up. The robot base stands on a pedestal beside the table, on the
-patient's right: ``T_world_base`` is a pure translation to (-0.6, 0, 0) m by default (the
-base is level with the table top), so the whole lumbar region (y within +-0.15 m of L3,
-x within +-0.08 m, skin at z 0.15 to 0.25 m) is reachable with the probe pointing
-down, transverse or sagittal; with the skin tilted 20 deg about y, only the near
-corner (x = -0.08 m, z <= 0.2 m, skin facing the robot) is out of reach.
+right, y cranial, z up (posterior), right-handed. The robot base stands on a pedestal
+beside the table, on the patient's left: ``T_world_base`` is a pure translation to
+(-0.6, 0, 0) m by default (the base is level with the table top), so the whole lumbar
+region (y within +-0.15 m of L3, x within +-0.08 m, skin at z 0.15 to 0.25 m) is
+reachable with the probe pointing down, transverse or sagittal; with the skin tilted
+20 deg about y, only the near corner (x = -0.08 m, z <= 0.2 m, skin facing the robot)
+is out of reach.
 
 Probe frame: origin at the centre of the transducer face, z along the beam into the
 tissue, x along the curved array, y the elevation. Orientation keywords of a segment:
@@ -18,6 +19,9 @@ Tracked poses follow the paper's chain,
 ``T_world_image = T_world_base @ T_base_ee(q) @ T_ee_probe @ T_probe_image``, with
 ``T_base_ee`` from the joint angles, the *calibrated* ``T_ee_probe`` (the physical
 probe may sit elsewhere, see ``calibration_error``) and optional tracking noise.
+
+A waypoint or pose out of the arm's reach raises :class:`UnreachableError`, a
+``ValueError``; bad arguments raise a plain ``ValueError``.
 """
 
 from __future__ import annotations
@@ -54,6 +58,15 @@ DEFAULT_T_WORLD_BASE[0, 3] = -0.6
 #: Elbow-up posture reaching over the table with the flange pointing down (rad).
 NOMINAL_POSTURE_RAD = np.array([0.0, 0.7, 0.0, -1.3, 0.0, 1.1, 0.0])
 _NJ = 7  # arm joints; qpos[7] is the skin-compliance slide of the probe face
+
+
+class UnreachableError(ValueError):
+    """A waypoint or pose the arm cannot reach.
+
+    A subclass of :class:`ValueError`, so that older callers that catch ``ValueError``
+    keep working; bad arguments (wrong types or shapes, NaN, out-of-range settings) and
+    waypoints off the back surface raise a plain ``ValueError``.
+    """
 
 
 @dataclass(frozen=True)
@@ -169,6 +182,14 @@ def _check_transform(T, name: str) -> np.ndarray:
     if not np.allclose(T[3], [0, 0, 0, 1]):
         raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     return T
+
+
+def _check_in_range(*checks: tuple[str, float, float, float]) -> None:
+    """Raise ValueError unless ``lo < value <= hi`` (and finite) for each
+    ``(name, value, lo, hi)``, in order."""
+    for name, val, lo, hi in checks:
+        if not (np.isfinite(val) and lo < val <= hi):
+            raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
 
 
 def _check_affine(T, name: str) -> np.ndarray:
@@ -351,10 +372,26 @@ class RobotSim:
         return None
 
     # --------------------------------------------------------------- planning
-    def _plan(self, traj: Trajectory, speed: float, accel: float, yaw_rate: float):
-        """Per-control-step references along the skin-projected path."""
+    def _plan(self, traj: Trajectory, speed: float, accel: float, yaw_rate: float) -> _Plan:
+        """Per-control-step references along the skin-projected path.
+
+        Each segment runs a rest-to-rest trapezoidal profile (``speed`` m/s, ``accel``
+        m/s^2) along the skin; where the orientation changes between segments the probe
+        first turns in place at the corner at ``yaw_rate`` rad/s.
+
+        Raises:
+            ValueError: a waypoint, or a segment between two, off the back surface.
+        """
         dt = 1.0 / self.control_hz
         hm = self.heightmap
+        pts = traj.points_m
+        on = hm.contains(pts[:, :2])
+        if not on.all():
+            k = int(np.flatnonzero(~on)[0])
+            lo, hi = hm.bounds_xy
+            raise ValueError(f"waypoint {k} at x={pts[k, 0]:.4f}, y={pts[k, 1]:.4f} m is off "
+                             f"the back surface (covered: x {lo[0]:.3f}..{hi[0]:.3f}, "
+                             f"y {lo[1]:.3f}..{hi[1]:.3f} m)")
         p_chunks, yaw_chunks, seg_chunks, dense = [], [], [], []
         for k in range(traj.n_segments):
             a, b = traj.points_m[k, :2], traj.points_m[k + 1, :2]
@@ -384,13 +421,46 @@ class RobotSim:
             yaw_chunks.append(np.full(len(s), yaw))
             seg_chunks.append(np.full(len(s), k))
         p = np.concatenate(p_chunks)
-        R = _frames(hm.normal(p[:, :2]), np.concatenate(yaw_chunks))
-        v = np.gradient(p, dt, axis=0)
         dense_pts = np.concatenate(dense)
-        return p, R, v, np.concatenate(seg_chunks), dense_pts, hm.normal(dense_pts[:, :2])
+        return _Plan(p_ref_m=p, R_ref=_frames(hm.normal(p[:, :2]), np.concatenate(yaw_chunks)),
+                     v_ref_m_s=np.gradient(p, dt, axis=0), segment=np.concatenate(seg_chunks),
+                     path_m=dense_pts, path_normals=hm.normal(dense_pts[:, :2]))
+
+    def _tilt_plan(self, p0: np.ndarray, R0: np.ndarray, tilt_rad: float,
+                   rate_rad_s: float) -> _Plan:
+        """References of a fan about probe x from the reference ``p0`` (m), ``R0``.
+
+        The angle follows ``tilt_rad * (1 - cos(2 pi t / T)) / 2`` with ``T`` set so
+        that the fastest rate is ``rate_rad_s`` (rad/s); the path is the point ``p0``.
+        """
+        dt = 1.0 / self.control_hz
+        period = np.pi * abs(tilt_rad) / rate_rad_s
+        t = np.arange(int(np.ceil(period / dt)) + 1) * dt
+        angle = 0.5 * tilt_rad * (1.0 - np.cos(2.0 * np.pi * np.minimum(t / period, 1.0)))
+        R_d = R0 @ rotvec_to_matrix(angle[:, None] * np.array([1.0, 0.0, 0.0]))
+        # The probe sits a steady distance ``a`` along its axis from the reference (the
+        # force loop's push less the impedance's give): swing the reference against the
+        # tilt so that the probe pivots where it stands instead of sliding on the skin.
+        p_now = self.data.site_xpos[self._probe_site].copy()
+        a = float((p_now - p0) @ R0[:, 2])
+        p_ref = p_now - a * R_d[:, :, 2]
+        return _Plan(p_ref_m=p_ref, R_ref=R_d, v_ref_m_s=np.zeros_like(p_ref),
+                     segment=np.zeros(len(t), dtype=np.int64), path_m=p0[None],
+                     path_normals=-R0[None, :, 2])
 
     def _check_reachable(self, p: np.ndarray, R: np.ndarray, seg: np.ndarray) -> np.ndarray:
-        """IK along the path (every ~2 cm and at each segment end); the start posture."""
+        """IK along the path (every ~2 cm and at each segment end); the start posture.
+
+        Args:
+            p: (N, 3) world probe positions (m); R: (N, 3, 3) world probe frames;
+            seg: (N,) segment of each.
+
+        Returns:
+            (7,) joint angles (rad) at the first pose checked.
+
+        Raises:
+            UnreachableError: a pose out of the arm's reach.
+        """
         idx = np.unique(np.concatenate([
             np.linspace(0, len(p) - 1, max(2, int(np.ceil(_path_len(p) / 0.02)) + 1)).astype(int),
             np.flatnonzero(np.diff(seg)), np.flatnonzero(np.diff(seg)) + 1]))
@@ -400,9 +470,10 @@ class RobotSim:
             T[:3, :3], T[:3, 3] = R[i], p[i]
             q = self.inverse_kinematics(T, q)
             if q is None:
-                raise ValueError(f"waypoint on segment {int(seg[i])} at "
-                                 f"{np.round(p[i], 4).tolist()} m is out of the robot's reach "
-                                 f"(T_world_base at {self.T_world_base[:3, 3].tolist()})")
+                raise UnreachableError(
+                    f"waypoint on segment {int(seg[i])} at {np.round(p[i], 4).tolist()} m is "
+                    f"out of the robot's reach (T_world_base at "
+                    f"{self.T_world_base[:3, 3].tolist()})")
             if q_start is None:
                 q_start = q
         return q_start
@@ -441,18 +512,17 @@ class RobotSim:
             continue_contact: go on from the previous sweep's contact when it fits.
 
         Raises:
-            ValueError: bad arguments, waypoints off the back surface or out of reach.
+            UnreachableError: a waypoint, or the approach pose above the first, out of
+                the arm's reach.
+            ValueError: bad arguments, waypoints off the back surface.
         """
         t_wall = time.perf_counter()
         if not isinstance(trajectory, Trajectory):
             raise ValueError(f"trajectory must be a Trajectory, got {type(trajectory).__name__}")
-        for name, val, lo, hi in (("speed_m_s", speed_m_s, 0.0, 0.1),
-                                  ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
-                                  ("force_n", force_n, 0.0, 30.0),
-                                  ("accel_m_s2", accel_m_s2, 0.0, 10.0),
-                                  ("yaw_rate_rad_s", yaw_rate_rad_s, 0.0, 10.0)):
-            if not (np.isfinite(val) and lo < val <= hi):
-                raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
+        _check_in_range(("speed_m_s", speed_m_s, 0.0, 0.1),
+                        ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
+                        ("force_n", force_n, 0.0, 30.0), ("accel_m_s2", accel_m_s2, 0.0, 10.0),
+                        ("yaw_rate_rad_s", yaw_rate_rad_s, 0.0, 10.0))
         if not (np.isfinite(force_limit_n) and force_limit_n > force_n):
             raise ValueError(f"force_limit_n ({force_limit_n}) must exceed force_n ({force_n})")
         if not (0 < contact_threshold_n < force_n):
@@ -462,40 +532,54 @@ class RobotSim:
                 and tracking_noise_m >= 0 and tracking_noise_rad >= 0):
             raise ValueError("tracking noise std must be >= 0, got "
                              f"{tracking_noise_m} m, {tracking_noise_rad} rad")
-        pts = trajectory.points_m
-        on = self.heightmap.contains(pts[:, :2])
-        if not on.all():
-            k = int(np.flatnonzero(~on)[0])
-            lo, hi = self.heightmap.bounds_xy
-            raise ValueError(f"waypoint {k} at x={pts[k, 0]:.4f}, y={pts[k, 1]:.4f} m is off "
-                             f"the back surface (covered: x {lo[0]:.3f}..{hi[0]:.3f}, "
-                             f"y {lo[1]:.3f}..{hi[1]:.3f} m)")
-        p_ref, R_d, v_d, seg, dense, dense_n = self._plan(trajectory, speed_m_s, accel_m_s2,
-                                                          yaw_rate_rad_s)
-        q_start = self._check_reachable(p_ref, R_d, seg)
-        lost_steps = max(1, int(lost_contact_s * self.control_hz))
+        plan = self._plan(trajectory, speed_m_s, accel_m_s2, yaw_rate_rad_s)
+        q_start = self._check_reachable(plan.p_ref_m, plan.R_ref, plan.segment)
+        contact_settings = dict(force_n=force_n, force_limit_n=force_limit_n,
+                                threshold_n=contact_threshold_n,
+                                lost_steps=max(1, int(lost_contact_s * self.control_hz)))
+        tracking = _Tracking(frame_rate_hz, tracking_noise_m, tracking_noise_rad, rng, t_wall)
         carry, self._carry = (self._carry if continue_contact else None), None
-        if carry is not None:
-            sid = self._probe_site
-            R_now = self.data.site_xmat[sid].reshape(3, 3)
-            turn = float(np.linalg.norm(_rotation_log(R_now.T @ R_d[0])))
-            off = float(np.linalg.norm(self.data.site_xpos[sid][:2] - p_ref[0][:2]))
-            if turn > CONTINUE_MAX_ANGLE_RAD or off > CONTINUE_MAX_OFFSET_M:
-                carry = None
-        if carry is not None:
-            st = replace(carry, force_n=force_n, force_limit_n=force_limit_n,
-                         threshold_n=contact_threshold_n, lost_steps=lost_steps,
-                         f_max=0.0, torque_ratio=0.0, steps=0, reason=None)
-            return self._sweep(p_ref, R_d, v_d, seg, dense, dense_n, st, frame_rate_hz,
-                               tracking_noise_m, tracking_noise_rad, rng, t_wall)
+        if carry is not None and self._continues_into(plan):
+            st = replace(carry, **contact_settings, f_max=0.0, torque_ratio=0.0, steps=0,
+                         reason=None)
+        else:
+            st = self._approach(plan, q_start, settle_timeout_s, contact_settings)
+        return self._sweep(plan, st, tracking)
 
-        # Start 1 cm above the first point, at rest.
+    def _continues_into(self, plan: _Plan) -> bool:
+        """Whether the probe is where ``plan`` starts: within :data:`CONTINUE_MAX_OFFSET_M`
+        of its first point across the skin (world x-y) and within
+        :data:`CONTINUE_MAX_ANGLE_RAD` of its first frame."""
+        sid = self._probe_site
+        R_now = self.data.site_xmat[sid].reshape(3, 3)
+        turn = float(np.linalg.norm(_rotation_log(R_now.T @ plan.R_ref[0])))
+        off = float(np.linalg.norm(self.data.site_xpos[sid][:2] - plan.p_ref_m[0][:2]))
+        return not (turn > CONTINUE_MAX_ANGLE_RAD or off > CONTINUE_MAX_OFFSET_M)
+
+    def _approach(self, plan: _Plan, q_start: np.ndarray, settle_timeout_s: float,
+                  contact_settings: dict) -> _LoopState:
+        """Start at rest 1 cm above the plan's first point and settle into contact.
+
+        Args:
+            plan: the sweep's references; its first is held while settling.
+            q_start: (7,) joint angles (rad) at the first point, the IK's start.
+            settle_timeout_s: longest time (s) allowed to reach a steady force.
+            contact_settings: ``force_n``, ``force_limit_n``, ``threshold_n`` (N) and
+                ``lost_steps`` of the :class:`_LoopState`.
+
+        Returns:
+            The loop state after settling; its ``reason`` is ``"contact_lost"`` when no
+            steady contact was reached in time, or the fault that stopped the settling.
+
+        Raises:
+            UnreachableError: the start pose above the first point is out of reach.
+        """
         T0 = np.eye(4)
-        T0[:3, :3], T0[:3, 3] = R_d[0], p_ref[0] - 0.01 * R_d[0][:, 2]
+        T0[:3, :3], T0[:3, 3] = plan.R_ref[0], plan.p_ref_m[0] - 0.01 * plan.R_ref[0][:, 2]
         q0 = self.inverse_kinematics(T0, q_start)
         if q0 is None:
-            raise ValueError(f"the approach pose above {np.round(p_ref[0], 4).tolist()} m "
-                             "is out of reach")
+            raise UnreachableError(f"the approach pose above "
+                                   f"{np.round(plan.p_ref_m[0], 4).tolist()} m is out of reach")
         m, d = self.model, self.data
         mujoco.mj_resetData(m, d)
         d.qpos[:_NJ] = q0
@@ -505,18 +589,12 @@ class RobotSim:
         d.qpos[_NJ] = (tip_springref_m(self._tissue[0])
                        - 9.81 * TIP_MASS_KG * tip_axis_z / self._tissue[0])
         mujoco.mj_forward(m, d)
-        st = _LoopState(depth=-0.01, q_posture=q0.copy(), force_n=force_n,
-                        force_limit_n=force_limit_n, threshold_n=contact_threshold_n,
-                        lost_steps=lost_steps)
-
-        n_settle = int(settle_timeout_s * self.control_hz)
-        hold = lambda a: np.broadcast_to(a[0], (n_settle,) + a.shape[1:])
-        self._loop(hold(p_ref), hold(R_d), np.zeros((1, 3)).repeat(n_settle, 0), st,
+        st = _LoopState(depth=-0.01, q_posture=q0.copy(), **contact_settings)
+        self._loop(plan.held_at_start(int(settle_timeout_s * self.control_hz)), st,
                    settle=True)
         if st.reason is None and not st.settled:
             st.reason = "contact_lost"  # never reached a steady contact before moving
-        return self._sweep(p_ref, R_d, v_d, seg, dense, dense_n, st, frame_rate_hz,
-                           tracking_noise_m, tracking_noise_rad, rng, t_wall)
+        return st
 
     def tilt_sweep(self, tilt_rad: float, frame_rate_hz: float = 20.0, *,
                    rate_rad_s: float = 0.6, tracking_noise_m: float = 0.0,
@@ -528,7 +606,7 @@ class RobotSim:
         under force control, and rocks about the transducer's array axis so that the
         image plane sweeps the tissue beyond the probe's position, at no distance
         across the skin. With the probe transverse, a positive tilt points the beam
-        cranially (world +y); sagittal, towards the patient's right (world -x). The
+        cranially (world +y); sagittal, towards the patient's left (world -x). The
         angle follows ``tilt_rad * (1 - cos(2 pi t / T)) / 2`` (at rest at both ends),
         with ``T`` set so that the fastest rate is ``rate_rad_s``.
 
@@ -543,144 +621,72 @@ class RobotSim:
             tracking_noise_m, tracking_noise_rad, rng: as in :meth:`follow`.
 
         Raises:
-            ValueError: bad arguments, a tilt out of reach, or no steady contact to
-                continue from.
+            UnreachableError: the tilted pose out of the arm's reach.
+            ValueError: bad arguments, or no steady contact to continue from.
         """
         t_wall = time.perf_counter()
-        for name, val, lo, hi in (("abs(tilt_rad)", abs(tilt_rad), 0.0, MAX_TILT_RAD),
-                                  ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
-                                  ("rate_rad_s", rate_rad_s, 0.0, 5.0)):
-            if not (np.isfinite(val) and lo < val <= hi):
-                raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
+        _check_in_range(("abs(tilt_rad)", abs(tilt_rad), 0.0, MAX_TILT_RAD),
+                        ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
+                        ("rate_rad_s", rate_rad_s, 0.0, 5.0))
         if self._carry is None:
             raise ValueError("tilt_sweep needs the probe in steady contact: call follow() "
                              "first (it must end without a fault)")
         st, self._carry = self._carry, None
-        p0, R0 = st.p_ref_last, st.R_ref_last
-        dt = 1.0 / self.control_hz
-        period = np.pi * abs(tilt_rad) / rate_rad_s
-        t = np.arange(int(np.ceil(period / dt)) + 1) * dt
-        angle = 0.5 * tilt_rad * (1.0 - np.cos(2.0 * np.pi * np.minimum(t / period, 1.0)))
-        R_d = R0 @ rotvec_to_matrix(angle[:, None] * np.array([1.0, 0.0, 0.0]))
-        # The probe sits a steady distance ``a`` along its axis from the reference (the
-        # force loop's push less the impedance's give): swing the reference against the
-        # tilt so that the probe pivots where it stands instead of sliding on the skin.
-        p_now = self.data.site_xpos[self._probe_site].copy()
-        a = float((p_now - p0) @ R0[:, 2])
-        p_ref = p_now - a * R_d[:, :, 2]
-        seg = np.zeros(len(t), dtype=np.int64)
-        self._check_reachable(p_ref[[0, len(t) // 2]], R_d[[0, len(t) // 2]], seg[:2])
-        dense, dense_n = p0[None], -R0[None, :, 2]
+        plan = self._tilt_plan(st.p_ref_last, st.R_ref_last, tilt_rad, rate_rad_s)
+        ends = [0, len(plan.p_ref_m) // 2]  # at rest and at the largest tilt
+        self._check_reachable(plan.p_ref_m[ends], plan.R_ref[ends], plan.segment[:2])
         st = replace(st, f_max=0.0, torque_ratio=0.0, steps=0, reason=None)
-        return self._sweep(p_ref, R_d, np.zeros_like(p_ref), seg, dense, dense_n, st,
-                           frame_rate_hz, tracking_noise_m, tracking_noise_rad, rng, t_wall)
+        return self._sweep(plan, st, _Tracking(frame_rate_hz, tracking_noise_m,
+                                               tracking_noise_rad, rng, t_wall))
 
-    def _sweep(self, p_ref, R_d, v_d, seg, dense, dense_n, st: _LoopState,
-               frame_rate_hz: float, tracking_noise_m: float, tracking_noise_rad: float,
-               rng, t_wall: float) -> Sweep:
-        """The motion along the planned references from a settled contact ``st``."""
-        steps_per_frame = max(1, int(round(self.control_hz / frame_rate_hz)))
-        n_frames_max = (len(p_ref) + steps_per_frame - 1) // steps_per_frame
-        rec_q = np.zeros((n_frames_max, _NJ))
-        rec_f = np.zeros(n_frames_max)
-        rec_i = np.zeros(n_frames_max, dtype=np.int64)
-        reason = st.reason
-        n_rec = 0
-        if reason is None:
-            n_rec = self._loop(p_ref, R_d, v_d, st, rec=(rec_q, rec_f, rec_i, steps_per_frame))
-            reason = st.reason
-            if reason is None:
-                st.p_ref_last, st.R_ref_last = p_ref[-1].copy(), R_d[-1].copy()
+    def _sweep(self, plan: _Plan, st: _LoopState, tracking: _Tracking) -> Sweep:
+        """The motion along ``plan`` from a settled contact ``st`` (none when ``st``
+        already holds a fault), and its :class:`Sweep`."""
+        steps_per_frame = max(1, int(round(self.control_hz / tracking.frame_rate_hz)))
+        frames = _Frames.allocate(len(plan.p_ref_m), steps_per_frame)
+        if st.reason is None:
+            self._loop(plan, st, frames=frames)
+            if st.reason is None:
+                st.p_ref_last, st.R_ref_last = plan.p_ref_m[-1].copy(), plan.R_ref[-1].copy()
                 self._carry = st
-        return self._finish(rec_q[:n_rec], rec_f[:n_rec], rec_i[:n_rec], p_ref, R_d, seg,
-                            dense, dense_n, st, reason, tracking_noise_m, tracking_noise_rad,
-                            rng, t_wall)
+        return self._finish(plan, st, frames, tracking)
 
-    def _loop(self, p_ref, R_d, v_d, st: _LoopState, settle: bool = False, rec=None) -> int:
-        """Run the controller over the references; return the number of frames recorded.
+    # ----------------------------------------------------------- control loop
+    def _loop(self, plan: _Plan, st: _LoopState, settle: bool = False,
+              frames: _Frames | None = None) -> None:
+        """Run the controller over the plan's references, one physics step each.
+
+        With ``settle``, hold the first reference until the axial force has stayed
+        within 0.3 N of the target for 0.2 s (``st.settled``); otherwise record a frame
+        every ``frames.steps_per_frame`` steps into ``frames``. Stops early on a fault
+        (``st.reason``) and leaves the controller's state in ``st``.
 
         Kept to a few NumPy calls per step: the loop is what sets the sweep's wall time.
         """
         m, d, g = self.model, self.data, self.gains
         dt = 1.0 / self.control_hz
-        n = len(p_ref)
-        n_ref = 1 if settle else n
-        K_all = stiffness_matrices(R_d[:n_ref], g)
-        # The wrench is affine in s = [p, vec(R)] given the step's references:
-        #   F = K (p_ref + depth z_d - p),  M = k_rot vee(R_d R^T - R R_d^T) / 2,
-        # so each step's stiffness part is one (6, 12) product, built here for all steps.
-        A = np.zeros((n_ref, 6, 12))
-        A[:, :3, :3] = -K_all
-        kr = 0.5 * g.rot_stiffness_nm_rad
-        Rd = R_d[:n_ref]
-        for a, (i1, i2) in enumerate(((2, 1), (0, 2), (1, 0))):
-            # (R_d R^T)_{i1 i2} - (R_d R^T)_{i2 i1} = sum_k Rd[i1,k] R[i2,k] - Rd[i2,k] R[i1,k]
-            A[:, 3 + a, 3 + 3 * i2:6 + 3 * i2] += kr * Rd[:, i1, :]
-            A[:, 3 + a, 3 + 3 * i1:6 + 3 * i1] -= kr * Rd[:, i2, :]
-        b = np.zeros((n_ref, 6))
-        b[:, :3] = np.einsum("nij,nj->ni", K_all, p_ref[:n_ref])
-        c = np.zeros((n_ref, 6))
-        c[:, :3] = np.einsum("nij,nj->ni", K_all, R_d[:n_ref, :, 2])
-        vel_d = np.zeros((n_ref, 6))
-        vel_d[:, :3] = v_d[:n_ref]
-        if not settle:
-            vel_d[:, 3:] = _angular_velocity(R_d, dt)
-        s12 = np.zeros(12)
-        jac = np.zeros((6, m.nv))
-        jp, jr = jac[:3], jac[3:]
-        jac_t7 = jac[:, :_NJ].T
-        sid = self._probe_site
-        p, R = d.site_xpos[sid], d.site_xmat[sid].reshape(3, 3)
-        R_flat = d.site_xmat[sid]
+        command_torque = self._impedance_torque(plan, st.q_posture, settle)
+        R = d.site_xmat[self._probe_site].reshape(3, 3)
         R_ft = d.site_xmat[self._ft_site].reshape(3, 3)
         f_s = d.sensordata[:3]
-        qvel_all = d.qvel
-        qpos, qvel, bias, ctrl = d.qpos[:_NJ], d.qvel[:_NJ], d.qfrc_bias[:_NJ], d.ctrl
-        lim, neg_lim = TORQUE_LIMITS_NM, -TORQUE_LIMITS_NM
-        inv_lim = 1.0 / lim
-        buf = np.zeros(_NJ)
+        qpos = d.qpos[:_NJ]
         # The F/T sensor sees the contact plus the weight of probe and face: remove it.
         mg = 9.81 * (PROBE_MASS_KG + TIP_MASS_KG)
         z_ft = self.T_ee_probe[:3, 2].copy()  # probe axis in the sensor (flange) frame
-        kn, dn = g.null_stiffness_nm_rad, g.null_damping_nms_rad
         kf, vmax, dmax = g.force_gain_m_ns, g.max_depth_rate_m_s, g.max_depth_m
-        upd = g.inertia_update_steps
-        q_post = st.q_posture
-        tau0 = np.zeros(m.nv)
-        D6 = np.zeros((6, 6))
         depth, f_ax, f_mag = st.depth, st.f_ax, st.f_mag
         # First-order low-pass of the F/T signal, as on the real sensor's output.
         alpha = dt / (dt + 1.0 / (2.0 * np.pi * self.force_filter_hz))
         f_des, f_lim, thr = st.force_n, st.force_limit_n, st.threshold_n
-        if rec is not None:
-            rec_q, rec_f, rec_i, every = rec
-        j_rec = 0
         settle_need = int(0.2 * self.control_hz)
         torque_ratio, f_max = st.torque_ratio, st.f_max
         contact, out_steps, lost_steps, settle_count = st.contact, st.out_steps, st.lost_steps, 0
         i = -1
-        for i in range(n):
+        for i in range(len(plan.p_ref_m)):
             mujoco.mj_step1(m, d)
-            mujoco.mj_jacSite(m, d, jp, jr, sid)
-            k = 0 if settle else i
-            if i % upd == 0:
-                lam, n_t = task_inertia(m, d, jac)
-                D6[:3, :3], d_rot = axis_damping(lam, R_d[k], g)
-                D6[3, 3] = D6[4, 4] = D6[5, 5] = d_rot
-                tau0[:_NJ] = kn * (q_post - qpos) - dn * qvel
-                tau_null = (n_t @ tau0)[:_NJ]
-            s12[:3] = p
-            s12[3:] = R_flat
-            wrench = A[k] @ s12 + b[k] + depth * c[k] + D6 @ (vel_d[k] - jac @ qvel_all)
-            tau = jac_t7 @ wrench
-            tau += tau_null
-            tau += bias
-            np.abs(tau, out=buf)
-            buf *= inv_lim
-            r = buf.max()
+            r = command_torque(i, 0 if settle else i, depth)
             if r > torque_ratio:
                 torque_ratio = float(r)
-            np.minimum(np.maximum(tau, neg_lim, out=tau), lim, out=ctrl)
             mujoco.mj_step2(m, d)
             # Probe equilibrium: contact = -(force from the flange) - weight; in the
             # sensor frame the weight is -mg times the third row of R_ft.
@@ -708,45 +714,81 @@ class RobotSim:
                 if settle_count >= settle_need:
                     st.settled = True
                     break
-            elif i % every == 0:
-                rec_q[j_rec] = qpos
-                rec_f[j_rec] = f_ax
-                rec_i[j_rec] = i
-                j_rec += 1
+            elif i % frames.steps_per_frame == 0:
+                frames.add(qpos, f_ax, i)
         st.depth, st.f_ax, st.f_mag, st.f_max = depth, f_ax, f_mag, f_max
         st.contact, st.out_steps, st.torque_ratio = contact, out_steps, torque_ratio
         st.steps += i + 1
-        return j_rec
 
-    def _finish(self, q, f, idx, p_ref, R_d, seg, dense, dense_n, st, reason, noise_m,
-                noise_rad, rng, t_wall) -> Sweep:
-        T_base_ee = self.forward_kinematics(q) if len(q) else np.zeros((0, 4, 4))
-        T_world_probe = self.T_world_base @ T_base_ee @ self.T_ee_probe
-        true_probe = T_world_probe.copy()
-        if len(q) and (noise_m > 0 or noise_rad > 0):
-            gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-            dR = rotvec_to_matrix(gen.normal(0.0, noise_rad, (len(q), 3)))
-            T_world_probe[:, :3, :3] = T_world_probe[:, :3, :3] @ dR
-            T_world_probe[:, :3, 3] += gen.normal(0.0, noise_m, (len(q), 3))
+    def _impedance_torque(self, plan: _Plan, q_posture: np.ndarray, settle: bool):
+        """The joint-torque command of the impedance controller over ``plan``.
+
+        Returns ``command(i, k, depth_m) -> ratio``, to call after ``mj_step1`` of the
+        loop's step ``i``: it writes into ``data.ctrl`` the torques (N m) that track
+        reference ``k`` (0 when settling) pushed ``depth_m`` along the probe axis, with
+        gravity compensation and the null-space pull towards ``q_posture`` (rad)
+        (task inertia and damping refreshed every ``gains.inertia_update_steps`` steps),
+        clamped to the torque limits; ``ratio`` is the largest |torque| / limit before
+        the clamp.
+        """
+        m, d, g = self.model, self.data, self.gains
+        A, b, c, vel_d = _wrench_terms(plan, g, 1.0 / self.control_hz, settle)
+        R_ref = plan.R_ref
+        s12 = np.zeros(12)
+        jac = np.zeros((6, m.nv))
+        jp, jr = jac[:3], jac[3:]
+        jac_t7 = jac[:, :_NJ].T
+        sid = self._probe_site
+        p, R_flat = d.site_xpos[sid], d.site_xmat[sid]
+        qvel_all = d.qvel
+        qpos, qvel, bias, ctrl = d.qpos[:_NJ], d.qvel[:_NJ], d.qfrc_bias[:_NJ], d.ctrl
+        lim, neg_lim = TORQUE_LIMITS_NM, -TORQUE_LIMITS_NM
+        inv_lim = 1.0 / lim
+        buf = np.zeros(_NJ)
+        kn, dn = g.null_stiffness_nm_rad, g.null_damping_nms_rad
+        upd = g.inertia_update_steps
+        tau0 = np.zeros(m.nv)
+        tau_null = np.zeros(_NJ)
+        D6 = np.zeros((6, 6))
+
+        def command(i: int, k: int, depth: float) -> float:
+            mujoco.mj_jacSite(m, d, jp, jr, sid)
+            if i % upd == 0:
+                lam, n_t = task_inertia(m, d, jac)
+                D6[:3, :3], d_rot = axis_damping(lam, R_ref[k], g)
+                D6[3, 3] = D6[4, 4] = D6[5, 5] = d_rot
+                tau0[:_NJ] = kn * (q_posture - qpos) - dn * qvel
+                tau_null[:] = (n_t @ tau0)[:_NJ]
+            s12[:3] = p
+            s12[3:] = R_flat
+            wrench = A[k] @ s12 + b[k] + depth * c[k] + D6 @ (vel_d[k] - jac @ qvel_all)
+            tau = jac_t7 @ wrench
+            tau += tau_null
+            tau += bias
+            np.abs(tau, out=buf)
+            np.multiply(buf, inv_lim, out=buf)
+            ratio = buf.max()
+            np.minimum(np.maximum(tau, neg_lim, out=tau), lim, out=ctrl)
+            return ratio
+
+        return command
+
+    # ---------------------------------------------------------------- results
+    def _finish(self, plan: _Plan, st: _LoopState, frames: _Frames,
+                tracking: _Tracking) -> Sweep:
+        """The :class:`Sweep` of the recorded frames: tracked poses and quality figures."""
+        n = frames.count
+        q, f, idx = frames.qpos_rad[:n], frames.forces_n[:n], frames.step[:n]
+        T_base_ee, T_world_probe, true_probe = self._tracked_poses(q, tracking)
         T_world_image = T_world_probe @ self.T_probe_image
         in_contact = f > st.threshold_n
-        if len(q):
-            pos = true_probe[:, :3, 3]
-            _, nn = cKDTree(dense).query(pos)
-            err = pos - dense[nn]
-            err -= np.sum(err * dense_n[nn], axis=1, keepdims=True) * dense_n[nn]
-            path_err = np.linalg.norm(err, axis=1)
-            Rrel = np.einsum("nji,njk->nik", R_d[idx], true_probe[:, :3, :3])
-            ang = np.arccos(np.clip((np.trace(Rrel, axis1=1, axis2=2) - 1) / 2, -1, 1))
-            margin = float(np.min(JOINT_LIMITS_RAD - np.abs(q)))
-        else:
-            path_err = ang = np.full(1, np.nan)
-            margin = float("nan")
+        path_err, ang = _path_and_orientation_errors(plan, true_probe, idx)
+        margin = float(np.min(JOINT_LIMITS_RAD - np.abs(q))) if len(q) else float("nan")
         rms = lambda a: float(np.sqrt(np.mean(a**2)))
         return Sweep(
             T_world_probe=T_world_probe, T_world_image=T_world_image, T_base_ee=T_base_ee,
             forces=f, times_s=idx / self.control_hz, in_contact=in_contact,
-            segment=seg[idx], qpos=q, stopped_reason=reason,
+            segment=plan.segment[idx], qpos=q, stopped_reason=st.reason,
             force_mean_n=float(f.mean()) if len(f) else float("nan"),
             force_max_n=float(st.f_max),
             force_min_n=float(f[in_contact].min()) if in_contact.any() else float("nan"),
@@ -754,8 +796,26 @@ class RobotSim:
             orientation_error_rms_rad=rms(ang), orientation_error_max_rad=float(ang.max()),
             max_torque_ratio=float(st.torque_ratio), min_joint_margin_rad=margin,
             sim_time_s=st.steps / self.control_hz,
-            wall_time_s=time.perf_counter() - t_wall, control_hz=self.control_hz,
-            info={"planned_steps": int(len(p_ref)), "depth_m": float(st.depth)})
+            wall_time_s=time.perf_counter() - tracking.t_wall_start_s,
+            control_hz=self.control_hz,
+            info={"planned_steps": int(len(plan.p_ref_m)), "depth_m": float(st.depth)})
+
+    def _tracked_poses(self, q: np.ndarray, tracking: _Tracking):
+        """(F, 7) joint angles (rad) -> ``(T_base_ee, T_world_probe, true_probe)``.
+
+        Each (F, 4, 4) (m): the flange in the base frame, the tracked probe frame (with
+        the tracking noise of ``tracking``) and the noise-free calibrated probe frame.
+        """
+        T_base_ee = self.forward_kinematics(q) if len(q) else np.zeros((0, 4, 4))
+        T_world_probe = self.T_world_base @ T_base_ee @ self.T_ee_probe
+        true_probe = T_world_probe.copy()
+        noise_m, noise_rad, rng = tracking.noise_m, tracking.noise_rad, tracking.rng
+        if len(q) and (noise_m > 0 or noise_rad > 0):
+            gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+            dR = rotvec_to_matrix(gen.normal(0.0, noise_rad, (len(q), 3)))
+            T_world_probe[:, :3, :3] = T_world_probe[:, :3, :3] @ dR
+            T_world_probe[:, :3, 3] += gen.normal(0.0, noise_m, (len(q), 3))
+        return T_base_ee, T_world_probe, true_probe
 
 
 #: Largest probe offset (m) across the skin and orientation change (rad) from the end of
@@ -766,8 +826,101 @@ CONTINUE_MAX_ANGLE_RAD = 0.05
 MAX_TILT_RAD = float(np.deg2rad(35.0))
 
 
+@dataclass(frozen=True)
+class _Plan:
+    """The references of one sweep, one per control step, and the path they follow.
+
+    World frame, SI units. Attributes:
+        p_ref_m: (N, 3) commanded probe origin (m).
+        R_ref: (N, 3, 3) commanded probe frame (columns: probe x, y, z in the world).
+        v_ref_m_s: (N, 3) commanded probe velocity (m/s).
+        segment: (N,) trajectory segment of each step.
+        path_m: (M, 3) the planned path on the skin, densely sampled (m): what the
+            path errors of a :class:`Sweep` are measured from.
+        path_normals: (M, 3) outward unit skin normals at ``path_m``.
+    """
+
+    p_ref_m: np.ndarray
+    R_ref: np.ndarray
+    v_ref_m_s: np.ndarray
+    segment: np.ndarray
+    path_m: np.ndarray
+    path_normals: np.ndarray
+
+    def held_at_start(self, n_steps: int) -> _Plan:
+        """The first reference held for ``n_steps`` control steps, at rest."""
+        hold = lambda a: np.broadcast_to(a[0], (n_steps,) + a.shape[1:])
+        return replace(self, p_ref_m=hold(self.p_ref_m), R_ref=hold(self.R_ref),
+                       v_ref_m_s=np.zeros((1, 3)).repeat(n_steps, 0),
+                       segment=hold(self.segment))
+
+
+@dataclass(frozen=True)
+class _Tracking:
+    """How a sweep is recorded and reported.
+
+    Attributes:
+        frame_rate_hz: rate of the recorded frames (Hz).
+        noise_m, noise_rad: std of the noise on each tracked pose (m, rad).
+        rng: generator or seed of that noise.
+        t_wall_start_s: ``time.perf_counter()`` (s) at the start of the call, for
+            :attr:`Sweep.wall_time_s`.
+    """
+
+    frame_rate_hz: float
+    noise_m: float
+    noise_rad: float
+    rng: np.random.Generator | int | None
+    t_wall_start_s: float
+
+
+@dataclass
+class _Frames:
+    """The frames the control loop records, one every ``steps_per_frame`` steps.
+
+    Attributes:
+        steps_per_frame: control steps from one frame to the next.
+        qpos_rad: (F, 7) joint angles (rad).
+        forces_n: (F,) filtered axial contact force (N).
+        step: (F,) control step of each frame, counted from the start of the motion.
+        count: frames recorded so far (the first ``count`` rows are filled).
+    """
+
+    steps_per_frame: int
+    qpos_rad: np.ndarray
+    forces_n: np.ndarray
+    step: np.ndarray
+    count: int = 0
+
+    @classmethod
+    def allocate(cls, n_steps: int, steps_per_frame: int) -> _Frames:
+        """Room for the frames of ``n_steps`` control steps."""
+        n_max = (n_steps + steps_per_frame - 1) // steps_per_frame
+        return cls(steps_per_frame, np.zeros((n_max, _NJ)), np.zeros(n_max),
+                   np.zeros(n_max, dtype=np.int64))
+
+    def add(self, qpos: np.ndarray, force_n: float, step: int) -> None:
+        self.qpos_rad[self.count] = qpos
+        self.forces_n[self.count] = force_n
+        self.step[self.count] = step
+        self.count += 1
+
+
 @dataclass
 class _LoopState:
+    """The controller's state, carried across the settling, the sweep and the next
+    sweep that continues in contact.
+
+    ``depth`` (m) is the force loop's push of the reference along the probe axis,
+    ``q_posture`` (rad) the null-space posture; ``force_n``, ``force_limit_n`` and
+    ``threshold_n`` (N) the target, the stop limit and the contact threshold;
+    ``lost_steps`` the control steps out of contact that stop a sweep. ``f_ax`` and
+    ``f_mag`` are the filtered axial force and force magnitude (N), ``f_max`` the
+    largest axial force in contact (N), ``torque_ratio`` the largest |torque| / limit,
+    ``out_steps`` the steps since contact was last seen, ``steps`` the control steps
+    run, ``reason`` the fault that stopped the loop (None: none).
+    """
+
     depth: float
     q_posture: np.ndarray
     force_n: float
@@ -800,6 +953,62 @@ def _trapezoid(length: float, speed: float, accel: float, dt: float) -> np.ndarr
                  np.where(t < t_total - t_acc, 0.5 * accel * t_acc**2 + speed * (t - t_acc),
                           length - 0.5 * accel * np.maximum(t_total - t, 0.0) ** 2))
     return np.clip(s, 0.0, length)
+
+
+def _wrench_terms(plan: _Plan, gains: ImpedanceGains, dt: float, settle: bool):
+    """The impedance wrench at each step as an affine map of the probe state.
+
+    Given the step's references the wrench is affine in ``s = [p, vec(R)]`` (probe
+    origin in m, then the world probe frame row by row):
+    ``F = K (p_ref + depth z_d - p)``, ``M = k_rot vee(R_d R^T - R R_d^T) / 2``, so each
+    step's stiffness part is one (6, 12) product, built here for all steps.
+
+    Returns:
+        ``(A, b, c, vel_d)``, (n, 6, 12), (n, 6), (n, 6), (n, 6): the wrench (N, N m) of
+        step k is ``A[k] @ s + b[k] + depth * c[k] + D (vel_d[k] - J qdot)``, with
+        ``vel_d`` the reference twist (m/s, rad/s); n = 1 when ``settle`` (the first
+        reference held), else one per step of ``plan``.
+    """
+    n_ref = 1 if settle else len(plan.p_ref_m)
+    K_all = stiffness_matrices(plan.R_ref[:n_ref], gains)
+    A = np.zeros((n_ref, 6, 12))
+    A[:, :3, :3] = -K_all
+    kr = 0.5 * gains.rot_stiffness_nm_rad
+    Rd = plan.R_ref[:n_ref]
+    for a, (i1, i2) in enumerate(((2, 1), (0, 2), (1, 0))):
+        # (R_d R^T)_{i1 i2} - (R_d R^T)_{i2 i1} = sum_k Rd[i1,k] R[i2,k] - Rd[i2,k] R[i1,k]
+        A[:, 3 + a, 3 + 3 * i2:6 + 3 * i2] += kr * Rd[:, i1, :]
+        A[:, 3 + a, 3 + 3 * i1:6 + 3 * i1] -= kr * Rd[:, i2, :]
+    b = np.zeros((n_ref, 6))
+    b[:, :3] = np.einsum("nij,nj->ni", K_all, plan.p_ref_m[:n_ref])
+    c = np.zeros((n_ref, 6))
+    c[:, :3] = np.einsum("nij,nj->ni", K_all, plan.R_ref[:n_ref, :, 2])
+    vel_d = np.zeros((n_ref, 6))
+    vel_d[:, :3] = plan.v_ref_m_s[:n_ref]
+    if not settle:
+        vel_d[:, 3:] = _angular_velocity(plan.R_ref, dt)
+    return A, b, c, vel_d
+
+
+def _path_and_orientation_errors(plan: _Plan, true_probe: np.ndarray, step: np.ndarray):
+    """Errors of the (F, 4, 4) noise-free probe poses (m) recorded at control ``step``.
+
+    Returns:
+        ``(path_err, ang)``, (F,) each: the distance (m) across the skin (the skin
+        normal component removed) from the probe origin to the planned path, and the
+        angle (rad) between the probe frame and the commanded one; (1,) NaN each when
+        no frame was recorded.
+    """
+    if not len(true_probe):
+        return np.full(1, np.nan), np.full(1, np.nan)
+    pos = true_probe[:, :3, 3]
+    _, nn = cKDTree(plan.path_m).query(pos)
+    err = pos - plan.path_m[nn]
+    normals = plan.path_normals[nn]
+    err -= np.sum(err * normals, axis=1, keepdims=True) * normals
+    Rrel = np.einsum("nji,njk->nik", plan.R_ref[step], true_probe[:, :3, :3])
+    ang = np.arccos(np.clip((np.trace(Rrel, axis1=1, axis2=2) - 1) / 2, -1, 1))
+    return np.linalg.norm(err, axis=1), ang
 
 
 def _angular_velocity(R: np.ndarray, dt: float) -> np.ndarray:

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.core.io import save_figure
+
 #: colour per level name (RGB 0-1)
 COLOURS = {"T12": (0.55, 0.55, 0.8), "L1": (0.85, 0.45, 0.4), "L2": (0.9, 0.7, 0.35),
            "L3": (0.55, 0.8, 0.45), "L4": (0.4, 0.7, 0.85), "L5": (0.7, 0.5, 0.85),
@@ -60,15 +62,13 @@ def render(meshes: dict, axes: tuple[int, int], depth_axis: int, toward: float,
 
 def save_views(spine, path: Path | str, axial_level: str = "L3",
                pixel_m: float | None = None) -> Path:
-    """Write a PNG with posterior, lateral (from the left) and axial (from above,
+    """Write a PNG with posterior, lateral (from the right, world +x) and axial (from above,
     ``axial_level`` only) views of ``spine``; return its path. ``pixel_m`` defaults
     to the mesh edge length (0.6 mm at the default 0.5 mm meshing)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    from envs.core.io import save_figure
 
     if axial_level not in spine.meshes:
         raise ValueError(f"axial_level {axial_level!r} not in the spine ({spine.levels})")
@@ -86,10 +86,10 @@ def save_views(spine, path: Path | str, axial_level: str = "L3",
         edge = float(np.mean(axial.edges_unique_length))
         pixel_m = max(0.6e-3, 1.2 * edge)
     views = [
-        ("posterior (x left, y cranial)", render(spine.meshes, (0, 1), 2, 1.0, pixel_m), "x", "y"),
-        ("lateral from the left (z posterior, y cranial)",
+        ("posterior (x right, y cranial)", render(spine.meshes, (0, 1), 2, 1.0, pixel_m), "x", "y"),
+        ("lateral from the right (z posterior, y cranial)",
          render(spine.meshes, (2, 1), 0, 1.0, pixel_m), "z", "y"),
-        (f"axial {axial_level} from above along its {axial_frame} (x left, z posterior)",
+        (f"axial {axial_level} from above along its {axial_frame} (x right, z posterior)",
          render({axial_level: axial}, (0, 2), 1, 1.0, pixel_m), "x", "z"),
     ]
     fig, axs = plt.subplots(1, 3, figsize=(16, 7), gridspec_kw={"width_ratios": [1.0, 1.0, 1.1]})

@@ -271,29 +271,10 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
     """
     if not isinstance(phantom, Phantom):
         raise ValueError(f"phantom must be an envs.world.phantom.Phantom, got {type(phantom)}")
-    probe = CurvilinearProbe() if probe is None else probe
-    if not isinstance(probe, CurvilinearProbe):
-        raise ValueError(f"probe must be a CurvilinearProbe, got {type(probe)}")
-    if probe.tgc_db_cm_mhz is None:
-        preset = TGC_PRESETS_DB_CM_MHZ.get(phantom.kind, TGC_PRESETS_DB_CM_MHZ["patient"])
-        probe = dataclasses.replace(probe, tgc_db_cm_mhz=preset)
+    probe = _resolve_probe(probe, phantom.kind)
     T = check_poses(T_world_probe)
-    for name, v in (("gain_db", gain_db), ("dynamic_range_db", dynamic_range_db),
-                    ("bone_thickness_m", bone_thickness_m),
-                    ("noise_db", -100.0 if noise_db is None else noise_db)):
-        if not math.isfinite(v):
-            raise ValueError(f"{name} must be finite, got {v!r}")
-    if dynamic_range_db <= 0:
-        raise ValueError(f"dynamic_range_db must be positive, got {dynamic_range_db!r}")
-    if bone_thickness_m <= 0:
-        raise ValueError(f"bone_thickness_m must be positive, got {bone_thickness_m!r}")
-    if not 0 <= min_coupled_fraction <= 1:
-        raise ValueError(f"min_coupled_fraction must be in [0, 1], got {min_coupled_fraction!r}")
-    if int(chunk_frames) < 1:
-        raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames!r}")
-    if return_envelope and not pixels:
-        raise ValueError("return_envelope needs pixels=True")
-
+    _check_arguments(gain_db, dynamic_range_db, bone_thickness_m, noise_db,
+                     min_coupled_fraction, chunk_frames, return_envelope, pixels)
     dev = _resolve_device(device)
     vol = _prepared_volume(phantom, dev)
     tab = _tables(probe, tissues, dev)
@@ -311,13 +292,7 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
     env_lines = (np.zeros((n, probe.n_lines, probe.n_samples), np.float32)
                  if return_envelope else None)
     nthick = max(1, int(round(bone_thickness_m / probe.sample_spacing_m)))
-    noise_amp = None
-    if noise_db is not None:
-        # Flat noise before TGC: it reaches noise_db (re the display top) at depth_m.
-        s_idx = torch.arange(probe.n_samples, dtype=torch.float32, device=dev)
-        noise_amp = (REFERENCE_AMPLITUDE * 10.0 ** (noise_db / 20.0)
-                     * torch.exp(tab.tgc_step * (s_idx - (probe.n_samples - 1)))).repeat(
-                         probe.n_lines)
+    noise_amp = None if noise_db is None else _noise_amplitude(probe, tab, noise_db, dev)
     with torch.no_grad():
         for a in range(0, n, int(chunk_frames)):
             b = min(n, a + int(chunk_frames))
@@ -331,19 +306,158 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
     return BModeResult(images, masks, contact, T_world_image, depth, env_img, env_lines)
 
 
-def _bone_masks(tab, probe, B: int, after, before, lab0, line_id, si, first, coupled,
-                in_contact, nthick: int, dev):
-    """True bone masks (B, H, W) and first-bone depths (B * L,) of a chunk: the first
-    bone hit per line, if the beam gets there through no air, as a band ``nthick``
-    samples thick; frames out of contact get none."""
+def _resolve_probe(probe: CurvilinearProbe | None, kind: str) -> CurvilinearProbe:
+    """``probe`` (a default one when None) with the TGC preset of the phantom ``kind``
+    when it sets none."""
+    probe = CurvilinearProbe() if probe is None else probe
+    if not isinstance(probe, CurvilinearProbe):
+        raise ValueError(f"probe must be a CurvilinearProbe, got {type(probe)}")
+    if probe.tgc_db_cm_mhz is None:
+        preset = TGC_PRESETS_DB_CM_MHZ.get(kind, TGC_PRESETS_DB_CM_MHZ["patient"])
+        probe = dataclasses.replace(probe, tgc_db_cm_mhz=preset)
+    return probe
+
+
+def _check_arguments(gain_db: float, dynamic_range_db: float, bone_thickness_m: float,
+                     noise_db: float | None, min_coupled_fraction: float, chunk_frames: int,
+                     return_envelope: bool, pixels: bool) -> None:
+    """Raise ValueError for a bad argument of :func:`simulate_bmode` (dB, metres)."""
+    for name, v in (("gain_db", gain_db), ("dynamic_range_db", dynamic_range_db),
+                    ("bone_thickness_m", bone_thickness_m),
+                    ("noise_db", -100.0 if noise_db is None else noise_db)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v!r}")
+    if dynamic_range_db <= 0:
+        raise ValueError(f"dynamic_range_db must be positive, got {dynamic_range_db!r}")
+    if bone_thickness_m <= 0:
+        raise ValueError(f"bone_thickness_m must be positive, got {bone_thickness_m!r}")
+    if not 0 <= min_coupled_fraction <= 1:
+        raise ValueError(f"min_coupled_fraction must be in [0, 1], got {min_coupled_fraction!r}")
+    if int(chunk_frames) < 1:
+        raise ValueError(f"chunk_frames must be >= 1, got {chunk_frames!r}")
+    if return_envelope and not pixels:
+        raise ValueError("return_envelope needs pixels=True")
+
+
+def _noise_amplitude(probe: CurvilinearProbe, tab: _Tables, noise_db: float,
+                     dev: torch.device) -> torch.Tensor:
+    """(L * S,) float32 receiver-noise amplitude (linear, before the TGC) per line
+    sample: flat before the TGC, so that after it the noise reaches ``noise_db``
+    (dB re :data:`REFERENCE_AMPLITUDE`, the display top) at the deepest sample."""
+    s_idx = torch.arange(probe.n_samples, dtype=torch.float32, device=dev)
+    return (REFERENCE_AMPLITUDE * 10.0 ** (noise_db / 20.0)
+            * torch.exp(tab.tgc_step * (s_idx - (probe.n_samples - 1)))).repeat(probe.n_lines)
+
+
+@dataclass
+class _Lines:
+    """The scan lines of a chunk of B frames (L lines of S samples) marched through the
+    label volume: sample (b, l, s) lies at world ``A[b] + r[s] * U[b, l]``.
+
+    Attributes:
+        A: (B, 3) float64 world centre of curvature of each frame (metres).
+        U: (B, L, 3) float64 unit line directions (world).
+        r: (S,) float32 radius of each sample from the centre of curvature (metres).
+        Ai: (B, 3) float32 ``A`` in voxel coordinates, plus 0.5 so truncation rounds.
+        Ui: (B, L, 3) float32 ``U`` in voxels per metre.
+        labels: (B, L, S) uint8 label of each sample (nearest voxel).
+        labels_i: ``labels`` as int32, the index into the property tables.
+    """
+
+    A: np.ndarray
+    U: np.ndarray
+    r: torch.Tensor
+    Ai: torch.Tensor
+    Ui: torch.Tensor
+    labels: torch.Tensor
+    labels_i: torch.Tensor
+
+
+@dataclass
+class _Interfaces:
+    """The label changes along the lines of a chunk and the coupling they decide.
+
+    Interface k lies between samples ``si[k] - 1`` and ``si[k]`` of line ``li[k]`` of
+    frame ``bi[k]``; per-line arrays are indexed by ``line_id = b * L + l``.
+
+    Attributes:
+        bi, li, si: (K,) int64 frame, line and sample (the first of the new label).
+        line_id: (K,) int64 ``bi * L + li``.
+        after, before: (K,) int32 labels at ``si`` and ``si - 1``.
+        lab0: (B * L,) int32 label of each line's first sample.
+        first: (B * L,) int64 first tissue sample of each line: 0 when the line starts
+            in tissue, else where it leaves the air (S when it never does).
+        coupled: (B * L,) bool, the line enters tissue within the gel allowance of the
+            face's air gap (``tab.max_gap_samples``).
+        in_contact: (B,) bool, at least ``min_coupled`` of the frame's lines coupled.
+    """
+
+    bi: torch.Tensor
+    li: torch.Tensor
+    si: torch.Tensor
+    line_id: torch.Tensor
+    after: torch.Tensor
+    before: torch.Tensor
+    lab0: torch.Tensor
+    first: torch.Tensor
+    coupled: torch.Tensor
+    in_contact: torch.Tensor
+
+
+def _march_lines(vol: _Volume, probe: CurvilinearProbe, T: np.ndarray) -> _Lines:
+    """Ray march: the label of every sample of every scan line of the (B, 4, 4) probe
+    poses ``T`` (world, metres), by nearest voxel, in one gather."""
+    f32 = dict(dtype=torch.float32, device=vol.flat.device)
+    A, U, radii = line_geometry(T, probe)
+    r = torch.tensor(radii, **f32)
+    # Labels by nearest voxel: +0.5 so truncation rounds (after clamping at 0).
+    Ai = torch.tensor((A - vol.origin_m) / vol.spacing_m + 0.5, **f32)
+    Ui = torch.tensor(U / vol.spacing_m, **f32)
+    labels = vol.flat.index_select(0, _axis_indices(Ai, Ui, r, vol.dims, vol.index_dtype)
+                                   .view(-1)).view(len(T), probe.n_lines, probe.n_samples)
+    return _Lines(A, U, r, Ai, Ui, labels, labels.to(torch.int32))
+
+
+def _find_interfaces(lines: _Lines, tab: _Tables, min_coupled: float) -> _Interfaces:
+    """Interfaces (label changes) along the lines and the coupling into the skin.
+
+    Interfaces carry all the sparse work: reflection, transmission, coupling, first
+    bone and first air along each line. A line is coupled when it leaves the air
+    within ``tab.max_gap_samples`` samples (the gap the curved face leaves on a flat
+    skin); a frame is in contact when a fraction >= ``min_coupled`` of its lines is.
+    """
+    B, L, S = lines.labels.shape
+    labels_i = lines.labels_i
+    bi, li, si = torch.nonzero(lines.labels[..., 1:] != lines.labels[..., :-1]).unbind(1)
+    si = si + 1
+    line_id = bi * L + li
+    after = labels_i[bi, li, si]
+    before = labels_i[bi, li, si - 1]
+    lab0 = labels_i[..., 0].reshape(-1)
+    air_first = _first_per_line(line_id[before == lab.AIR], si[before == lab.AIR], B * L, S)
+    first = torch.where(lab0 != lab.AIR, torch.zeros_like(air_first), air_first)
+    coupled = (first < S) & (first <= tab.max_gap_samples.repeat(B))
+    in_contact = coupled.view(B, L).to(torch.float32).mean(-1) >= min_coupled
+    return _Interfaces(bi, li, si, line_id, after, before, lab0, first, coupled, in_contact)
+
+
+def _bone_masks(tab: _Tables, probe: CurvilinearProbe, ifc: _Interfaces,
+                nthick: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """True bone masks (B, H, W) bool and first-bone depths (B * L,) float32 (metres
+    from the array surface, NaN where no bone is reached) of a chunk: the first bone
+    hit per line, if the beam gets there through no air, as a band ``nthick`` samples
+    thick; frames out of contact get none."""
     L, S = probe.n_lines, probe.n_samples
+    B = len(ifc.in_contact)
     BL = B * L
+    dev = ifc.si.device
+    after, before, line_id, si = ifc.after, ifc.before, ifc.line_id, ifc.si
     into_bone = tab.is_bone[after] & ~tab.is_bone[before]
     fb = _first_per_line(line_id[into_bone], si[into_bone], BL, S)
-    fb = torch.where(tab.is_bone[lab0], torch.zeros_like(fb), fb)
-    into_air = (after == lab.AIR) & (si > first[line_id])
+    fb = torch.where(tab.is_bone[ifc.lab0], torch.zeros_like(fb), fb)
+    into_air = (after == lab.AIR) & (si > ifc.first[line_id])
     fa = _first_per_line(line_id[into_air], si[into_air], BL, S)
-    reached = (fb < S) & coupled & (fb < fa)
+    reached = (fb < S) & ifc.coupled & (fb < fa)
     band = torch.zeros((B, L * S + 1), dtype=torch.bool, device=dev)  # last: off-fan
     rl = torch.nonzero(reached).view(-1)
     cols = (fb[rl, None] + torch.arange(nthick, device=dev)).clamp_(max=S - 1)
@@ -351,7 +465,7 @@ def _bone_masks(tab, probe, B: int, after, before, lab0, line_id, si, first, cou
     mimg = band.index_select(1, tab.nearest).view(B, *tab.fan.shape)
     depth = torch.full((BL,), float("nan"), dtype=torch.float32, device=dev)
     depth[rl] = tab.depths[fb[rl]]
-    mimg[~in_contact] = False
+    mimg[~ifc.in_contact] = False
     return mimg, depth
 
 
@@ -393,92 +507,100 @@ def _first_per_line(line_id: torch.Tensor, s: torch.Tensor, n_lines: int,
     return out.scatter_reduce_(0, line_id, s, reduce="amin")
 
 
-def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
-                    texture: SpeckleTexture, tex: torch.Tensor, T: np.ndarray,
-                    gain_db: float, dr_db: float, want_env: bool, nthick: int,
-                    min_coupled: float, noise_amp: torch.Tensor | None, seed: int,
-                    pixels: bool = True):
-    dev = vol.flat.device
-    B, L, S = len(T), probe.n_lines, probe.n_samples
-    BL = B * L
-    f32 = dict(dtype=torch.float32, device=dev)
+def _reflection(tab: _Tables, ifc: _Interfaces
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Specular reflection at each interface at normal incidence.
 
-    R = T[:, :3, :3]
-    A, U, radii = line_geometry(T, probe)
-    r = torch.tensor(radii, **f32)
-
-    # Labels by nearest voxel: +0.5 so truncation rounds (after clamping at 0).
-    Ai = torch.tensor((A - vol.origin_m) / vol.spacing_m + 0.5, **f32)
-    Ui = torch.tensor(U / vol.spacing_m, **f32)
-    labels = vol.flat.index_select(0, _axis_indices(Ai, Ui, r, vol.dims, vol.index_dtype)
-                                   .view(-1)).view(B, L, S)
-    labels_i = labels.to(torch.int32)
-
-    # Interfaces (label changes) carry all the sparse work: reflection, transmission,
-    # coupling, first bone and first air along each line.
-    bi, li, si = torch.nonzero(labels[..., 1:] != labels[..., :-1]).unbind(1)
-    si = si + 1
-    line_id = bi * L + li
-    after = labels_i[bi, li, si]
-    before = labels_i[bi, li, si - 1]
-    lab0 = labels_i[..., 0].reshape(-1)
-    air_first = _first_per_line(line_id[before == lab.AIR], si[before == lab.AIR], BL, S)
-    first = torch.where(lab0 != lab.AIR, torch.zeros_like(air_first), air_first)
-    coupled = (first < S) & (first <= tab.max_gap_samples.repeat(B))
-    in_contact = coupled.view(B, L).to(torch.float32).mean(-1) >= min_coupled
-    if not pixels:
-        mimg, depth = _bone_masks(tab, probe, B, after, before, lab0, line_id, si, first,
-                                  coupled, in_contact, nthick, dev)
-        return [np.zeros((B, *tab.fan.shape), np.uint8), mimg.cpu().numpy(),
-                in_contact.cpu().numpy(), depth.view(B, L).cpu().numpy()]
-    # Air between the face and the skin is gel (the tissue conforms to the face).
-    at_contact = coupled[line_id] & (si == first[line_id])
-    z_after = tab.impedance[after]
-    z_before = torch.where(at_contact, tab.impedance[lab.GEL], tab.impedance[before])
+    Returns:
+        ``(refl, trans, at_contact)``, each (K,): the amplitude reflection coefficient
+        ``|Z2 - Z1| / (Z2 + Z1)`` (impedances in MRayl; dimensionless), the round-trip
+        amplitude transmission ``ln(1 - refl^2)`` (nepers), and whether the interface
+        is a coupled line's entry into the skin, where the air above counts as gel
+        (the tissue conforms to the face).
+    """
+    at_contact = ifc.coupled[ifc.line_id] & (ifc.si == ifc.first[ifc.line_id])
+    z_after = tab.impedance[ifc.after]
+    z_before = torch.where(at_contact, tab.impedance[lab.GEL], tab.impedance[ifc.before])
     refl = (z_after - z_before).abs_() / (z_after + z_before)
     trans = torch.log1p(-refl.square().clamp_(max=1.0 - 1e-6))
+    return refl, trans, at_contact
 
-    # Round-trip transmission and attenuation (and TGC), cumulative in the log domain.
-    step_log = tab.neg_loss.index_select(0, labels_i.view(-1)).view(B, L, S)
+
+def _attenuation(tab: _Tables, lines: _Lines, ifc: _Interfaces, trans: torch.Tensor,
+                 at_contact: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Round-trip transmission loss and attenuation, with the TGC, down each line,
+    cumulative in the log domain (nepers per sample, ``tab.neg_loss``).
+
+    The air gap above a coupled line's skin is gel (its loss is undone); an uncoupled
+    line is dark from its first sample.
+
+    Returns:
+        ``(echo_gain, gain)``: (K,) amplitude factor of the round trip down to each
+        interface (the samples above it), and (B, L, S) the factor at each sample.
+    """
+    B, L, S = lines.labels.shape
+    bi, li, si, first, coupled = ifc.bi, ifc.li, ifc.si, ifc.first, ifc.coupled
+    step_log = tab.neg_loss.index_select(0, lines.labels_i.view(-1)).view(B, L, S)
     step_log[bi, li, si] += trans
     bl = torch.nonzero(coupled & (first > 0)).view(-1)
-    step_log.view(BL, S)[bl, first[bl]] += first[bl] * tab.air_loss  # undo the air gap
+    step_log.view(B * L, S)[bl, first[bl]] += first[bl] * tab.air_loss  # undo the air gap
     step_log[..., 0] -= (~coupled).view(B, L) * 1e4
     cum = step_log.cumsum_(-1)
-    echo_gain = (cum[bi, li, si - 1] + at_contact * (first[line_id] * tab.air_loss)).exp_()
-    gain = cum.exp_()
+    echo_gain = (cum[bi, li, si - 1] + at_contact * (first[ifc.line_id] * tab.air_loss)).exp_()
+    return echo_gain, cum.exp_()
 
-    # Incidence angle, only where an echo could show (not in shadows, not beyond air).
+
+def _specular_echoes(vol: _Volume, tab: _Tables, probe: CurvilinearProbe, lines: _Lines,
+                     ifc: _Interfaces, refl: torch.Tensor,
+                     echo_gain: torch.Tensor) -> torch.Tensor:
+    """(K,) echo amplitude of each interface (``refl``, overwritten): the reflection
+    coefficient times the round-trip gain, weighted by cos^2 of the incidence angle.
+    The angle is computed only where an echo could show (not in shadows, not beyond
+    air): elsewhere the weight is 1."""
     echo = refl.mul_(echo_gain)
     seen = torch.nonzero(echo > _VISIBLE_ECHO).view(-1)
-    Ub = Ui[bi[seen], li[seen]]
-    centre = Ai[bi[seen]] + Ub * (r[si[seen]] - 0.5 * probe.sample_spacing_m)[:, None]
+    Ub = lines.Ui[ifc.bi[seen], ifc.li[seen]]
+    centre = lines.Ai[ifc.bi[seen]] + Ub * (lines.r[ifc.si[seen]]
+                                            - 0.5 * probe.sample_spacing_m)[:, None]
     echo[seen] *= _incidence_cos(vol, tab, centre, Ub).square_()
+    return echo
 
-    # World-fixed speckle: texture cells through the per-frame elevation alignment.
-    Rz = elevation_alignment(R)
-    At = torch.tensor(np.einsum("bij,bj->bi", Rz, A) / texture.cell_m + CELL_OFFSET, **f32)
-    Ut = torch.tensor(np.einsum("bij,blj->bli", Rz, U) / texture.cell_m, **f32)
+
+def _speckle(texture: SpeckleTexture, tex: torch.Tensor, tab: _Tables, T: np.ndarray,
+             lines: _Lines, gain: torch.Tensor) -> torch.Tensor:
+    """(2, B, L, S) float32 I/Q of the diffuse backscatter: world-fixed scatterers of
+    the texture (cells of ``texture.cell_m`` metres, read through each frame's
+    elevation alignment), scaled by each tissue's backscatter amplitude and the
+    round-trip ``gain``. Sparse tissues keep only their strongest scatterers (|z|^2
+    above a per-tissue threshold)."""
+    B, L, S = lines.labels.shape
+    f32 = dict(dtype=torch.float32, device=gain.device)
+    Rz = elevation_alignment(T[:, :3, :3])
+    At = torch.tensor(np.einsum("bij,bj->bi", Rz, lines.A) / texture.cell_m + CELL_OFFSET,
+                      **f32)
+    Ut = torch.tensor(np.einsum("bij,blj->bli", Rz, lines.U) / texture.cell_m, **f32)
     m, nt = texture.n_cells - 1, texture.n_cells
     tidx = None
     for ax in range(3):
-        c = torch.addcmul(At[:, ax, None, None], Ut[:, :, ax, None], r)
+        c = torch.addcmul(At[:, ax, None, None], Ut[:, :, ax, None], lines.r)
         c = c.to(torch.int32).bitwise_and_(m)
         tidx = c if tidx is None else tidx.mul_(nt).add_(c)
     # One 4-byte gather per sample (re, im as two float16), then planar float32.
     packed = tex.index_select(0, tidx.view(-1)).view(torch.float16).view(-1, 2)
     iq = torch.empty((2, B, L, S), **f32)
     iq.view(2, -1).copy_(packed.t())
-    li_flat = labels_i.view(-1)
-    # Sparse tissues keep only their strongest scatterers (|z|^2 above a threshold).
+    li_flat = lines.labels_i.view(-1)
     power = iq[0].square().addcmul_(iq[1], iq[1])
     amp = tab.backscatter.index_select(0, li_flat).view(B, L, S)
     amp = amp.masked_fill_(power <= tab.threshold.index_select(0, li_flat).view(B, L, S),
                            0.0).mul_(gain)
-    iq.mul_(amp)
-    iq[0, bi, li, si] += echo
+    return iq.mul_(amp)
 
-    # PSF: axial pulse (fixed taps), lateral beam widening with depth (per-depth taps).
+
+def _psf(iq: torch.Tensor, tab: _Tables) -> torch.Tensor:
+    """(2, B, L, S) I/Q line data through the point spread function: the axial pulse
+    (fixed taps along the samples) and the lateral beam, whose width (metres) grows
+    with depth (per-depth taps across the lines, renormalised at the fan's edges)."""
     ax_out = iq.clone() if tab.axial else iq
     for k, v in tab.axial:
         if k > 0:
@@ -492,33 +614,73 @@ def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
             lat[:, :, :-t].addcmul_(ax_out[:, :, t:], tab.lateral[hl + t])
         elif t < 0:
             lat[:, :, -t:].addcmul_(ax_out[:, :, :t], tab.lateral[hl + t])
-    lat.mul_(tab.lateral_edge)
-    if noise_amp is not None:  # receiver noise enters before the TGC amplifies it
-        table = receiver_noise(str(dev))
-        n = torch.stack([table[:, o:o + L * S] for o in noise_offsets(T, seed, L * S)], 1)
-        lat.view(2, B, L * S).addcmul_(n.to(torch.float32), noise_amp)
-    power = lat[0].square_().addcmul_(lat[1], lat[1])
+    return lat.mul_(tab.lateral_edge)
 
-    env = power.sqrt() if want_env else None
 
-    # Log compression (10 log10 of power) and scan conversion.
+def _add_receiver_noise(iq: torch.Tensor, noise_amp: torch.Tensor, T: np.ndarray,
+                        seed: int) -> None:
+    """Add receiver noise to the (2, B, L, S) I/Q in place: the fixed complex noise
+    table at a window per pose and seed, times ``noise_amp`` (L * S,) (linear
+    amplitude, already scaled by the TGC that amplifies it)."""
+    _, B, L, S = iq.shape
+    table = receiver_noise(str(iq.device))
+    n = torch.stack([table[:, o:o + L * S] for o in noise_offsets(T, seed, L * S)], 1)
+    iq.view(2, B, L * S).addcmul_(n.to(torch.float32), noise_amp)
+
+
+def _log_compress(power: torch.Tensor, gain_db: float, dr_db: float) -> torch.Tensor:
+    """Grey levels in [0, 255] (float32) of the envelope power (linear, overwritten):
+    10 log10 of the power plus ``gain_db``, the top ``dr_db`` dB below
+    :data:`REFERENCE_AMPLITUDE` mapped onto 0..255."""
     scale = 255.0 / dr_db
-    grey = power.clamp_min_(1e-24).log10_().mul_(10.0 * scale).add_(
+    return power.clamp_min_(1e-24).log10_().mul_(10.0 * scale).add_(
         (gain_db + dr_db - 20.0 * math.log10(REFERENCE_AMPLITUDE)) * scale).clamp_(0.0, 255.0)
-    grid = tab.scan_grid.expand(B, -1, -1, -1)
-    img = F.grid_sample(grey[:, None], grid, mode="bilinear", align_corners=True)[:, 0]
-    # Values are >= 0, so adding 0.5 and truncating rounds; outside the fan gives 0.
-    img = img.mul_(tab.fan_f).add_(tab.fan_half).to(torch.uint8)
 
-    mimg, depth = _bone_masks(tab, probe, B, after, before, lab0, line_id, si, first,
-                              coupled, in_contact, nthick, dev)
-    off = ~in_contact
+
+def _scan_convert(lines_data: torch.Tensor, tab: _Tables) -> torch.Tensor:
+    """(B, H, W) float32 fan image of (B, L, S) line data, bilinear in (line, sample),
+    0 outside the fan."""
+    grid = tab.scan_grid.expand(len(lines_data), -1, -1, -1)
+    img = F.grid_sample(lines_data[:, None], grid, mode="bilinear", align_corners=True)[:, 0]
+    return img.mul_(tab.fan_f)
+
+
+def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
+                    texture: SpeckleTexture, tex: torch.Tensor, T: np.ndarray,
+                    gain_db: float, dr_db: float, want_env: bool, nthick: int,
+                    min_coupled: float, noise_amp: torch.Tensor | None, seed: int,
+                    pixels: bool = True) -> list[np.ndarray]:
+    """Frames of the (B, 4, 4) poses ``T``: ``[images, bone_masks, in_contact,
+    bone_depth_m]`` (+ ``[envelope, envelope_lines]`` when ``want_env``) as in
+    :class:`BModeResult`; ``pixels=False`` leaves the images black and skips their
+    stages (reflection to scan conversion)."""
+    B, L = len(T), probe.n_lines
+    lines = _march_lines(vol, probe, T)
+    ifc = _find_interfaces(lines, tab, min_coupled)
+    mimg, depth = _bone_masks(tab, probe, ifc, nthick)
+    out = [np.zeros((B, *tab.fan.shape), np.uint8), mimg.cpu().numpy(),
+           ifc.in_contact.cpu().numpy(), depth.view(B, L).cpu().numpy()]
+    if not pixels:
+        return out
+    refl, trans, at_contact = _reflection(tab, ifc)
+    echo_gain, gain = _attenuation(tab, lines, ifc, trans, at_contact)
+    echo = _specular_echoes(vol, tab, probe, lines, ifc, refl, echo_gain)
+    iq = _speckle(texture, tex, tab, T, lines, gain)
+    iq[0, ifc.bi, ifc.li, ifc.si] += echo
+    iq = _psf(iq, tab)
+    if noise_amp is not None:  # receiver noise enters before the TGC amplifies it
+        _add_receiver_noise(iq, noise_amp, T, seed)
+    power = iq[0].square_().addcmul_(iq[1], iq[1])
+    env = power.sqrt() if want_env else None
+    # Values are >= 0, so adding 0.5 and truncating rounds; outside the fan gives 0.
+    img = _scan_convert(_log_compress(power, gain_db, dr_db), tab).add_(tab.fan_half)
+    img = img.to(torch.uint8)
+    off = ~ifc.in_contact
     img[off] = 0
-    out = [img.cpu().numpy(), mimg.cpu().numpy(), in_contact.cpu().numpy(),
-           depth.view(B, L).cpu().numpy()]
+    out[0] = img.cpu().numpy()
     if want_env:
-        eimg = F.grid_sample(env[:, None], grid, mode="bilinear", align_corners=True)[:, 0]
-        eimg.mul_(tab.fan_f)[off] = 0.0
+        eimg = _scan_convert(env, tab)
+        eimg[off] = 0.0
         env[off] = 0.0
         out += [eimg.cpu().numpy(), env.cpu().numpy()]
     return out

@@ -22,6 +22,7 @@ import numpy as np
 
 from envs.core import labels as lab
 from envs.core.io import atomic_path
+from envs.world.anatomy import sample_spine
 from envs.world.phantom import Phantom
 from envs.world.ultrasound import CurvilinearProbe, probe_pose_looking_down, simulate_bmode
 
@@ -117,9 +118,6 @@ def main(argv: list[str] | None = None) -> list[Path]:
     p.add_argument("--kind", choices=("patient", "phantom"), default="patient")
     p.add_argument("--level", default="L3", help="vertebra of the views (L1..L4)")
     args = p.parse_args(argv)
-
-    from envs.world.anatomy import sample_spine
-
     phantom = Phantom.from_spine(sample_spine(args.seed), kind=args.kind)
     views = gallery_views(phantom, args.level)
     # A water-like gel barely attenuates: the operator turns the TGC down.

@@ -2,7 +2,7 @@
 
 Geometry is built in the vertebra's local frame, in millimetres (the anatomy tables
 are in mm; :mod:`envs.world.anatomy` converts to world metres): origin at the centre of the
-body, x lateral (same sense as world x, the patient's left), y along the body axis
+body, x lateral (same sense as world x, the patient's right), y along the body axis
 (cranial), z posterior. ``b = depth / 2`` is the posterior wall of the body.
 
 A vertebra is the smooth union of a body (kidney-shaped section, concave waist,
@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from envs.world import sdf
+
 BLEND_MM = 2.5  #: smooth-union radius between parts
 #: how far the blend of the two laminae fills the front of their midline junction (mm,
 #: measured); the laminae are set back by it so the canal keeps its sampled depth
@@ -122,7 +123,7 @@ def vertebra_program(P: dict, joint_up: dict[int, Joint] | None,
     keys: dict = {"tp": {}, "canal_post": g["canal_post"], "sp_tip": g["sp_tip"],
                   "lamina_center": g["lamina_center"]}
     for s in (1, -1):
-        PW = P["PW_l"] if s > 0 else P["PW_r"]
+        PW = P["PW_r"] if s > 0 else P["PW_l"]
         xc = s * (P["CW"] / 2.0 + PW / 2.0)
         yc, hy, hx = g["ped_y"], P["PH"] / 2.0, PW / 2.0
         z0, z1 = b - 5.0, b + P["Lp"] + 1.0
@@ -139,7 +140,7 @@ def vertebra_program(P: dict, joint_up: dict[int, Joint] | None,
         rows.append(sdf.part_row(sdf.SLAB, sdf.slab_params(J, M2, (0, 1, 0), (hv, hv), (hw, hw),
                                                            2.0), lo, hi, BLEND_MM))
         # Transverse process (L5: stout, springing from pedicle and body).
-        half_span = P["TP_l"] if s > 0 else P["TP_r"]
+        half_span = P["TP_r"] if s > 0 else P["TP_l"]
         if P.get("tp_stout"):
             A = np.array([s * (P["CW"] / 2.0 + 0.5 * PW), g["tp_y"] - 1.0, b + 1.0])
             hv_tp, hw_tp = (8.0, 6.0), (5.0, 4.0)

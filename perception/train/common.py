@@ -14,7 +14,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs.core.io import atomic_path, save_weights
+from envs.core.io import atomic_path, read_manifest, save_weights
 
 
 def cached_arrays(path: Path, make: Callable[[], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -72,8 +72,6 @@ def init_provenance(init: str, weights_file: Path, weights_name: str) -> dict[st
     None when training from scratch or from other weights."""
     if not init or Path(init).resolve() != Path(weights_file).resolve():
         return None
-    from envs.core.io import read_manifest
-
     prev = read_manifest().get(weights_name, {})
     return {k: prev.get(k) for k in ("command", "steps_done", "held_out")}
 

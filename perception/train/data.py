@@ -6,12 +6,12 @@ phantoms, with the simulator's true bone masks, plus image augmentation (gain, g
 noise, lateral flip).
 
 Levels: surface point clouds labelled L1..L5 / other, either from the full chain
-(sweep poses -> simulated frames -> true or U-Net masks -> compounding -> marching
-cubes + FPS; each point labelled by the nearest bone voxel of the phantom) or from
+(sweep poses -> the scan pipeline: simulated frames, true or U-Net masks, compounding,
+marching cubes + FPS; each point labelled by the nearest true bone) or from
 clean ultrasound-aware ray casts of the meshes; plus the pose augmentation a patient
 on the table allows.
 
-World frame, metres: x to the patient's left, y cranial, z up (posterior). Probe
+World frame, metres: x to the patient's right, y cranial, z up (posterior). Probe
 frame: z along the beam, x along the array, y elevation.
 """
 
@@ -22,16 +22,18 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from completion.partial import first_hits, random_sweep, sweep_rays
 from envs.core import labels as lab
-from perception.compounding import Compounder
-from perception.surface import extract_surface_points
+from envs.core.geometry import farthest_points
+from envs.pipeline import PipelineConfig, ScanPipeline
+from envs.sweep.env import LumbarSweepEnv
+from envs.world.anatomy import sample_spine
+from envs.world.level_truth import LevelOracle
+from envs.world.patients import SyntheticPatients
+from envs.world.phantom import Phantom
+from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
 
 SWEEP_PATTERNS = ("linear", "u_shape", "zigzag")
-#: Level labels of the classifier: VerSe label -> class (1..5 for L1..L5; others 0).
-_CLASS_OF_LABEL = np.zeros(256, dtype=np.int64)
-for _k, _name in enumerate(lab.LUMBAR, start=1):
-    _CLASS_OF_LABEL[lab.LEVEL_LABELS[_name]] = _k
-
 
 # --------------------------------------------------------------------------- patients
 def make_phantom(seed: int, kind: str | None = None):
@@ -42,9 +44,6 @@ def make_phantom(seed: int, kind: str | None = None):
         kind: ``"patient"`` or ``"phantom"``; None picks one from the seed (1 in 4
             phantoms, as the paper's training data came from a phantom).
     """
-    from envs.world.anatomy import sample_spine
-    from envs.world.phantom import Phantom
-
     if kind is None:
         kind = "phantom" if np.random.default_rng([seed, 7]).random() < 0.25 else "patient"
     if kind not in ("patient", "phantom"):
@@ -193,8 +192,6 @@ def segmentation_frames(seed: int, n_frames: int, kind: str | None = None,
         images (M, H, W) uint8 and masks (M, H, W) bool, M <= n_frames: the frames
         whose probe is in contact with the skin.
     """
-    from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
-
     phantom = make_phantom(seed, kind)
     rng = np.random.default_rng([seed, 1])
     probe = CurvilinearProbe() if probe is None else probe
@@ -213,38 +210,18 @@ def segmentation_frames(seed: int, n_frames: int, kind: str | None = None,
 
 
 # --------------------------------------------------------------------------- levels
-def point_classes(phantom, points: np.ndarray, radius_m: float = 2e-3) -> np.ndarray:
-    """(N,) level class (1..5 L1..L5, 0 other) of the nearest bone voxel to each point.
+def point_classes(phantom, points: np.ndarray, radius_m: float = 2e-3,
+                  oracle: LevelOracle | None = None) -> np.ndarray:
+    """(N,) level class (1..5 L1..L5, 0 other) of the nearest true bone to each point
+    (:class:`envs.world.level_truth.LevelOracle` of ``phantom``, or ``oracle``).
 
-    Points with no bone voxel within ``radius_m`` (noise, soft-tissue echoes) are 0.
+    Points with no bone within ``radius_m`` (noise, soft-tissue echoes) are 0.
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
-    r = max(1, int(np.ceil(radius_m / phantom.spacing_m)))
-    g = np.arange(-r, r + 1)
-    off = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-    dist = np.linalg.norm(off, axis=1)
-    off = off[np.argsort(dist, kind="stable")][np.sort(dist) <= radius_m / phantom.spacing_m]
-    base = np.rint(phantom.world_to_index(pts)).astype(np.int64)
-    shape = np.asarray(phantom.shape)
-    out = np.zeros(len(pts), dtype=np.int64)
-    found = np.zeros(len(pts), dtype=bool)
-    is_bone = np.zeros(256, dtype=bool)
-    is_bone[list(lab.BONE_LABELS)] = True
-    for o in off:  # nearest first: the first bone voxel met is the nearest
-        idx = base + o
-        ok = ~found & np.all((idx >= 0) & (idx < shape), axis=1)
-        if not ok.any():
-            continue
-        v = phantom.labels[idx[ok, 0], idx[ok, 1], idx[ok, 2]]
-        hit = is_bone[v]
-        sel = np.nonzero(ok)[0][hit]
-        out[sel] = _CLASS_OF_LABEL[v[hit]]
-        found[sel] = True
-        if found.all():
-            break
-    return out
+    oracle = LevelOracle.from_phantom(phantom) if oracle is None else oracle
+    return oracle.predict(pts, max_dist_m=radius_m)
 
 
 @dataclass(frozen=True)
@@ -259,28 +236,22 @@ class LevelSample:
 
 
 def chain_sample(phantom, pattern: str, rng: np.random.Generator, n_points: int = 4096,
-                 segmenter=None, probe=None, spacing_m: float = 5e-4) -> tuple[np.ndarray,
-                                                                            np.ndarray]:
+                 segmenter=None, probe=None) -> tuple[np.ndarray, np.ndarray]:
     """Points and classes of one sweep through the full chain.
 
-    Sweep poses -> ``simulate_bmode`` -> masks (the true masks, or ``segmenter``'s on
-    the frames) -> :class:`Compounder` -> :func:`extract_surface_points`; each point
-    is labelled by :func:`point_classes`.
+    Sweep poses -> :class:`envs.pipeline.ScanPipeline` (the true masks, or
+    ``segmenter``'s on the frames; compounding; surface points); each point is labelled
+    by :func:`point_classes`.
     """
-    from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
-
-    probe = CurvilinearProbe() if probe is None else probe
+    oracle = LevelOracle.from_phantom(phantom)
     T_world_probe = sweep_poses(phantom, pattern, rng)
-    res = simulate_bmode(phantom, T_world_probe, probe, seed=int(rng.integers(1 << 31)))
-    keep = np.asarray(res.in_contact, dtype=bool)
-    masks = (np.asarray(res.bone_masks, dtype=bool) if segmenter is None
-             else segmenter.predict(np.asarray(res.images)))[keep]
-    T_world_image = T_world_probe[keep] @ np.asarray(probe.T_probe_image)
-    comp = Compounder(spacing_m=spacing_m, slice_thickness_m=1e-3)
-    for s in range(0, len(masks), 64):
-        comp.add(masks[s:s + 64], T_world_image[s:s + 64])
-    pts = extract_surface_points(comp, n=n_points)
-    return pts, point_classes(phantom, pts)
+    config = PipelineConfig(slice_thickness_m=1e-3, n_surface_points=n_points,
+                            speckle_seed=int(rng.integers(1 << 31)), frames_per_batch=64)
+    pipe = ScanPipeline(phantom, config, probe=CurvilinearProbe() if probe is None else probe,
+                        segmenter=segmenter, oracle=oracle)
+    pipe.add_frames(T_world_probe)
+    pts = pipe.update().points_m
+    return pts, point_classes(phantom, pts, oracle=oracle)
 
 
 #: Scans of :func:`env_samples`: the paper's three protocols, Linear with a cranial fan
@@ -323,9 +294,6 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
     Returns:
         a list of ``(points (N, 3) world m, classes (N,) int 0..5)``, N <= n_points.
     """
-    from envs.world.patients import SyntheticPatients
-    from envs.sweep.env import LumbarSweepEnv
-
     for s in scans:
         if s not in ENV_SCANS:
             raise ValueError(f"scan must be one of {ENV_SCANS}, got {s!r}")
@@ -351,7 +319,8 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
             done, t = terminated or truncated, t + 1
             pts = np.asarray(env.points_m, dtype=np.float64)
             if len(pts) >= 64:
-                out.append((pts, point_classes(env.patient.phantom, pts)))
+                out.append((pts, point_classes(env.patient.phantom, pts,
+                                               oracle=env.patient.levels)))
     return out
 
 
@@ -363,9 +332,6 @@ def raycast_sample(spine, rng: np.random.Generator, n_points: int = 4096,
     oblique echoes dropped) with one of the paper's sweep families, then Gaussian
     noise and FPS.
     """
-    from completion.partial import first_hits, random_sweep, sweep_rays
-    from perception.surface import farthest_points
-
     o, d = sweep_rays(spine.meshes, random_sweep(rng), rng=rng)
     hits = first_hits(spine.meshes, o, d, max_range_m=0.17)
     cls_of_name = np.array([lab.LUMBAR.index(nm) + 1 if nm in lab.LUMBAR else 0

@@ -27,8 +27,9 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from envs.core.io import cache_dir, update_manifest, write_json_atomic
-from perception.train import data
+from completion.synthetic import toy_spine
+from envs.core.io import cache_dir, read_manifest, update_manifest, write_json_atomic
+from envs.world.anatomy import sample_spine
 from perception.levels import (
     CLASS_NAMES,
     N_CLASSES,
@@ -38,6 +39,8 @@ from perception.levels import (
     normalize_points,
 )
 from perception.pointnet import PointNetSeg
+from perception.segmentation import BoneSegmenter
+from perception.train import data
 from perception.train.common import (
     cached_arrays,
     command_line,
@@ -117,12 +120,8 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
         clouds, classes = [p for p, _ in samples], [c for _, c in samples]
     elif source in ("raycast", "toy_raycast"):
         if source == "raycast":
-            from envs.world.anatomy import sample_spine
-
             spine = sample_spine(seed)
         else:
-            from completion.synthetic import toy_spine
-
             spine = toy_spine(seed)
         for _ in range(len(data.SWEEP_PATTERNS) * a.sweeps_per_pattern):
             p, c = data.raycast_sample(spine, rng, a.n_points)
@@ -131,8 +130,6 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
     else:
         segmenter = None
         if source == "chain_unet":
-            from perception.segmentation import BoneSegmenter
-
             segmenter = BoneSegmenter.pretrained()
         phantom = data.make_phantom(seed)
         for pattern in data.SWEEP_PATTERNS:
@@ -205,8 +202,6 @@ def held_out_sets(a: Args) -> dict[str, list]:
 def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
     """Score the weights at ``a.out`` on the held-out clouds of every ``--eval-source``
     and add the scores to their manifest entry (``held_out_by_source``)."""
-    from envs.core.io import read_manifest
-
     clf = LevelClassifier.pretrained(a.out, device="cpu")
     by_source = {src: evaluate(clf, clouds) for src, clouds in held_out_sets(a).items()}
     if not a.no_manifest:

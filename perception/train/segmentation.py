@@ -24,8 +24,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs.core.io import cache_dir, update_manifest, write_json_atomic
-from perception.train import data
+from envs.core.io import cache_dir, save_figure, update_manifest, write_json_atomic
+from envs.world.ultrasound import CurvilinearProbe, env_probe
 from perception.segmentation import (
     WEIGHTS_FILE,
     WEIGHTS_NAME,
@@ -34,6 +34,7 @@ from perception.segmentation import (
     dice_score,
     mean_surface_distance,
 )
+from perception.train import data
 from perception.train.common import (
     cached_arrays,
     command_line,
@@ -88,8 +89,6 @@ def patient_frames(seed: int, a: Args, env: bool = False) -> tuple[np.ndarray, n
 
     def make() -> dict[str, np.ndarray]:
         if a.source == "sim":
-            from envs.world.ultrasound import env_probe
-
             im, m = data.segmentation_frames(seed, n, probe=env_probe() if env else None)
         else:
             im, m = data.synthetic_frames(np.random.default_rng([seed, 2]), n)
@@ -116,8 +115,6 @@ def pixel_spacing_m(a: Args, env: bool = False) -> tuple[float, float]:
     sweep environment's probe)."""
     if a.source == "synthetic":
         return (5e-4, 5e-4)
-    from envs.world.ultrasound import CurvilinearProbe, env_probe
-
     T = np.asarray((env_probe() if env else CurvilinearProbe()).T_probe_image)
     return (float(np.linalg.norm(T[:3, 1])), float(np.linalg.norm(T[:3, 0])))
 
@@ -157,7 +154,6 @@ def heldout_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.n
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from envs.core.io import save_figure
 
     n = len(images)
     fig, axes = plt.subplots(3, n, figsize=(2.2 * n, 6.6), squeeze=False)

@@ -1,0 +1,42 @@
+"""The learned stages of the env: injected, or the shipped weights (with a clear error
+when those are missing)."""
+
+from __future__ import annotations
+
+from completion.completer import Completer
+from completion.model import ShapeCompleter
+from envs.core.io import WeightsError
+from perception.levels import LevelClassifier
+from perception.segmentation import BoneSegmenter
+
+
+def _load(what: str, kwarg: str, loader):
+    try:
+        return loader()
+    except WeightsError as exc:
+        raise WeightsError(f"LumbarSweepEnv needs the trained {what}: {exc}. Train it, "
+                           f"or pass {kwarg}=... (any object with the same "
+                           f"methods).") from exc
+
+
+def load_components(perception: str, device: str, segmenter=None, level_classifier=None,
+                    completer=None):
+    """(segmenter, level_classifier, completer): the given ones, else the shipped ones;
+    the learned perception stages only for ``perception="learned"``."""
+    if completer is None:
+        completer = _load("shape-completion network", "completer", ShapeCompleter.pretrained)
+    if perception == "learned":
+        if segmenter is None:
+            segmenter = _load("bone segmentation U-Net", "segmenter",
+                              lambda: BoneSegmenter.pretrained(device=device))
+        if level_classifier is None:
+            level_classifier = _load("vertebra level PointNet", "level_classifier",
+                                     lambda: LevelClassifier.pretrained(device=device))
+    for name, obj in (("segmenter", segmenter), ("level_classifier", level_classifier)):
+        if obj is not None and not callable(getattr(obj, "predict", None)):
+            raise ValueError(f"{name} must have a predict() method, got {type(obj).__name__}")
+    if not isinstance(completer, Completer):
+        raise ValueError(f"completer must have n_in, complete_many() and "
+                         f"complete_with_uncertainty() (completion.completer.Completer), got "
+                         f"{type(completer).__name__}")
+    return segmenter, level_classifier, completer
