@@ -22,6 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 
 from envs.core.io import save_figure  # noqa: E402
+from envs.core.labels import LUMBAR  # noqa: E402
 from envs.render.scene import Camera, RobotScene  # noqa: E402
 
 PARTIAL_RGBA = (0.90, 0.15, 0.15, 1.0)
@@ -133,7 +134,7 @@ def qualitative_figure(path, partial: dict, completion: dict, truth: dict,
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    levels = [lv for lv in ("L1", "L2", "L3", "L4", "L5")
+    levels = [lv for lv in LUMBAR
               if lv in completion or lv in truth or lv in partial]
     if not levels:
         raise ValueError("no level to draw")

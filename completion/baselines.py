@@ -15,8 +15,7 @@ import trimesh
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from completion.partial import fps
-from envs.core.geometry import umeyama
+from envs.core.geometry import farthest_points, umeyama
 
 
 def partial_as_prediction(partial_m: np.ndarray) -> np.ndarray:
@@ -105,7 +104,7 @@ class MeanShapeTemplate:
             if not items:
                 raise ValueError(f"no cloud for level {level!r}")
             ref = np.asarray(items[0], dtype=np.float64)
-            ref = fps(ref, min(n_points, len(ref))) - ref.mean(0)
+            ref = ref[farthest_points(ref, min(n_points, len(ref)))] - ref.mean(0)
             acc = ref.copy()
             for c in items[1:]:
                 c = np.asarray(c, dtype=np.float64) - np.mean(c, axis=0)

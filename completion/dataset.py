@@ -21,12 +21,14 @@ from torch.utils.data import Dataset
 
 from completion.baselines import MeanShapeTemplate
 from completion.metrics import Normalization, arch_mask
-from completion.partial import raycast_partials, resample, sample_complete
+from completion.partial import raycast_partials, resample
 from completion.synthetic import toy_spine
+from envs.core.geometry import sample_complete
 from envs.core.io import atomic_path, cache_dir
+from envs.core.labels import LUMBAR
 from envs.world.anatomy import sample_spine
 
-LEVELS = ("L1", "L2", "L3", "L4", "L5")
+LEVELS = LUMBAR  #: the levels the network completes (envs.core.labels.LUMBAR)
 TRAIN_SEED0 = 1000
 VAL_SEEDS = tuple(range(900, 950))
 TEST_SEEDS = tuple(range(100))

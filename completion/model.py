@@ -33,10 +33,12 @@ from torch import nn
 
 from completion.baselines import MeanShapeTemplate
 from completion.metrics import Normalization
-from completion.partial import fps, resample
+from completion.partial import resample
+from envs.core.geometry import farthest_points
 from envs.core.io import WEIGHTS_DIR, load_network
+from envs.core.labels import LUMBAR
 
-LEVELS = ("L1", "L2", "L3", "L4", "L5")
+LEVELS = LUMBAR  #: the levels the network completes (envs.core.labels.LUMBAR)
 WEIGHTS_FILE = WEIGHTS_DIR / "completion.pt"
 REBUILD_COMMAND = "python -m completion.train"
 
@@ -221,8 +223,9 @@ class ShapeCompleter(nn.Module):
             if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < c.n_template:
                 raise ValueError(f"template of {level} must be (n >= {c.n_template}, 3), "
                                  f"got {pts.shape}")
-            pts = fps(pts - pts.mean(0), c.n_template)
-            first = _fps_index(pts, c.n_coarse)
+            pts = pts - pts.mean(0)
+            pts = pts[farthest_points(pts, c.n_template)]
+            first = farthest_points(pts, c.n_coarse)
             order = np.concatenate([first, np.setdiff1d(np.arange(len(pts)), first)])
             self.templates[LEVELS.index(level)] = torch.as_tensor(pts[order],
                                                                   dtype=self.templates.dtype)
@@ -428,14 +431,6 @@ def _ellipsoid(n: int, semi_axes_m=(0.04, 0.03, 0.025)) -> torch.Tensor:
     phi, theta = np.arccos(1 - 2 * i / n), np.pi * (1 + 5**0.5) * i
     unit = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
     return torch.as_tensor(unit * np.asarray(semi_axes_m), dtype=torch.float32)
-
-
-def _fps_index(points: np.ndarray, n: int) -> np.ndarray:
-    """Indices of a farthest-point subset of ``n`` of ``points`` (N, 3)."""
-    import fpsample
-
-    return np.asarray(fpsample.bucket_fps_kdline_sampling(
-        np.asarray(points, dtype=np.float32), n, h=5, start_idx=0), dtype=np.int64)
 
 
 def _merge_subset(partial: torch.Tensor, n: int) -> torch.Tensor:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 import trimesh
 
-from envs.core.geometry import fps, sample_complete
+from envs.core.geometry import farthest_points
 
 
 @dataclass(frozen=True)
@@ -204,7 +204,7 @@ def resample(points: np.ndarray, n: int, rng: np.random.Generator | None = None,
     if len(pts) == 0:
         raise ValueError("the point cloud is empty")
     if len(pts) >= n:
-        return fps(pts, n)
+        return pts[farthest_points(pts, n)]
     if warn:
         warnings.warn(f"partial has {len(pts)} points, fewer than the {n} the network takes; "
                       "resampling with repeats", stacklevel=3)

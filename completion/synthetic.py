@@ -16,10 +16,11 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from envs.core.labels import LUMBAR
 from envs.world.anatomy import Spine
 
 BODY_Z_M = 0.11
-LEVELS = ("L1", "L2", "L3", "L4", "L5")
+LEVELS = LUMBAR  #: the levels the network completes (envs.core.labels.LUMBAR)
 #: Mean sizes per level in mm: body width, body depth, body height, canal width,
 #: canal depth, transverse-process tip-to-tip, spinous-process length.
 _SIZES_MM = {

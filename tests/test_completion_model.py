@@ -138,7 +138,8 @@ def test_weights_round_trip(tmp_path, model):
 
 def test_template_baseline_beats_misplaced_template():
     from completion.baselines import MeanShapeTemplate, partial_as_prediction
-    from completion.partial import raycast_partials, sample_complete
+    from completion.partial import raycast_partials
+    from envs.core.geometry import sample_complete
     from completion.synthetic import toy_spine
 
     spines = [toy_spine(s) for s in (1000, 1001, 1002)]
@@ -209,7 +210,7 @@ def test_pair_cache_outside_repo(tmp_path, monkeypatch):
 
 def _toy_templates(n=2048):
     from completion.baselines import MeanShapeTemplate
-    from completion.partial import sample_complete
+    from envs.core.geometry import sample_complete
     from completion.synthetic import toy_spine
 
     spines = [toy_spine(s) for s in (1000, 1001)]

@@ -8,6 +8,7 @@ import trimesh
 
 from completion import partial as P
 from completion.synthetic import toy_spine
+from envs.core.geometry import sample_complete
 
 
 def _slab(z_top: float, size=0.04, thick=0.004, x=0.0) -> trimesh.Trimesh:
@@ -97,7 +98,7 @@ def test_context_crop_holds_neighbour_points():
 
 def test_sample_complete_even_and_on_surface():
     mesh = trimesh.creation.icosphere(subdivisions=3, radius=0.02)
-    pts = P.sample_complete(mesh, 500, seed=0)
+    pts = sample_complete(mesh, 500, seed=0)
     assert pts.shape == (500, 3)
     assert np.allclose(np.linalg.norm(pts, axis=1), 0.02, atol=5e-4)
     from scipy.spatial import cKDTree

@@ -84,6 +84,10 @@ def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
 def farthest_points(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
     """Indices (n,) of a farthest point sample of ``points`` (P, 3); all of them if P <= n.
 
+    The one farthest point sampler of the project: fpsample's bucket/kd-line variant,
+    near-exact FPS at a fraction of the O(P n) cost (its tree height 5, or less for
+    fewer than 64 points), on float32 coordinates.
+
     Args:
         points: (P, 3) float coordinates (any unit).
         n: number of points wanted (>= 1).
@@ -96,21 +100,10 @@ def farthest_points(points: np.ndarray, n: int, start: int = 0) -> np.ndarray:
         raise ValueError(f"n must be >= 1, got {n}")
     if points.shape[0] <= n:
         return np.arange(points.shape[0])
-    # The bucket/kd-line variant is near-exact FPS at a fraction of the O(P n) cost.
-    h = int(min(7, max(1, np.log2(points.shape[0]) - 1)))
-    idx = fpsample.bucket_fps_kdline_sampling(points, n, h=h, start_idx=int(start) % len(points))
+    h = int(min(5, max(1, np.log2(points.shape[0]) - 1)))
+    idx = fpsample.bucket_fps_kdline_sampling(points.astype(np.float32), n, h=h,
+                                              start_idx=int(start) % len(points))
     return np.asarray(idx, dtype=np.int64)
-
-
-def fps(points: np.ndarray, n: int) -> np.ndarray:
-    """Farthest point sampling of ``n`` of ``points`` (N >= n, (N, 3))."""
-    pts = np.asarray(points, dtype=np.float64)
-    if n > len(pts):
-        raise ValueError(f"cannot pick {n} points from {len(pts)}")
-    if n == len(pts):
-        return pts.copy()
-    idx = fpsample.bucket_fps_kdline_sampling(pts.astype(np.float32), n, h=5, start_idx=0)
-    return pts[np.asarray(idx, dtype=np.int64)]
 
 
 def sample_complete(mesh: trimesh.Trimesh, n: int = 4096, seed: int = 0,
@@ -124,4 +117,4 @@ def sample_complete(mesh: trimesh.Trimesh, n: int = 4096, seed: int = 0,
     if n < 1 or oversample < 1:
         raise ValueError(f"n and oversample must be >= 1, got {n}, {oversample}")
     dense, _ = trimesh.sample.sample_surface(mesh, n * oversample, seed=seed)
-    return fps(dense, n)
+    return dense[farthest_points(dense, n)]

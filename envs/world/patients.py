@@ -24,7 +24,10 @@ from scipy.spatial import cKDTree
 
 from envs.core.geometry import sample_complete
 from envs.core.labels import LUMBAR
+from envs.world.anatomy import Spine, sample_spine
 from envs.world.level_truth import LevelOracle
+from envs.world.nifti_io import spine_from_nifti
+from envs.world.phantom import Phantom
 from envs.world.robot import RobotSim
 
 #: Built patients kept per process (each holds a label volume and a MuJoCo model).
@@ -230,9 +233,6 @@ class SyntheticPatients(PatientSource):
         return (self.tissue, self.spacing_m, self.mesh_spacing_m)
 
     def _build(self, key: str) -> Patient:
-        from envs.world.anatomy import sample_spine
-        from envs.world.phantom import Phantom
-
         seed = int(key.split("-", 1)[1])
         spine = sample_spine(seed, spacing_m=self.mesh_spacing_m)
         phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m)
@@ -254,8 +254,6 @@ def recentre(spine, l3_z_m: float = 0.115):
     Loaded spines come in their scanner's world; the robot's reach is set up around
     the L3 body centre at the origin of the table.
     """
-    from envs.world.anatomy import Spine
-
     shift = np.array([0.0, 0.0, l3_z_m]) - _lumbar_center(spine)
     meshes = {}
     for name, mesh in spine.meshes.items():
@@ -306,10 +304,6 @@ class NiftiPatients(PatientSource):
         return (self.tissue, self.spacing_m)
 
     def _build(self, key: str) -> Patient:
-        from envs.world.anatomy import Spine
-        from envs.world.nifti_io import spine_from_nifti
-        from envs.world.phantom import Phantom
-
         spine = recentre(spine_from_nifti(key))
         if not spine.landmarks:
             spine = Spine(meshes=spine.meshes, landmarks=landmarks_from_meshes(spine.meshes),

@@ -51,6 +51,7 @@ from envs.world.opspace import (
     stiffness_matrices,
     task_inertia,
 )
+from envs.world.us_probe import CurvilinearProbe
 
 ORIENTATIONS = {"transverse": 0.0, "sagittal": 0.5 * np.pi}  # yaw of probe x about world z
 DEFAULT_T_WORLD_BASE = np.eye(4)
@@ -212,8 +213,6 @@ def _frames(normals: np.ndarray, yaw: np.ndarray) -> np.ndarray:
 
 
 def _default_T_probe_image() -> np.ndarray:
-    from envs.world.ultrasound import CurvilinearProbe
-
     return np.asarray(CurvilinearProbe().T_probe_image, dtype=np.float64)
 
 
