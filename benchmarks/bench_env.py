@@ -20,14 +20,6 @@ from __future__ import annotations
 
 import os
 
-import envs  # noqa: F401 - registers the env id
-from completion.model import ShapeCompleter
-from envs.core.io import WeightsError
-from envs.sweep.env import LumbarSweepEnv
-from envs.world.patients import SyntheticPatients
-from perception.levels import LevelClassifier
-from perception.segmentation import BoneSegmenter
-
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before NumPy loads its BLAS
 
 import argparse  # noqa: E402
@@ -35,20 +27,23 @@ import statistics  # noqa: E402
 import time  # noqa: E402
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
+import envs  # noqa: E402, F401 - registers the env id
 from benchmarks._common import DEFAULT_OUT, write_report  # noqa: E402
+from completion.model import ShapeCompleter  # noqa: E402
+from envs.core.io import WeightsError  # noqa: E402
+from envs.sweep.env import STAGES, LumbarSweepEnv  # noqa: E402
+from envs.world.patients import SyntheticPatients  # noqa: E402
+from perception.levels import LevelClassifier  # noqa: E402
+from perception.segmentation import BoneSegmenter  # noqa: E402
 
 #: Share of the random actions whose stop channel is left as drawn.
 STOP_SHARE = 0.05
-STAGES = ("robot", "bmode", "segmentation", "compounding", "surface", "levels", "completion",
-          "uncertainty", "metrics", "maps")
 
 
 def _components(perception: str) -> dict:
     """The shipped networks where their weights exist, else fresh ones (seeded)."""
-    import torch
-
-
     torch.manual_seed(0)
     out, fresh = {}, []
     for name, cls, kw in (("completer", ShapeCompleter, {}),

@@ -1,14 +1,14 @@
 """Probabilistic vertebra shape completion from ultrasound-like partial point clouds.
 
-Modules:
-    metrics    the paper's Chamfer / EMD / F1 (normalised units) and millimetre versions
-    partial    ultrasound-aware ray casting of partial clouds, complete-surface sampling
-    chain      partial clouds from the simulated imaging chain (B-mode masks, compounding)
+Modules (the stages; :mod:`completion.train` holds the trainers, above the pipeline):
+    completer  the ``Completer`` protocol the scan pipeline asks of a completion network
+    model      ``ShapeCompleter`` (VRCNet-style) with ``complete_many``,
+               ``complete_with_uncertainty``, ``sample``, ``pretrained``; its loss
+    metrics    the paper's Chamfer / EMD / F1 (normalised units), millimetre versions and
+               the per-level figures of the env
+    partial    ultrasound-aware ray casting of partial clouds, resampling
     dataset    training pairs from synthetic spines, cached outside the repository
-    model      ``ShapeCompleter`` (VRCNet-style) with ``complete``, ``sample``, ``pretrained``
-    train      ``python -m completion.train``
     refine     ``finetune_patient``: patient-specific refinement from a CT
     baselines  the partial itself and an ICP-fitted mean-shape template
-    evaluate   ``python -m completion.train.evaluate``: per-level tables and figures
     synthetic  a crude primitive-union spine for tests
 """

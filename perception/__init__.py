@@ -1,10 +1,11 @@
 """Perception: B-mode frames -> bone masks -> compounded volume -> labelled surface points.
 
-Stages (each takes and returns plain arrays, world metres):
+Stages (each takes and returns plain arrays, world metres; :class:`envs.pipeline.ScanPipeline`
+chains them; the trainers are in :mod:`perception.train`):
 
 - :class:`perception.segmentation.BoneSegmenter`: U-Net bone masks of (N, H, W) frames.
 - :class:`perception.compounding.Compounder`: max-on-overlap compounding of masks at
-  their tracked poses into a block-sparse 0.5 mm grid.
+  their tracked poses into a block-sparse grid (the scan pipeline uses 1 mm).
 - :func:`perception.surface.extract_surface_points`: marching-cubes vertices of the
   compounded masks, farthest point sampled (4096 by default).
 - :class:`perception.levels.LevelClassifier`: PointNet labels 1..5 (L1..L5), 0 other;

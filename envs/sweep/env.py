@@ -356,8 +356,7 @@ class LumbarSweepEnv(gym.Env):
         if self.end_reason is not None:
             raise RuntimeError(f"the episode has ended ({self.end_reason}); call reset()")
         self.timings.zero()
-        for stage in PIPELINE_STAGES:
-            self.pipeline.timings[stage] = 0.0
+        self.pipeline.timings.zero()
         a = check_action(action)
         self.steps += 1
         step_path, frames, reason = self._act(a)

@@ -149,11 +149,10 @@ def pad_to_multiple(images: np.ndarray, masks: np.ndarray, multiple: int = 16
 
 def heldout_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.ndarray) -> None:
     """A PNG grid: one column per frame; rows frame, prediction, truth."""
-    import matplotlib
+    import matplotlib  # optional: matplotlib, loaded only for the figure
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
 
     n = len(images)
     fig, axes = plt.subplots(3, n, figsize=(2.2 * n, 6.6), squeeze=False)
