@@ -38,7 +38,6 @@ import gymnasium as gym
 import numpy as np
 
 from envs.sweep.config import DEFAULT_MAX_TILT_RAD, SweepConfig
-from envs.sweep.env import LumbarSweepEnv
 
 #: The default menu: (dx m, dy m, orientation "transverse" | "sagittal", fan tilt deg)
 #: per entry, and a final stop.

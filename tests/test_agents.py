@@ -3,14 +3,35 @@ PPO training with resume through train.py."""
 
 from __future__ import annotations
 
+import csv
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
+import torch
+from gymnasium import spaces
+from scipy.stats import wilcoxon
 
+import train
 from agents import evaluate as ev
+from agents.features import SweepFeatures
 from agents.rollout import summarise
+from agents.scripted import FanFirst
+from agents.segments import (
+    MENU,
+    MOVES_ONLY,
+    MenuPolicy,
+    SegmentActions,
+    menu_actions,
+    menu_for,
+)
+from agents.training import worker_seeds
 from envs.core.labels import LUMBAR
+from envs.sweep.maps import CHANNELS
+from envs.sweep.observation import VECTOR_FIELDS
+from envs.world.patients import CACHE_SIZE
+from train import parse_config
 
 
 def _info(cds, path=0.1):
@@ -40,8 +61,6 @@ def _rows(a_cds, b_cds):
 
 
 def test_paired_test_matches_scipy_and_the_means():
-    from scipy.stats import wilcoxon
-
     rng = np.random.default_rng(0)
     b = rng.uniform(10, 20, 12)
     a = b * rng.uniform(0.6, 0.95, 12)
@@ -81,8 +100,6 @@ def test_bad_protocol_and_missing_checkpoint_get_clear_errors(tmp_path, capsys):
 
 
 def test_train_config_rejects_bad_values(tmp_path, capsys):
-    from train import parse_config
-
     for argv, msg in ((["--resume", str(tmp_path / "x.zip")], "no checkpoint"),
                       (["--start-protocol", "spiral"], "start-protocol"),
                       (["--n-envs", "0"], "n-envs"),
@@ -96,13 +113,6 @@ def test_train_config_rejects_bad_values(tmp_path, capsys):
 
 
 def test_features_extractor_fits_the_env_observation(one_torch_thread):
-    import torch
-    from gymnasium import spaces
-
-    from agents.features import SweepFeatures
-    from envs.sweep.maps import CHANNELS
-    from envs.sweep.observation import VECTOR_FIELDS
-
     space = spaces.Dict({"maps": spaces.Box(0, 255, (len(CHANNELS), 96, 48), np.uint8),
                          "vector": spaces.Box(-1, 1, (len(VECTOR_FIELDS),), np.float32)})
     f = SweepFeatures(space)
@@ -114,9 +124,6 @@ def test_features_extractor_fits_the_env_observation(one_torch_thread):
 
 
 def test_worker_seeds_are_disjoint_and_fit_the_cache():
-    from agents.training import worker_seeds
-    from envs.world.patients import CACHE_SIZE
-
     parts = worker_seeds(2)
     assert not set(parts[0]) & set(parts[1])
     assert all(0 < len(p) <= CACHE_SIZE for p in parts)
@@ -124,10 +131,9 @@ def test_worker_seeds_are_disjoint_and_fit_the_cache():
         worker_seeds(100)
 
 
+@pytest.mark.slow
 def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
     """A short oracle run, then a resume from its last checkpoint to twice the steps."""
-    import train
-
     out = tmp_path / "run"
     common = ["--n-envs", "1", "--n-steps", "8", "--batch-size", "8", "--n-epochs", "1",
               "--eval-every", "100", "--eval-patients", "1", "--eval-perception", "oracle",
@@ -146,6 +152,7 @@ def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
     assert len((out / "eval.csv").read_text().splitlines()) >= 3  # header, start, end
 
 
+@pytest.mark.slow
 def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread):
     out = tmp_path / "eval"
     report = ev.main(["--policy", "none", "--protocols", "linear,u_shape", "--patients", "1",
@@ -157,8 +164,6 @@ def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread
     md = (out / "agents.md").read_text()
     assert "| L3 |" in md and "Linear" in md and "U-shape" in md and "PPO" not in md
     assert "Linear+fan" in md
-    import csv
-
     rows = {r["policy"]: r for r in csv.DictReader((out / "agents.csv").open())}
     assert set(rows) == {"linear", "u_shape", "linear_fan"}
     # the fan reference is Linear with a cranial fan first: more frames, same budget
@@ -168,8 +173,6 @@ def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread
 
 
 def test_fan_first_rejects_bad_input():
-    from agents.scripted import FanFirst
-
     class Env:
         unwrapped = None
 
@@ -180,17 +183,6 @@ def test_fan_first_rejects_bad_input():
 
 
 def test_segment_menu_maps_indices_to_env_actions():
-    from gymnasium import spaces
-
-    from agents.segments import (
-        MENU,
-        MOVES_ONLY,
-        MenuPolicy,
-        SegmentActions,
-        menu_actions,
-        menu_for,
-    )
-
     table = menu_actions(0.04, np.deg2rad(30.0))
     assert table.shape == (len(MENU) + 1, 5)
     np.testing.assert_allclose(table[0], [0, -1, -1, -1, 0])      # 40 mm caudal, transverse
@@ -209,8 +201,6 @@ def test_segment_menu_maps_indices_to_env_actions():
     assert menu_for(len(MENU) + 1) == MENU and menu_for(6) == MOVES_ONLY
     with pytest.raises(ValueError, match="no segment menu has 3 actions"):
         menu_for(3)
-
-    import gymnasium as gym
 
     class StubEnv(gym.Env):  # what the wrapper reads of a LumbarSweepEnv
         max_step_m = 0.04

@@ -6,8 +6,11 @@ import itertools
 
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial.distance import cdist
 
 from completion import metrics as M
+from completion.metrics import matched_distances
 
 
 def _brute_nn_sq(a, b):
@@ -121,11 +124,6 @@ def test_bad_clouds_raise(bad):
 
 def test_matching_equals_the_hungarian_optimum_with_ties():
     """The network-simplex matching gives the Hungarian optimum, ties included."""
-    from scipy.optimize import linear_sum_assignment
-    from scipy.spatial.distance import cdist
-
-    from completion.metrics import matched_distances
-
     rng = np.random.default_rng(1)
     for k in range(60):
         n = int(rng.integers(2, 50))

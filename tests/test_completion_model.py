@@ -5,11 +5,27 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from scipy.spatial import cKDTree
 
+from completion import dataset as D
 from completion import metrics as M
-from completion.model import CompleterConfig, ShapeCompleter, chamfer_loss
-from completion.model import loss_terms
-from envs.core.io import WeightsError, save_weights
+from completion.baselines import MeanShapeTemplate, NearestGrid, partial_as_prediction
+from completion.dataset import PairDataset, make_pairs
+from completion.model import (
+    CompleterConfig,
+    ShapeCompleter,
+    _mlp1d,
+    _mlp1d_const,
+    chamfer_loss,
+    loss_terms,
+)
+from completion.partial import raycast_partials, resample
+from completion.refine import finetune_patient
+from completion.synthetic import toy_spine
+from completion.train import trainer as train
+from completion.train.evaluate import evaluate_dataset, markdown_table, summarize
+from envs.core.geometry import sample_complete
+from envs.core.io import WeightsError, cache_dir, save_weights
 
 SMALL = CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2, feat=64, z_dim=16,
                         n_template=1024)
@@ -137,11 +153,6 @@ def test_weights_round_trip(tmp_path, model):
 
 
 def test_template_baseline_beats_misplaced_template():
-    from completion.baselines import MeanShapeTemplate, partial_as_prediction
-    from completion.partial import raycast_partials
-    from envs.core.geometry import sample_complete
-    from completion.synthetic import toy_spine
-
     spines = [toy_spine(s) for s in (1000, 1001, 1002)]
     tpl = MeanShapeTemplate.fit({"L3": [sample_complete(s.meshes["L3"], 1024, seed=0)
                                         for s in spines]})
@@ -158,11 +169,6 @@ def test_template_baseline_beats_misplaced_template():
 
 
 def test_finetune_and_evaluate_rows(tmp_path, monkeypatch, one_torch_thread):
-    from completion.dataset import PairDataset, make_pairs
-    from completion.train.evaluate import evaluate_dataset, markdown_table, summarize
-    from completion.refine import finetune_patient
-    from completion.synthetic import toy_spine
-
     spine = toy_spine(7)
     pairs = make_pairs(spine.meshes, spine.landmarks, np.random.default_rng(0), views=1,
                        n_in=SMALL.n_in, n_truth=512, levels=("L2", "L3"))
@@ -184,11 +190,7 @@ def test_finetune_and_evaluate_rows(tmp_path, monkeypatch, one_torch_thread):
 
 
 def test_pair_cache_outside_repo(tmp_path, monkeypatch):
-    from completion import dataset as D
-
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path))
-    from envs.core.io import cache_dir
-
     assert cache_dir("completion").is_relative_to(tmp_path)
     a = D.load_or_make(1000, views=1, source="toy", n_in=256, n_truth=512)
     files = list(cache_dir("completion").rglob("1000.npz"))
@@ -209,10 +211,6 @@ def test_pair_cache_outside_repo(tmp_path, monkeypatch):
 
 
 def _toy_templates(n=2048):
-    from completion.baselines import MeanShapeTemplate
-    from envs.core.geometry import sample_complete
-    from completion.synthetic import toy_spine
-
     spines = [toy_spine(s) for s in (1000, 1001)]
     return MeanShapeTemplate.fit({lv: [sample_complete(s.meshes[lv], n, seed=0)
                                        for s in spines] for lv in ("L2", "L3")}, n_points=n)
@@ -221,9 +219,6 @@ def _toy_templates(n=2048):
 def test_untrained_network_starts_from_the_fitted_template():
     """The coarse decoder's last layer starts at zero: coarse == the ICP-fitted mean shape,
     which is the template baseline (to within the fast fit's voxel lookup)."""
-    from completion.partial import raycast_partials
-    from completion.synthetic import toy_spine
-
     tpl = _toy_templates()
     torch.manual_seed(0)
     model = ShapeCompleter(SMALL).eval()
@@ -238,15 +233,11 @@ def test_untrained_network_starts_from_the_fitted_template():
     fast = model.fit_template(partial, "L3")
     slow = tpl.fit_to(partial, "L3")
     assert fast.shape == (SMALL.n_coarse, 3)
-    from scipy.spatial import cKDTree
-
     # Each fast-fit point lies where the full fit puts the template (one-sided, mm).
     assert cKDTree(slow).query(fast)[0].mean() * 1e3 < 1.0
     norm, x, idx, t = model._batch([partial], ["L3"])
     with torch.no_grad():
         coarse = model(x, idx, t)["coarse"][0].numpy()
-    from completion.partial import resample
-
     want = model.fit_template(resample(partial, SMALL.n_in), "L3")  # fitted to the input
     np.testing.assert_allclose(norm[0].invert(coarse), want, atol=1e-6)
     with pytest.raises(ValueError, match="L7"):
@@ -256,10 +247,6 @@ def test_untrained_network_starts_from_the_fitted_template():
 
 
 def test_nearest_grid_matches_a_kd_tree():
-    from scipy.spatial import cKDTree
-
-    from completion.baselines import NearestGrid
-
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(500, 3)) * [0.03, 0.02, 0.01]
     grid = NearestGrid(pts, voxel_m=1e-3, margin_m=0.01)
@@ -275,7 +262,6 @@ def test_nearest_grid_matches_a_kd_tree():
 
 @pytest.mark.slow
 def test_train_cli_writes_best_and_resumes(tmp_path, monkeypatch, one_torch_thread):
-    from completion.train import trainer as train
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
     common = ["--source", "toy", "--train-spines", "1", "--val-spines", "1", "--views", "1",
               "--batch", "4", "--threads", "1", "--run-dir", str(tmp_path / "run"),
@@ -292,8 +278,6 @@ def test_train_cli_writes_best_and_resumes(tmp_path, monkeypatch, one_torch_thre
 
 
 def test_constant_columns_folded_into_a_bias_give_the_same_layer():
-    from completion.model import _mlp1d, _mlp1d_const
-
     torch.manual_seed(0)
     mlp = _mlp1d([10, 8, 3])
     x, const = torch.randn(2, 6, 50), torch.randn(2, 4, 1)

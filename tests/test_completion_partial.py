@@ -5,10 +5,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import trimesh
+from scipy.spatial import cKDTree
 
 from completion import partial as P
+from completion.refine import meshes_from_labels, patient_geometry
 from completion.synthetic import toy_spine
+from completion.train.chain import chain_partials, sweep_poses
 from envs.core.geometry import sample_complete
+from envs.core.labels import L3, MUSCLE
+from envs.world.level_truth import LevelOracle
+from envs.world.phantom import Phantom
 
 
 def _slab(z_top: float, size=0.04, thick=0.004, x=0.0) -> trimesh.Trimesh:
@@ -101,8 +107,6 @@ def test_sample_complete_even_and_on_surface():
     pts = sample_complete(mesh, 500, seed=0)
     assert pts.shape == (500, 3)
     assert np.allclose(np.linalg.norm(pts, axis=1), 0.02, atol=5e-4)
-    from scipy.spatial import cKDTree
-
     nn = cKDTree(pts).query(pts, k=2)[0][:, 1]
     assert nn.min() > 0.2 * nn.mean()  # blue-noise: no clumps
 
@@ -135,13 +139,8 @@ def test_bad_inputs():
 
 
 @pytest.mark.slow
-def test_chain_partials_lie_on_the_seen_bone():
-    from completion.train.chain import chain_partials, sweep_poses
-    from envs.world.level_truth import LevelOracle
-    from envs.world.phantom import Phantom
-
-    spine = toy_spine(2)
-    phantom = Phantom.from_spine(spine, spacing_m=2e-3)
+def test_chain_partials_lie_on_the_seen_bone(toy_phantom):
+    phantom, spine = toy_phantom, toy_phantom.spine
     sweep = P.RaySweep(step_m=0.004, y_range_m=(0.02, -0.02))
     poses = sweep_poses(phantom, sweep)
     assert poses.shape == (10, 4, 4)
@@ -156,10 +155,6 @@ def test_chain_partials_lie_on_the_seen_bone():
 
 
 def test_meshes_from_label_volume():
-    from completion.refine import meshes_from_labels, patient_geometry
-    from envs.core.labels import L3, MUSCLE
-    from envs.world.phantom import Phantom
-
     n, h = 40, 1e-3
     ijk = np.indices((n, n, n)).transpose(1, 2, 3, 0)
     labels = np.full((n, n, n), MUSCLE, np.uint8)

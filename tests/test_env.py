@@ -1,5 +1,5 @@
 """LumbarSweepEnv: Gymnasium and stable-baselines3 checks, determinism, scripted scans,
-bad input, rendering, vectorised envs and a short PPO run.
+bad input, rendering, vectorised envs, a short PPO run and the documented arguments.
 
 The trained weights do not ship yet, so every env gets freshly initialised (seeded)
 networks injected; patients are built at the coarsest spacing the builders allow.
@@ -8,6 +8,8 @@ networks injected; patients are built at the coarsest spacing the builders allow
 from __future__ import annotations
 
 import dataclasses
+import inspect
+import re
 import subprocess
 import sys
 import warnings
@@ -16,52 +18,53 @@ import gymnasium
 import numpy as np
 import pytest
 import torch
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from gymnasium.wrappers import RecordVideo
+from stable_baselines3 import PPO
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import envs
 from envs.core.io import WeightsError
 from envs.sweep.actions import trajectory_to_actions
 from envs.sweep.config import SweepConfig
 from envs.sweep.env import LumbarSweepEnv
+from envs.sweep.maps import ScanMaps
 from envs.sweep.observation import VECTOR_FIELDS
-from envs.world.patients import SyntheticPatients
+from envs.world.anatomy import sample_spine
+from envs.world.patients import (
+    GelPhantom,
+    NiftiPatients,
+    SyntheticPatients,
+    clear_cache,
+    make_source,
+)
+from envs.world.phantom import Phantom
 from envs.world.robot import Trajectory
+from envs.world.ultrasound import simulate_bmode
 
-#: Settings that keep one env step short: small segments and clouds, few frames.
-FAST = dict(max_steps=6, max_step_m=0.03, speed_m_s=0.04, frame_spacing_m=4e-3,
-            n_surface_points=512, uncertainty_samples=2, map_shape=(36, 36), emd_points=64,
+#: Settings that keep one env step short (on top of the tiny env's): few steps, short
+#: moves, small renders.
+FAST = dict(max_steps=6, max_step_m=0.03, speed_m_s=0.04, uncertainty_samples=2,
             render_size=64)
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
-def _source() -> SyntheticPatients:
-    return SyntheticPatients([0], spacing_m=2e-3, mesh_spacing_m=2e-3)
+@pytest.fixture(scope="session")
+def make_kwargs(tiny_env_kwargs):
+    """Factory: the keywords of a fast tiny env (fresh seeded networks each call)."""
+    return lambda perception="oracle", **extra: tiny_env_kwargs(perception, **{**FAST, **extra})
 
 
-def _components(perception: str) -> dict:
-    from completion.model import CompleterConfig, ShapeCompleter
-    from perception.levels import LevelClassifier
-    from perception.pointnet import PointNetSeg
-    from perception.segmentation import BoneSegmenter
-    from perception.unet import UNet
-
-    torch.manual_seed(0)
-    out = {"completer": ShapeCompleter(CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64,
-                                                       up=2, feat=64, z_dim=16)).eval()}
-    if perception == "learned":
-        out["segmenter"] = BoneSegmenter(UNet(base=4), device="cpu")
-        out["level_classifier"] = LevelClassifier(PointNetSeg(n_classes=6), device="cpu")
-    return out
-
-
-def make_kwargs(perception: str = "oracle", **extra) -> dict:
-    return {"patients": _source(), "perception": perception, **FAST, **_components(perception),
-            **extra}
+@pytest.fixture
+def make_env(make_tiny_env):
+    """Factory: a fast tiny env, closed after the test."""
+    return lambda perception="oracle", **extra: make_tiny_env(perception, **{**FAST, **extra})
 
 
 @pytest.fixture(scope="module")
-def oracle_env():
+def oracle_env(make_kwargs):
     env = LumbarSweepEnv(**make_kwargs("oracle"))
     yield env
     env.close()
@@ -82,23 +85,19 @@ def test_import_registers_and_stays_light():
 
 # ---------------------------------------------------------------------- API checks
 @pytest.mark.parametrize("perception", ["oracle", pytest.param("learned", marks=pytest.mark.slow)])
-def test_gymnasium_check_env_without_warnings(perception):
-    from gymnasium.utils.env_checker import check_env
-
+def test_gymnasium_check_env_without_warnings(perception, make_kwargs):
     env = gymnasium.make(envs.ENV_ID, **make_kwargs(perception))
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
-        check_env(env.unwrapped)
+        gym_check_env(env.unwrapped)
     env.close()
     assert _no_warnings(record) == []
 
 
 def test_sb3_check_env_without_warnings(oracle_env):
-    from stable_baselines3.common.env_checker import check_env
-
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
-        check_env(oracle_env, warn=True)
+        sb3_check_env(oracle_env, warn=True)
     assert _no_warnings(record) == []
 
 
@@ -116,12 +115,11 @@ def _rollout(env, seed: int, actions: np.ndarray):
 
 
 @pytest.mark.parametrize("perception", ["oracle", "learned"])
-def test_same_seed_and_actions_give_same_observations(perception):
+def test_same_seed_and_actions_give_same_observations(perception, make_env):
     actions = np.array([[0.0, -1.0, -1.0, -1.0, 0.0], [0.6, 0.2, 1.0, -1.0, 0.5],
                         [-0.5, -0.8, -1.0, -1.0, 0.0]],
                        dtype=np.float32)
-    env_a = LumbarSweepEnv(**make_kwargs(perception))
-    env_b = LumbarSweepEnv(**make_kwargs(perception))
+    env_a, env_b = make_env(perception), make_env(perception)
     obs_a, rew_a, info_a = _rollout(env_a, 7, actions)
     obs_b, rew_b, info_b = _rollout(env_b, 7, actions)
     assert rew_a == rew_b
@@ -130,8 +128,6 @@ def test_same_seed_and_actions_give_same_observations(perception):
         np.testing.assert_array_equal(oa["vector"], ob["vector"])
     assert info_a["levels"] == info_b["levels"]
     assert info_a["frames"] > 0 and np.any(obs_a[-1]["maps"][0] == 255)
-    env_a.close()
-    env_b.close()
 
 
 # ---------------------------------------------------------------------- scripted scans
@@ -185,8 +181,8 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
     assert info["episode_force_max_n"] <= oracle_env.force_limit_n
 
 
-def test_protocol_budget_holds_the_scan_to_the_protocols_path():
-    env = LumbarSweepEnv(**make_kwargs("oracle", protocol_budget=0.5))
+def test_protocol_budget_holds_the_scan_to_the_protocols_path(make_env, tiny_components):
+    env = make_env(protocol_budget=0.5)
     _, info = env.reset(seed=1, options={"protocol": "linear"})
     planned = float(np.linalg.norm(env.end_xy - env.start_xy))
     assert info["path_budget_m"] == pytest.approx(0.5 * planned)
@@ -197,10 +193,9 @@ def test_protocol_budget_holds_the_scan_to_the_protocols_path():
             break
     assert trunc and info["end_reason"] == "path_budget"
     assert info["path_m"] == pytest.approx(0.5 * planned, rel=1e-6)
-    env.close()
     for bad in (0.0, -1.0, float("nan"), 11.0, True):
         with pytest.raises(ValueError, match="protocol_budget"):
-            LumbarSweepEnv(perception="oracle", protocol_budget=bad, **_components("oracle"))
+            LumbarSweepEnv(perception="oracle", protocol_budget=bad, **tiny_components())
 
 
 # ---------------------------------------------------------------------- bad input
@@ -236,15 +231,15 @@ def test_leaving_the_region_terminates(oracle_env):
         oracle_env.step(np.zeros(4, dtype=np.float32))
 
 
-def test_bad_arguments():
+def test_bad_arguments(make_env, tiny_components):
     with pytest.raises(ValueError, match="perception"):
-        LumbarSweepEnv(perception="perfect", **_components("oracle"))
+        LumbarSweepEnv(perception="perfect", **tiny_components())
     with pytest.raises(ValueError, match="max_step_m"):
-        LumbarSweepEnv(perception="oracle", max_step_m=float("nan"), **_components("oracle"))
+        LumbarSweepEnv(perception="oracle", max_step_m=float("nan"), **tiny_components())
     with pytest.raises(ValueError, match="map_shape"):
-        LumbarSweepEnv(perception="oracle", map_shape=(8, 8), **_components("oracle"))
+        LumbarSweepEnv(perception="oracle", map_shape=(8, 8), **tiny_components())
+    env = make_env()
     with pytest.raises(ValueError, match="protocol"):
-        env = LumbarSweepEnv(**make_kwargs("oracle"))
         env.reset(seed=0, options={"protocol": "spiral"})
 
 
@@ -258,8 +253,8 @@ def test_missing_weights_error_names_the_remedy(monkeypatch, tmp_path):
 # ---------------------------------------------------------------------- robustness, render
 @pytest.mark.slow
 @pytest.mark.parametrize("perception", ["oracle", "learned"])
-def test_random_actions_stay_finite_and_in_force_limits(perception):
-    env = LumbarSweepEnv(**make_kwargs(perception))
+def test_random_actions_stay_finite_and_in_force_limits(perception, make_env):
+    env = make_env(perception)
     env.action_space.seed(0)
     env.reset(seed=0)
     for _ in range(12):
@@ -268,19 +263,16 @@ def test_random_actions_stay_finite_and_in_force_limits(perception):
         assert info["episode_force_max_n"] <= env.force_limit_n
         if term or trunc:
             env.reset()
-    env.close()
 
 
-def test_render_shows_bmode_and_scene():
-    env = LumbarSweepEnv(**make_kwargs("oracle", render_mode="rgb_array"))
+def test_render_shows_bmode_and_scene(make_env):
+    env = make_env(render_mode="rgb_array")
     env.reset(seed=0)
     before = env.render()
     env.step(np.array([0.0, -1.0, -1.0, -1.0, 0.0], dtype=np.float32))
     after = env.render()
     # Oracle mode makes pixels for the last frame only: the same image as a full
     # simulation at that pose.
-    from envs.world.ultrasound import simulate_bmode
-
     u = env.unwrapped
     T_probe = u.last_T_world_image @ np.linalg.inv(u.probe.T_probe_image)
     again = simulate_bmode(u.patient.phantom, T_probe, u.probe, seed=u.speckle_seed,
@@ -295,10 +287,8 @@ def test_render_shows_bmode_and_scene():
 
 
 @pytest.mark.slow
-def test_record_video_writes_a_file(tmp_path):
+def test_record_video_writes_a_file(tmp_path, make_kwargs):
     pytest.importorskip("moviepy")
-    from gymnasium.wrappers import RecordVideo
-
     env = RecordVideo(gymnasium.make(envs.ENV_ID, **make_kwargs("oracle", render_mode="rgb_array")),
                       video_folder=str(tmp_path / "videos"), episode_trigger=lambda ep: True,
                       disable_logger=True)
@@ -319,7 +309,7 @@ def test_observation_layout(oracle_env):
 
 # ---------------------------------------------------------------------- vector env, PPO
 @pytest.mark.slow
-def test_async_make_vec_runs():
+def test_async_make_vec_runs(make_kwargs):
     vec = gymnasium.make_vec(envs.ENV_ID, num_envs=2, vectorization_mode="async",
                              **make_kwargs("oracle"))
     try:
@@ -334,25 +324,33 @@ def test_async_make_vec_runs():
 
 
 @pytest.mark.slow
-def test_ppo_learns_for_256_steps():
-    from stable_baselines3 import PPO
-
-    env = LumbarSweepEnv(**make_kwargs("oracle", uncertainty_samples=0, max_step_m=0.015,
-                                       frame_spacing_m=5e-3, n_surface_points=256))
+def test_ppo_trains_through_the_env_and_its_checkpoint_round_trips(tmp_path, make_env):
+    """PPO runs two 64-step rollouts through the env and updates its policy after each;
+    the saved checkpoint loads back to the same policy. (Far too short to show that PPO
+    learns: this checks the plumbing.)"""
+    env = make_env(uncertainty_samples=0, max_step_m=0.015, frame_spacing_m=5e-3,
+                   n_surface_points=256)
     model = PPO("MultiInputPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0,
                 device="cpu", verbose=0)
     before = [p.detach().clone() for p in model.policy.parameters()]
-    model.learn(total_timesteps=256)
-    assert model.num_timesteps >= 256
+    model.learn(total_timesteps=128)
+    assert model.num_timesteps == 128
     assert any(not torch.equal(a, b) for a, b in zip(before, model.policy.parameters(),
                                                      strict=True))
-    env.close()
+    model.save(tmp_path / "ppo.zip")
+    loaded = PPO.load(tmp_path / "ppo.zip", device="cpu")
+    assert loaded.num_timesteps == model.num_timesteps
+    for a, b in zip(model.policy.state_dict().values(), loaded.policy.state_dict().values(),
+                    strict=True):
+        assert torch.equal(a, b)
+    obs, _ = env.reset(seed=0)
+    want, _ = model.predict(obs, deterministic=True)
+    got, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(got, want)
 
 
 # ---------------------------------------------------------------------- maps, sources
 def test_scan_maps_cells_and_encoding():
-    from envs.sweep.maps import ScanMaps
-
     maps = ScanMaps(np.array([[-0.05, -0.1], [0.05, 0.1]]), (40, 20), z_ref_m=0.2)
     row, col, inside = maps.cells(np.array([[-0.049, 0.099], [0.049, -0.099], [0.2, 0.0]]))
     assert inside.tolist() == [True, True, False]
@@ -382,9 +380,7 @@ def test_trajectory_to_actions_bad_input():
         trajectory_to_actions(traj, max_step_m=0.0)
 
 
-def test_patient_sources_validate():
-    from envs.world.patients import NiftiPatients, make_source
-
+def test_patient_sources_validate(tiny_patients):
     with pytest.raises(ValueError, match="seeds"):
         SyntheticPatients([])
     with pytest.raises(ValueError, match="spacing_m"):
@@ -394,28 +390,23 @@ def test_patient_sources_validate():
     with pytest.raises(ValueError, match="patients must be"):
         make_source(42)
     with pytest.raises(ValueError, match="unknown patient"):
-        _source().get("seed-99")
+        tiny_patients.get("seed-99")
 
 
 @pytest.mark.slow
-def test_nifti_and_gel_phantom_patients(tmp_path):
-    from envs.world.anatomy import sample_spine
-    from envs.world.patients import GelPhantom, NiftiPatients, clear_cache
-    from envs.world.phantom import Phantom
-
+def test_nifti_and_gel_phantom_patients(tmp_path, make_env):
     spine = sample_spine(2, spacing_m=2e-3)
     Phantom.from_spine(spine, spacing_m=2e-3).to_nifti(tmp_path / "spine.nii.gz",
                                                        bones_only=True)
     for source in (NiftiPatients([tmp_path / "spine.nii.gz"], spacing_m=2e-3),
                    GelPhantom(seed=2, spacing_m=2e-3, mesh_spacing_m=2e-3)):
-        env = LumbarSweepEnv(**{**make_kwargs("oracle"), "patients": source})
+        env = make_env(patients=source)
         obs, info = env.reset(seed=0)
         assert env.observation_space.contains(obs)
         lo, hi = env.patient.region_m
         assert np.all(lo < 0) and np.all(hi > 0)  # around the L3 body centre
         _, _, _, _, info = env.step(np.array([0.0, -1.0, -1.0, -1.0, 0.0], dtype=np.float32))
         assert info["frames_step"] > 0
-        env.close()
     assert env.patient.phantom.kind == "phantom"
     clear_cache()
 
@@ -444,10 +435,10 @@ def test_fan_images_beyond_the_probe_without_moving(oracle_env):
     assert info["frames_step"] == 0 and info["step_path_m"] == 0.0
 
 
-def test_skin_stays_level_cranial_of_the_top_level():
+def test_skin_stays_level_cranial_of_the_top_level(tiny_patients):
     """The torso goes on above L1: between the L1 spinous tip and the top of the
     scan region the skin does not fall away (it did by 4 cm before)."""
-    patient = _source().get("seed-0")
+    patient = tiny_patients.get("seed-0")
     grid = patient.phantom.surface_grid
     i = int(np.argmin(np.abs(grid["x"])))
     tip_y = patient.spine.landmarks["L1/spinous_tip"][1]
@@ -456,11 +447,10 @@ def test_skin_stays_level_cranial_of_the_top_level():
     assert z.min() > z[0] - 0.004
 
 
-def test_fan_needs_path_left():
+def test_fan_needs_path_left(make_env):
     """A fan with less than tilt_min_budget_m of path left is skipped, so fans never
     overrun the path budget; a fan-only step never divides by a zero move."""
-    env = LumbarSweepEnv(**make_kwargs("oracle", path_budget_m=SweepConfig().tilt_min_budget_m
-                                       + 0.002))
+    env = make_env(path_budget_m=SweepConfig().tilt_min_budget_m + 0.002)
     env.reset(seed=0, options={"protocol": "linear"})
     _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, -1.0, 1.0]))
     assert info["frames_step"] > 0 and info["path_m"] <= info["path_budget_m"]
@@ -469,4 +459,103 @@ def test_fan_needs_path_left():
             break
         _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, -1.0, 1.0]))
         assert info["path_m"] <= info["path_budget_m"] + 1e-9
-    env.close()
+
+
+# ---------------------------------------------------------------------- documentation
+#: The env's arguments that are objects, not settings (not fields of SweepConfig).
+NON_SETTINGS = ("patients", "probe", "segmenter", "level_classifier", "completer",
+                "render_mode", "config")
+_NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
+
+
+def _argument_rows(doc: str) -> list[tuple[list[str], str]]:
+    """(names, default) of each row of the docstring's "## Arguments" table."""
+    section = doc.split("## Arguments", 1)[1].split("\n    ## ", 1)[0]
+    rows = []
+    for line in section.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        names = re.findall(r"``(\w+)``", cells[0]) if line.strip().startswith("|") else []
+        if names:
+            rows.append((names, cells[2]))
+    return rows
+
+
+def _printed_tolerance(text: str) -> float:
+    """Half a unit in the last printed digit of the number ``text``."""
+    mantissa, _, exponent = text.lower().partition("e")
+    decimals = len(mantissa.split(".", 1)[1]) if "." in mantissa else 0
+    return 0.5 * 10.0 ** (int(exponent or 0) - decimals) * (1 + 1e-9)
+
+
+def _default_mismatch(name: str, text: str, default) -> str | None:
+    """Why the documented ``text`` is not the dataclass ``default`` (None if it is)."""
+    plain = text.strip().strip("`")
+    if default is None or isinstance(default, bool):
+        return None if plain == str(default) else f"{name}: documented {text!r}, is {default!r}"
+    if isinstance(default, str):
+        quoted = re.fullmatch(r"""["'](.*)["']""", plain)
+        if quoted is None:  # not a plain string default: nothing to compare
+            return None
+        return None if quoted[1] == default else f"{name}: documented {text!r}, is {default!r}"
+    values = default if isinstance(default, tuple) else (default,)
+    numbers = _NUMBER.findall(text)[:len(values)]
+    if len(numbers) < len(values):  # a non-numeric default: nothing to compare
+        return None
+    for got, want in zip(numbers, values, strict=True):
+        if abs(float(got) - float(want)) > _printed_tolerance(got):
+            return f"{name}: documented {text!r}, is {default!r}"
+    return None
+
+
+def test_arguments_table_lists_every_setting_with_its_default():
+    """The Arguments table of LumbarSweepEnv names each SweepConfig field and each
+    non-setting argument once, and each documented setting default is the dataclass's
+    (to the printed precision)."""
+    rows = _argument_rows(LumbarSweepEnv.__doc__)
+    documented = [n for names, _ in rows for n in names]
+    assert len(documented) == len(set(documented)), "a name has two rows"
+    fields = SweepConfig.field_names()
+    assert not set(fields) & set(NON_SETTINGS)
+    assert sorted(documented) == sorted((*fields, *NON_SETTINGS))
+    # the non-settings are the constructor's named arguments; every setting is a keyword
+    params = inspect.signature(LumbarSweepEnv.__init__).parameters
+    named = [p for p, v in params.items() if p != "self" and v.kind != v.VAR_KEYWORD]
+    assert sorted(named) == sorted(NON_SETTINGS)
+    defaults = dataclasses.asdict(SweepConfig())
+    wrong = [why for names, text in rows for n in names if n in defaults
+             for why in [_default_mismatch(n, text, defaults[n])] if why]
+    assert wrong == []
+
+
+def test_argument_table_parser_sees_wrong_rows():
+    """The checks above can fail: a wrong number, a missing row, a wrong string."""
+    doc = '''Doc.
+
+    ## Arguments
+    | Argument | Type | Default | Meaning |
+    |---|---|---|---|
+    | ``max_tilt_rad`` | float | 0.52 | (rad, 30 deg) |
+    | ``force_n``, ``force_limit_n`` | float | 5, 15 | forces |
+    | ``map_shape`` | (int, int) | (96, 48) | map |
+
+    ## Example
+    | ``not_a_row`` | | | |
+    '''
+    rows = _argument_rows(doc)
+    assert rows == [(["max_tilt_rad"], "0.52"), (["force_n", "force_limit_n"], "5, 15"),
+                    (["map_shape"], "(96, 48)")]
+    assert _default_mismatch("max_tilt_rad", "0.52", np.deg2rad(30.0)) is None
+    assert _default_mismatch("max_tilt_rad", "0.53", np.deg2rad(30.0)) is not None
+    assert _default_mismatch("min_tilt_rad", "0.017", np.deg2rad(1.0)) is None
+    assert _default_mismatch("frame_spacing_m", "2e-3", 0.002) is None
+    assert _default_mismatch("frame_spacing_m", "0.003", 0.002) is not None
+    assert _default_mismatch("map_shape", "(96, 48)", (96, 48)) is None
+    assert _default_mismatch("map_shape", "(96, 64)", (96, 48)) is not None
+    assert _default_mismatch("max_steps", "50", 50) is None
+    assert _default_mismatch("max_steps", "51", 50) is not None
+    assert _default_mismatch("protocol", '"zigzag"', "zigzag") is None
+    assert _default_mismatch("protocol", '"linear"', "zigzag") is not None
+    assert _default_mismatch("protocol_budget", "None", None) is None
+    assert _default_mismatch("protocol_budget", "1.0", None) is not None
+    assert _default_mismatch("timings_in_info", "True", False) is not None
+    assert _default_mismatch("device", "torch's default", "cpu") is None  # not comparable

@@ -2,14 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
 
-from envs.core import labels as lab
+from envs.core import io as io_utils
 from envs.core.io import WeightsError
-from envs.world.phantom import Phantom
-from perception.train import data
 from perception.levels import (
     REBUILD_COMMAND,
     WEIGHTS_FILE,
@@ -18,36 +18,12 @@ from perception.levels import (
     normalize_points,
 )
 from perception.pointnet import PointNetSeg
-
-SP = 1e-3  # phantom voxel (m)
-Y_CENTRES = {"L1": 0.05, "L2": 0.025, "L3": 0.0, "L4": -0.025, "L5": -0.05}
-
+from perception.train import data
+from perception.train import levels as train_levels
+from perception.train.common import init_provenance
+from perception.train.levels import parse_args, split_sources
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def block_phantom() -> Phantom:
-    """Skin at z = 0.17 m over muscle; one bone block per level along y, sacrum below."""
-    nx, ny, nz = 100, 180, 190
-    origin = np.array([-0.05, -0.09, 0.0])
-    labels = np.zeros((nx, ny, nz), np.uint8)
-    z = origin[2] + SP * np.arange(nz)
-    y = origin[1] + SP * np.arange(ny)
-    x = origin[0] + SP * np.arange(nx)
-    labels[:, :, z < 0.17] = lab.MUSCLE
-    labels[:, :, (z >= 0.165) & (z < 0.17)] = lab.FAT
-    labels[:, :, (z >= 0.168) & (z < 0.17)] = lab.SKIN
-    for name, yc in Y_CENTRES.items():
-        sy = np.abs(y - yc) < 0.009
-        sx = np.abs(x) < 0.02 + 0.002 * int(name[1])
-        top = 0.135 + 0.003 * np.cos(40 * x)  # a bumpy posterior surface
-        block = (sx[:, None, None] & sy[None, :, None]
-                 & (z[None, None, :] < top[:, None, None]) & (z[None, None, :] > 0.11))
-        labels[block] = lab.LEVEL_LABELS[name]
-    sacrum = (np.abs(x)[:, None, None] < 0.03) & (y < -0.07)[None, :, None] & \
-        ((z > 0.1) & (z < 0.13))[None, None, :]
-    labels[sacrum] = lab.SACRUM
-    return Phantom(labels, SP, origin, kind="phantom")
 
 
 def test_pointnet_is_per_point_and_order_equivariant():
@@ -99,10 +75,10 @@ def test_weights_roundtrip_and_errors(tmp_path):
             LevelClassifier.pretrained()
 
 
-def test_level_crops_keep_neighbour_context():
+def test_level_crops_keep_neighbour_context(block_y_centres):
     rng = np.random.default_rng(0)
     pts, labels = [], []
-    for k, yc in enumerate(Y_CENTRES.values(), start=1):
+    for k, yc in enumerate(block_y_centres.values(), start=1):
         p = rng.uniform([-0.02, yc - 0.0125, 0.12], [0.02, yc + 0.0125, 0.14], (400, 3))
         pts.append(p)
         labels.append(np.full(400, k))
@@ -129,18 +105,18 @@ def test_level_crops_keep_neighbour_context():
         level_crops(pts, labels, margin_m=-1.0)
 
 
-def test_point_classes_from_phantom_labels():
-    ph = block_phantom()
+def test_point_classes_from_phantom_labels(level_blocks_phantom, block_y_centres):
+    ph = level_blocks_phantom
     x0 = 0.0
-    on_l2 = [x0, Y_CENTRES["L2"], 0.1365]  # just above the block's top surface
+    on_l2 = [x0, block_y_centres["L2"], 0.1365]  # just above the block's top surface
     on_s = [0.0, -0.08, 0.1305]
     far = [0.0, 0.0, 0.16]
     cls = data.point_classes(ph, np.array([on_l2, on_s, far]))
     assert cls.tolist() == [2, 0, 0]
 
 
-def test_sweep_and_freehand_poses_sit_on_the_skin():
-    ph = block_phantom()
+def test_sweep_and_freehand_poses_sit_on_the_skin(level_blocks_phantom):
+    ph = level_blocks_phantom
     rng = np.random.default_rng(0)
     for pattern in data.SWEEP_PATTERNS:
         T = data.sweep_poses(ph, pattern, rng)
@@ -172,10 +148,9 @@ def test_augment_cloud_is_a_rigid_pose_change_plus_jitter():
 
 
 @pytest.mark.slow
-def test_full_chain_on_a_block_phantom():
+def test_full_chain_on_a_block_phantom(level_blocks_phantom):
     """Simulated sweep -> true masks -> compounding -> points: labelled, on the bone."""
-    pytest.importorskip("envs.world.ultrasound")
-    ph = block_phantom()
+    ph = level_blocks_phantom
     pts, cls = data.chain_sample(ph, "linear", np.random.default_rng(0), n_points=1024)
     assert len(pts) == 1024
     assert set(np.unique(cls).tolist()) >= {1, 2, 3, 4, 5}
@@ -186,24 +161,10 @@ def test_full_chain_on_a_block_phantom():
     assert np.median(np.abs(pts[on_top, 2] - top[on_top])) < 2e-3
 
 
-def _small_env():
-    from completion.model import CompleterConfig, ShapeCompleter
-    from envs.world.patients import SyntheticPatients
-    from envs.sweep.env import LumbarSweepEnv
-
-    torch.manual_seed(0)
-    completer = ShapeCompleter(CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2,
-                                               feat=64, z_dim=16)).eval()
-    return LumbarSweepEnv(patients=SyntheticPatients([0], spacing_m=2e-3, mesh_spacing_m=2e-3),
-                          perception="oracle", protocol="linear", protocol_budget=1.0,
-                          max_steps=8, frame_spacing_m=4e-3, n_surface_points=512,
-                          uncertainty_samples=0, map_shape=(36, 36), emd_points=64,
-                          completer=completer)
-
-
-def test_env_samples_are_the_envs_clouds_step_by_step():
+def test_env_samples_are_the_envs_clouds_step_by_step(make_tiny_env):
     """One labelled cloud per env step; a first fan reaches above the Linear start."""
-    env = _small_env()
+    env = make_tiny_env(protocol="linear", protocol_budget=1.0, max_steps=8,
+                        uncertainty_samples=0)
     clouds = data.env_samples(0, np.random.default_rng(1), ("linear", "linear_fan"),
                               n_points=512, env=env)
     steps = len(env.scripted_actions("linear"))
@@ -222,8 +183,6 @@ def test_env_samples_are_the_envs_clouds_step_by_step():
 
 
 def test_training_sources_combine_and_bad_names_are_named():
-    from perception.train.levels import parse_args, split_sources
-
     assert split_sources("mixed") == ("chain", "raycast")
     assert split_sources("chain+env") == ("chain", "env")
     with pytest.raises(ValueError, match="'spline'"):
@@ -238,10 +197,6 @@ def test_training_sources_combine_and_bad_names_are_named():
 def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, monkeypatch):
     """A tiny run on toy ray casts writes weights and a manifest entry; --eval-only
     scores those weights again and adds the scores to the same entry."""
-    import json
-
-    from envs.core import io as io_utils
-    from perception.train import levels as train_levels
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(io_utils, "MANIFEST", tmp_path / "manifest.json")
     out = tmp_path / "level_pointnet.pt"
@@ -260,11 +215,6 @@ def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, m
 
 
 def test_init_provenance_names_the_shipped_run_it_fine_tunes(tmp_path, monkeypatch):
-    import json
-
-    from envs.core import io as io_utils
-    from perception.train.common import init_provenance
-
     weights = tmp_path / "net.pt"
     weights.write_bytes(b"x")
     monkeypatch.setattr(io_utils, "MANIFEST", tmp_path / "manifest.json")

@@ -7,7 +7,6 @@ import pytest
 import trimesh
 
 from agents.demo import navigation_table
-from envs.world.heightmap import HeightMap, grid_surface_mesh
 from agents.navigation import (
     DEFAULT_TARGETS,
     centre_line_offset,
@@ -17,8 +16,7 @@ from agents.navigation import (
     target_point,
     transfer_landmarks,
 )
-from envs.world.phantom import Phantom
-from envs.world.robot import RobotSim
+from envs.world.heightmap import HeightMap, grid_surface_mesh
 
 LANDMARKS = {
     "L3/lamina_center": np.array([0.0, 0.0, 0.14]),
@@ -34,10 +32,9 @@ def back(x, y):
 
 
 @pytest.fixture(scope="module")
-def sim():
-    phantom = Phantom(np.zeros((4, 4, 4), np.uint8), 0.1, np.zeros(3),
-                      back_surface=grid_surface_mesh(back, 0.2, 0.3, 0.005))
-    return RobotSim(phantom, T_probe_image=np.eye(4))
+def sim(robot_over):
+    """A robot over the tilted ``back``."""
+    return robot_over(back)
 
 
 def test_target_names():

@@ -6,17 +6,15 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from completion.completer import Completer
-from completion.model import CompleterConfig, ShapeCompleter
+from completion.model import ShapeCompleter
 from completion.partial import RaySweep
 from completion.synthetic import toy_spine
 from completion.train.chain import chain_partials, sweep_poses
 from envs.core.labels import LUMBAR
 from envs.pipeline import PipelineConfig, ScanPipeline, completed_points
 from envs.sweep.config import SweepConfig
-from envs.sweep.env import LumbarSweepEnv
 from envs.world.level_truth import LevelOracle
 from envs.world.phantom import Phantom
 from perception.train import data
@@ -25,19 +23,8 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
-def toy_phantom():
-    return Phantom.from_spine(toy_spine(2), spacing_m=2e-3)
-
-
-@pytest.fixture(scope="module")
 def poses(toy_phantom):
     return sweep_poses(toy_phantom, RaySweep(step_m=0.004, y_range_m=(0.05, -0.05)))
-
-
-def tiny_completer() -> ShapeCompleter:
-    torch.manual_seed(0)
-    return ShapeCompleter(CompleterConfig(n_in=256, n_coarse=64, n_merge_input=64, up=2,
-                                          feat=64, z_dim=16)).eval()
 
 
 class CountingCompleter:
@@ -141,15 +128,10 @@ def test_perception_data_labels_come_from_the_oracle(toy_phantom):
     np.testing.assert_array_equal(cls, ref)
 
 
-def test_env_estimate_is_the_pipelines(toy_phantom):
+def test_env_estimate_is_the_pipelines(make_tiny_env):
     """The env keeps no shape state of its own: what it scores and observes is its
     pipeline's estimate."""
-    from envs.world.patients import SyntheticPatients
-
-    env = LumbarSweepEnv(patients=SyntheticPatients([0], spacing_m=2e-3, mesh_spacing_m=2e-3),
-                         perception="oracle", protocol="linear", max_steps=3,
-                         frame_spacing_m=4e-3, n_surface_points=512, map_shape=(36, 36),
-                         emd_points=64, completer=tiny_completer())
+    env = make_tiny_env(protocol="linear", max_steps=3)
     env.reset(seed=0)
     _, _, _, _, info = env.step(np.array([0.0, -1.0, -1.0, -1.0, 0.0], np.float32))
     est = env.unwrapped.estimate
@@ -161,10 +143,9 @@ def test_env_estimate_is_the_pipelines(toy_phantom):
             assert info["levels"][lv]["uncertainty_mm"] == pytest.approx(
                 est.levels[lv].uncertainty_mm)
     assert env.pipeline.config == env.config.pipeline()
-    env.close()
 
 
-def test_bad_settings_are_named():
+def test_bad_settings_are_named(tiny_completer):
     with pytest.raises(ValueError, match="compound_spacing_m"):
         PipelineConfig(compound_spacing_m=0.0)
     with pytest.raises(ValueError, match="uncertainty_samples"):
@@ -176,7 +157,7 @@ def test_bad_settings_are_named():
     with pytest.raises(ValueError, match="Completer"):
         ScanPipeline(None, oracle=LevelOracle({"L1": toy_spine(0).meshes["L1"]}),
                      completer=object())
-    assert isinstance(tiny_completer(), Completer)
+    assert isinstance(tiny_completer, Completer)
     assert isinstance(CountingCompleter(), Completer)
     with pytest.raises(ValueError, match="max_steps"):
         SweepConfig(max_steps=0)

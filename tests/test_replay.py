@@ -15,37 +15,17 @@ from agents.render3d import (
     qualitative_figure,
 )
 from agents.replay import ScanRecord, overlay_echo_distances_m, replay
-from envs.core import labels as lab
 from envs.render.robot_video import write_video
-from envs.world.heightmap import grid_surface_mesh
-from envs.world.phantom import Phantom
 from envs.world.robot import RobotSim, Trajectory
 from envs.world.ultrasound import CurvilinearProbe
 
-SPACING = 1e-3
-GEL_TOP_Z = 0.15
 PROBE = CurvilinearProbe(n_lines=64, n_samples=128, image_shape=(128, 128))
 
 
-def block_phantom():
-    """Gel up to z = 0.15 m over a bone block (label L3) 4-6 cm deep; its true mesh."""
-    origin = np.array([-0.05, -0.05, 0.05])
-    shape = (101, 101, 121)
-    idx = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1)
-    c = origin + SPACING * idx
-    labels = np.where(c[..., 2] <= GEL_TOP_Z, lab.GEL, lab.AIR).astype(np.uint8)
-    lo, hi = np.array([-0.015, -0.03, 0.09]), np.array([0.015, 0.03, 0.11])
-    inside = np.all((c >= lo - 1e-9) & (c <= hi + 1e-9), axis=-1)
-    labels[inside] = 22
-    # The label boundary lies half a voxel beyond the outermost bone voxel centres.
-    mesh = trimesh.creation.box(bounds=np.stack([lo - SPACING / 2, hi + SPACING / 2]))
-    back = grid_surface_mesh(lambda x, y: np.full_like(x, GEL_TOP_Z), 0.2, 0.3, 0.005)
-    return Phantom(labels, SPACING, origin, back_surface=back, kind="phantom"), mesh
-
-
 @pytest.fixture(scope="module")
-def scene():
-    phantom, mesh = block_phantom()
+def scene(gel_block_phantom):
+    """A replay of a 24 mm transverse sweep over the L3 block of ``gel_block_phantom``."""
+    phantom, mesh = gel_block_phantom
     sim = RobotSim(phantom, T_probe_image=PROBE.T_probe_image)
     traj = Trajectory(np.array([[0.0, 0.012, 0.0], [0.0, -0.012, 0.0]]), ("transverse",))
     record = ScanRecord(traj, shapes={"L3": mesh}, completion_source="truth",

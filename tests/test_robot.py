@@ -10,18 +10,16 @@ import pytest
 import trimesh
 
 from agents.scripted import PROTOCOLS, linear, make, operator_points, u_shape, zigzag
+from envs.world.anatomy import sample_spine
 from envs.world.heightmap import HeightMap, grid_surface_mesh, synthetic_back_height
 from envs.world.iiwa import JOINT_LIMITS_RAD, TORQUE_LIMITS_NM
 from envs.world.phantom import Phantom
 from envs.world.robot import MAX_TILT_RAD, RobotSim, Trajectory, UnreachableError
+from envs.world.ultrasound import CurvilinearProbe
 
 # Requirements of the robot issue.
 FORCE_N, FORCE_TOL_N, FORCE_CEIL_N = 5.0, 0.5, 10.0
 PATH_RMS_M, ORI_MAX_RAD = 0.002, np.deg2rad(3.0)
-
-
-def grid_mesh(height_fn, half_x=0.2, half_y=0.3, step=0.005) -> trimesh.Trimesh:
-    return grid_surface_mesh(height_fn, half_x, half_y, step)
 
 
 def patient_back(x, y):
@@ -32,27 +30,16 @@ def gel_top(x, y):
     return synthetic_back_height(x, y, "phantom")
 
 
-def make_phantom(height_fn, kind="patient") -> Phantom:
-    return Phantom(np.zeros((4, 4, 4), np.uint8), 0.1, np.zeros(3),
-                   back_surface=grid_mesh(height_fn), kind=kind)
+@pytest.fixture(scope="module")
+def patient_sim(robot_over):
+    return robot_over(patient_back)
 
 
 @pytest.fixture(scope="module")
-def patient_sim():
-    return RobotSim(make_phantom(patient_back), T_probe_image=np.eye(4))
-
-
-@pytest.fixture(scope="module")
-def gel_sim():
-    return RobotSim(make_phantom(gel_top, "phantom"), T_probe_image=np.eye(4))
-
-
-@pytest.fixture(scope="module")
-def wide_sim():
+def wide_sim(robot_over):
     """A gel top reaching y = +-0.9 m, far beyond the arm (coarse: only IK is needed)."""
-    return RobotSim(Phantom(np.zeros((2, 2, 2), np.uint8), 0.1, np.zeros(3),
-                            back_surface=grid_mesh(gel_top, half_x=0.3, half_y=0.9, step=0.05)),
-                    T_probe_image=np.eye(4), hfield_spacing_m=0.01)
+    return robot_over(gel_top, phantom_kw=dict(half_x_m=0.3, half_y_m=0.9, step_m=0.05),
+                      hfield_spacing_m=0.01)
 
 
 def check_sweep_quality(sw):
@@ -101,14 +88,14 @@ def test_hfield_matches_back_surface(patient_sim):
 
 
 def test_heightmap_normals_and_off_body():
-    hm = HeightMap.from_mesh(grid_mesh(gel_top, half_x=0.1, half_y=0.1), margin_m=0.01)
+    hm = HeightMap.from_mesh(grid_surface_mesh(gel_top, 0.1, 0.1), margin_m=0.01)
     np.testing.assert_allclose(hm.normal(np.array([[0.0, 0.0], [0.05, -0.05]])),
                                [[0, 0, 1], [0, 0, 1]], atol=1e-9)
     assert hm.contains(np.array([0.0, 0.0]))
     assert not hm.contains(np.array([0.105, 0.0]))  # in the margin: the ray missed
     assert not hm.contains(np.array([0.5, 0.0]))  # outside the grid
     with pytest.raises(ValueError, match="spacing_m"):
-        HeightMap.from_mesh(grid_mesh(gel_top), spacing_m=0.0)
+        HeightMap.from_mesh(grid_surface_mesh(gel_top), spacing_m=0.0)
 
 
 def test_inverse_kinematics_round_trip(patient_sim):
@@ -124,14 +111,12 @@ def test_inverse_kinematics_round_trip(patient_sim):
     assert patient_sim.inverse_kinematics(T) is None
 
 
-@pytest.mark.slow  # imports torch through envs.world.ultrasound
-def test_default_image_transform_comes_from_the_probe():
-    us = pytest.importorskip("envs.world.ultrasound")
-    sim = RobotSim(make_phantom(gel_top), hfield_spacing_m=0.01)
-    np.testing.assert_allclose(sim.T_probe_image, us.CurvilinearProbe().T_probe_image)
+def test_default_image_transform_comes_from_the_probe(surface_phantom):
+    sim = RobotSim(surface_phantom(gel_top), hfield_spacing_m=0.01)
+    np.testing.assert_allclose(sim.T_probe_image, CurvilinearProbe().T_probe_image)
 
 
-def test_lumbar_workspace_is_reachable(gel_sim):
+def test_lumbar_workspace_is_reachable(flat_robot):
     """y +-0.15 m around L3, x +-0.08 m, skin 0.15-0.25 m high, probe down, both ways."""
     for x in (-0.08, 0.0, 0.08):
         for y in (-0.15, 0.0, 0.15):
@@ -140,7 +125,7 @@ def test_lumbar_workspace_is_reachable(gel_sim):
                                                                 [0, 0, -1.0]])):
                     T = np.eye(4)
                     T[:3, :3], T[:3, 3] = R, (x, y, z)
-                    assert gel_sim.inverse_kinematics(T) is not None, (x, y, z, R[1, 0])
+                    assert flat_robot.inverse_kinematics(T) is not None, (x, y, z, R[1, 0])
 
 
 # ---------------------------------------------------------------------- sweeps
@@ -168,8 +153,8 @@ def test_linear_sweep_holds_force_path_and_orientation(patient_sim):
 
 @pytest.mark.parametrize("protocol", [u_shape, zigzag])
 @pytest.mark.parametrize("surface", ["patient", "gel"])
-def test_protocols_over_patient_and_gel(protocol, surface, patient_sim, gel_sim):
-    sim = patient_sim if surface == "patient" else gel_sim
+def test_protocols_over_patient_and_gel(protocol, surface, patient_sim, flat_robot):
+    sim = patient_sim if surface == "patient" else flat_robot
     traj = protocol([-0.03, 0.03, 0.0], [0.03, -0.03, 0.0])
     sw = sim.follow(traj, speed_m_s=0.02)
     check_sweep_quality(sw)
@@ -193,8 +178,7 @@ def test_full_length_protocols(protocol, patient_sim):
 def test_protocols_over_procedural_anatomy(kind):
     """The operator's points from the landmarks, then each protocol over the skin (or
     gel top) of ``Phantom.from_spine``."""
-    anatomy = pytest.importorskip("envs.world.anatomy")
-    spine = anatomy.sample_spine(3, spacing_m=0.002)
+    spine = sample_spine(3, spacing_m=0.002)
     phantom = Phantom.from_spine(spine, kind=kind, spacing_m=0.002)
     sim = RobotSim(phantom, T_probe_image=np.eye(4))
     for protocol in PROTOCOLS:
@@ -203,20 +187,19 @@ def test_protocols_over_procedural_anatomy(kind):
         check_sweep_quality(sw)
 
 
-def test_sagittal_segment_turns_the_probe(gel_sim):
+def test_sagittal_segment_turns_the_probe(flat_robot):
     traj = Trajectory(np.array([[0.0, 0.03, 0.0], [0.0, -0.03, 0.0], [0.04, -0.03, 0.0]]),
                       ("transverse", "sagittal"))
-    sw = gel_sim.follow(traj, speed_m_s=0.02)
+    sw = flat_robot.follow(traj, speed_m_s=0.02)
     check_sweep_quality(sw)
     last = sw.T_world_probe[-1, :3, :3]
     assert last[1, 0] > 0.99  # probe x (the array) along world y: sagittal image plane
 
 
-def test_calibration_error_moves_the_physical_probe_not_the_tracked_one():
+def test_calibration_error_moves_the_physical_probe_not_the_tracked_one(robot_over):
     err = np.eye(4)
     err[:3, 3] = [0.004, 0.0, 0.0]  # the probe is mounted 4 mm off along its array axis
-    sim = RobotSim(make_phantom(gel_top, "phantom"), T_probe_image=np.eye(4),
-                   calibration_error=err)
+    sim = robot_over(gel_top, kind="phantom", calibration_error=err)
     sw = sim.follow(linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0]), speed_m_s=0.02)
     check_sweep_quality(sw)
     tip = sim.data.xpos[sim.model.body("probe_tip").id]
@@ -225,10 +208,10 @@ def test_calibration_error_moves_the_physical_probe_not_the_tracked_one():
     assert offset[0] == pytest.approx(0.004, abs=5e-4)
 
 
-def test_tracking_noise_has_the_requested_spread(gel_sim):
+def test_tracking_noise_has_the_requested_spread(flat_robot):
     traj = linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0])
-    clean = gel_sim.follow(traj, speed_m_s=0.02)
-    noisy = gel_sim.follow(traj, speed_m_s=0.02, tracking_noise_m=0.001,
+    clean = flat_robot.follow(traj, speed_m_s=0.02)
+    noisy = flat_robot.follow(traj, speed_m_s=0.02, tracking_noise_m=0.001,
                            tracking_noise_rad=0.01, rng=3)
     dp = noisy.T_world_probe[:, :3, 3] - clean.T_world_probe[:, :3, 3]
     assert np.std(dp) == pytest.approx(0.001, rel=0.25)
@@ -237,9 +220,9 @@ def test_tracking_noise_has_the_requested_spread(gel_sim):
 
 
 # ---------------------------------------------------------------------- safety
-def test_unexpected_obstacle_stops_at_the_force_limit(gel_sim):
+def test_unexpected_obstacle_stops_at_the_force_limit(flat_robot):
     """The planner's map misses a 2 cm step in the skin: the probe runs into it."""
-    sim = gel_sim
+    sim = flat_robot
     hm = sim.heightmap
     ys = hm.y0_m + hm.spacing_m * np.arange(hm.shape[0])
     wrong = hm.heights_m - 0.02 * (ys < -0.01)[:, None]
@@ -252,9 +235,9 @@ def test_unexpected_obstacle_stops_at_the_force_limit(gel_sim):
     assert sw.n_frames > 0 and sw.times_s[-1] < 3.0
 
 
-def test_skin_falling_away_reports_lost_contact(gel_sim):
+def test_skin_falling_away_reports_lost_contact(flat_robot):
     """The planner believes the skin rises 5 cm over y = -0.01..-0.03 m; it does not."""
-    sim = gel_sim
+    sim = flat_robot
     hm = sim.heightmap
     ys = hm.y0_m + hm.spacing_m * np.arange(hm.shape[0])
     ramp = np.clip((-0.01 - ys) / 0.02, 0.0, 1.0)
@@ -275,22 +258,20 @@ def test_nan_waypoint_is_rejected():
         Trajectory(np.array([[0.0, 0.0, 0.0], [0.0, 0.1, 0.0]]), ("oblique",))
 
 
-def test_off_body_and_unreachable_waypoints_are_rejected(gel_sim, wide_sim):
+def test_off_body_and_unreachable_waypoints_are_rejected(flat_robot, wide_sim, robot_over):
     with pytest.raises(ValueError, match="waypoint 1 .* off the back surface"):
-        gel_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.9, 0.0]))
+        flat_robot.follow(linear([0.0, 0.0, 0.0], [0.0, 0.9, 0.0]))
     # Two gel blocks with a 4 cm gap between them: both ends on a block, the path not.
-    blocks = [grid_mesh(gel_top, half_x=0.1, half_y=0.08).apply_translation([0, dy, 0])
+    blocks = [grid_surface_mesh(gel_top, 0.1, 0.08).apply_translation([0, dy, 0])
               for dy in (-0.1, 0.1)]
-    split = RobotSim(Phantom(np.zeros((2, 2, 2), np.uint8), 0.1, np.zeros(3),
-                             back_surface=trimesh.util.concatenate(blocks)),
-                     T_probe_image=np.eye(4))
+    split = robot_over(phantom_kw=dict(mesh=trimesh.util.concatenate(blocks)))
     with pytest.raises(ValueError, match="segment 0 leaves the body"):
         split.follow(linear([0.0, 0.1, 0.0], [0.0, -0.1, 0.0]))
     with pytest.raises(ValueError, match="out of the robot's reach"):
         wide_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.85, 0.0]))
 
 
-def test_out_of_reach_is_unreachable_error_and_bad_input_a_plain_value_error(gel_sim,
+def test_out_of_reach_is_unreachable_error_and_bad_input_a_plain_value_error(flat_robot,
                                                                              wide_sim):
     """Callers tell "the arm cannot get there" from "the call is wrong": the first is an
     UnreachableError (still a ValueError for older callers), the second is not."""
@@ -298,16 +279,16 @@ def test_out_of_reach_is_unreachable_error_and_bad_input_a_plain_value_error(gel
         wide_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.85, 0.0]))
     assert issubclass(UnreachableError, ValueError)
     traj = linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0])
-    for bad_call in (lambda: gel_sim.follow(traj, speed_m_s=float("nan")),
-                     lambda: gel_sim.follow(traj, force_limit_n=4.0),
-                     lambda: gel_sim.follow(np.zeros((2, 3))),
-                     lambda: gel_sim.follow(linear([0.0, 0.0, 0.0], [0.0, 0.9, 0.0]))):
+    for bad_call in (lambda: flat_robot.follow(traj, speed_m_s=float("nan")),
+                     lambda: flat_robot.follow(traj, force_limit_n=4.0),
+                     lambda: flat_robot.follow(np.zeros((2, 3))),
+                     lambda: flat_robot.follow(linear([0.0, 0.0, 0.0], [0.0, 0.9, 0.0]))):
         with pytest.raises(ValueError) as err:
             bad_call()
         assert not isinstance(err.value, UnreachableError), err.value
 
 
-def test_bad_arguments_are_rejected(gel_sim):
+def test_bad_arguments_are_rejected(flat_robot, surface_phantom):
     traj = linear([0.0, 0.02, 0.0], [0.0, -0.02, 0.0])
     for kwargs, match in [({"speed_m_s": float("nan")}, "speed_m_s"),
                           ({"speed_m_s": -0.01}, "speed_m_s"),
@@ -315,10 +296,10 @@ def test_bad_arguments_are_rejected(gel_sim):
                           ({"force_limit_n": 4.0}, "force_limit_n"),
                           ({"tracking_noise_m": -1.0}, "tracking noise")]:
         with pytest.raises(ValueError, match=match):
-            gel_sim.follow(traj, **kwargs)
+            flat_robot.follow(traj, **kwargs)
     with pytest.raises(ValueError, match="Trajectory"):
-        gel_sim.follow(np.zeros((2, 3)))
-    ph = make_phantom(gel_top)
+        flat_robot.follow(np.zeros((2, 3)))
+    ph = surface_phantom(gel_top)
     with pytest.raises(ValueError, match="control_hz"):
         RobotSim(ph, T_probe_image=np.eye(4), control_hz=100.0)
     with pytest.raises(ValueError, match="T_ee_probe"):
@@ -376,7 +357,7 @@ def test_tilt_sweep_fans_in_place_under_force(patient_sim, tilt_deg):
     assert after.sim_time_s < 1.5  # went on in contact, no new approach
 
 
-def test_tilt_sweep_rejects_bad_input(patient_sim, gel_sim):
+def test_tilt_sweep_rejects_bad_input(patient_sim, flat_robot):
     seg = Trajectory(np.array([[0.0, 0.02, 0.0], [0.0, 0.0, 0.0]]), ("transverse",))
     patient_sim.follow(seg, speed_m_s=0.02)
     for bad in (0.0, MAX_TILT_RAD + 0.01, float("nan")):
@@ -384,6 +365,6 @@ def test_tilt_sweep_rejects_bad_input(patient_sim, gel_sim):
             patient_sim.tilt_sweep(bad)
     with pytest.raises(ValueError, match="rate_rad_s"):
         patient_sim.tilt_sweep(0.3, rate_rad_s=0.0)
-    fresh = RobotSim(gel_sim.phantom, T_probe_image=np.eye(4))
+    fresh = RobotSim(flat_robot.phantom, T_probe_image=np.eye(4))
     with pytest.raises(ValueError, match="steady contact"):
         fresh.tilt_sweep(0.3)

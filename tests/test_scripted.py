@@ -7,7 +7,7 @@ import pytest
 import trimesh
 
 from agents.scripted import PROTOCOLS, linear, make, operator_points, u_shape, zigzag
-from envs.world.anatomy import Spine
+from envs.world.anatomy import Spine, sample_spine
 
 START, END = np.array([-0.035, 0.08, 0.12]), np.array([0.045, -0.07, 0.13])
 
@@ -147,7 +147,6 @@ def test_operator_points_bad_input():
 @pytest.mark.parametrize("seed", [0, 7, 123])
 def test_operator_points_on_a_sampled_spine(seed):
     """Over procedural anatomy: the protocols span L1..L5 on both sides of the midline."""
-    sample_spine = pytest.importorskip("envs.world.anatomy").sample_spine
     spine = sample_spine(seed, spacing_m=0.002)
     lm = spine.landmarks
     for protocol in PROTOCOLS:

@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from envs.core.io import WeightsError
-from perception.train import data
 from perception.segmentation import (
     REBUILD_COMMAND,
     WEIGHTS_FILE,
@@ -16,6 +15,8 @@ from perception.segmentation import (
     dice_score,
     mean_surface_distance,
 )
+from perception.train import data
+from perception.train.common import cached_arrays, load_state, save_state
 from perception.unet import UNet
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -159,8 +160,6 @@ def test_a_few_training_steps_lower_the_loss():
 
 
 def test_training_state_resumes_and_cache_heals(tmp_path):
-    from perception.train.common import cached_arrays, load_state, save_state
-
     net = UNet(base=2, levels=2)
     opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     rng = np.random.default_rng(5)

@@ -11,6 +11,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from benchmarks._common import median_time, write_report
+from envs.core import labels
+from envs.core.io import WeightsError, atomic_path, load_weights, save_weights
+from envs.world.phantom import Phantom
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -21,12 +26,14 @@ def test_imports(name):
     importlib.import_module(name)
 
 
+@pytest.mark.slow  # runs train.py in a subprocess
 def test_train_help():
     out = subprocess.run([sys.executable, str(ROOT / "train.py"), "--help"],
                          capture_output=True, text=True, check=True, cwd=ROOT)
     assert "--total-timesteps" in out.stdout and "--resume" in out.stdout
 
 
+@pytest.mark.slow  # runs train.py in a subprocess
 def test_train_rejects_bad_flags():
     out = subprocess.run([sys.executable, str(ROOT / "train.py"), "--perception", "psychic"],
                          capture_output=True, text=True, cwd=ROOT)
@@ -34,7 +41,6 @@ def test_train_rejects_bad_flags():
 
 
 def test_label_table_is_verse_compatible():
-    from envs.core import labels
     assert [labels.LEVEL_LABELS[f"L{k}"] for k in range(1, 6)] == [20, 21, 22, 23, 24]
     assert labels.LEVEL_LABELS["S"] == 26 and labels.LEVEL_LABELS["T12"] == 19
     assert labels.is_bone(22) and not labels.is_bone(labels.MUSCLE)
@@ -42,8 +48,6 @@ def test_label_table_is_verse_compatible():
 
 
 def test_phantom_geometry_roundtrip():
-    from envs.world.phantom import Phantom
-
     vol = np.zeros((4, 5, 6), np.uint8)
     vol[1, 2, 3] = 22
     ph = Phantom(vol, 0.001, (0.1, -0.2, 0.0))
@@ -62,15 +66,11 @@ def test_phantom_geometry_roundtrip():
      "origin_m"),
 ])
 def test_phantom_rejects_bad_input(kwargs, match):
-    from envs.world.phantom import Phantom
-
     with pytest.raises(ValueError, match=match):
         Phantom(**kwargs)
 
 
 def test_benchmark_report(tmp_path):
-    from benchmarks._common import median_time, write_report
-
     t = median_time(lambda: sum(range(1000)), repeats=3)
     path = write_report("unit", {"t_s": t}, tmp_path)
     rep = json.loads(path.read_text())
@@ -80,8 +80,6 @@ def test_benchmark_report(tmp_path):
 
 
 def test_atomic_write_leaves_nothing_on_failure(tmp_path):
-    from envs.core.io import atomic_path
-
     target = tmp_path / "x.bin"
     with pytest.raises(RuntimeError), atomic_path(target) as tmp:
         tmp.write_bytes(b"half")
@@ -90,8 +88,6 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
 
 
 def test_weights_errors_name_file_and_command(tmp_path):
-    from envs.core.io import WeightsError, load_weights, save_weights
-
     missing = tmp_path / "nope.pt"
     with pytest.raises(WeightsError, match="nope.pt.*python -m x.train"):
         load_weights(missing, "python -m x.train")
