@@ -389,8 +389,21 @@ def test_patient_sources_validate(tiny_patients):
         NiftiPatients(["/nonexistent/spine.nii.gz"])
     with pytest.raises(ValueError, match="patients must be"):
         make_source(42)
+    # a misspelt source name is named with the accepted forms, not as a missing NIfTI file
+    with pytest.raises(ValueError, match=r"'synthetic', 'phantom'.*got 'synthtic'.*no such file"):
+        make_source("synthtic")
     with pytest.raises(ValueError, match="unknown patient"):
         tiny_patients.get("seed-99")
+
+
+def test_bad_device_is_named_before_anything_runs():
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA is not available in this torch build"):
+            SweepConfig(device="cuda")
+    for bad in ("tpu", 3, None):
+        with pytest.raises(ValueError, match="device"):
+            SweepConfig(device=bad)
+    assert SweepConfig(device="cpu").device == "cpu"
 
 
 @pytest.mark.slow

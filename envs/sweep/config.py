@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
+import torch
 
 from envs.pipeline import PERCEPTION_MODES, PipelineConfig
 from envs.world.protocols import PROTOCOLS
@@ -24,6 +25,20 @@ def _check_range(name: str, val, lo: float, hi: float) -> None:
     if not (isinstance(val, (int, float, np.floating)) and not isinstance(val, bool)
             and np.isfinite(val) and lo < val <= hi):
         raise ValueError(f"{name} must be in ({lo}, {hi}], got {val!r}")
+
+
+def _check_device(device) -> None:
+    """A torch device name this torch build can run on (CUDA only where it is available)."""
+    try:
+        dev = torch.device(device)
+    except (TypeError, RuntimeError) as exc:
+        raise ValueError(f"device must be a torch device name such as 'cpu' or 'cuda', got "
+                         f"{device!r}") from exc
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError(f"device={device!r}, but CUDA is not available in this torch build "
+                         f"(torch {torch.__version__}); use device='cpu'")
+    if dev.type not in ("cpu", "cuda"):
+        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
 
 
 def _check_int(name: str, val, lo: int) -> None:
@@ -107,8 +122,7 @@ class SweepConfig:
             raise ValueError(f"map_shape must be two integers >= 36 (the CNN's smallest "
                              f"input), got {self.map_shape}")
         object.__setattr__(self, "map_shape", (int(shape[0]), int(shape[1])))
-        if not isinstance(self.device, str):
-            raise ValueError(f"device must be a torch device name, got {self.device!r}")
+        _check_device(self.device)
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

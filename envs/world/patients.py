@@ -323,9 +323,13 @@ def make_source(spec) -> PatientSource:
         return SyntheticPatients()
     if isinstance(spec, str) and spec == "phantom":
         return GelPhantom()
-    if isinstance(spec, (str, Path)):
-        return NiftiPatients([spec])
-    if isinstance(spec, (list, tuple)) and spec and all(isinstance(p, (str, Path)) for p in spec):
-        return NiftiPatients(spec)
-    raise ValueError(f"patients must be a PatientSource, 'synthetic', 'phantom' or NIfTI "
-                     f"paths, got {spec!r}")
+    accepted = ("patients must be 'synthetic', 'phantom', a PatientSource, or the path (or a "
+                "list of paths) of existing NIfTI label files (.nii, .nii.gz)")
+    paths = [spec] if isinstance(spec, (str, Path)) else spec
+    if isinstance(paths, (list, tuple)) and paths and all(isinstance(p, (str, Path))
+                                                          for p in paths):
+        missing = [str(p) for p in paths if not Path(p).is_file()]
+        if missing:
+            raise ValueError(f"{accepted}; got {spec!r} (no such file: {missing})")
+        return NiftiPatients(paths)
+    raise ValueError(f"{accepted}; got {spec!r}")
