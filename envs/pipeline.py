@@ -26,6 +26,7 @@ import torch
 from completion.completer import Completer
 from completion.metrics import Normalization
 from completion.partial import resample
+from envs.core.checks import check_device, check_int, check_non_negative, check_range
 from envs.core.labels import LUMBAR
 from envs.core.timing import StageTimes
 from envs.world.level_truth import LevelOracle
@@ -34,7 +35,6 @@ from perception.compounding import Compounder
 from perception.levels import LevelCrop, level_crops
 from perception.surface import extract_surface_points
 
-PERCEPTION_MODES = ("learned", "oracle")  #: the env's choices (both networks, or none)
 #: Stages of :attr:`ScanPipeline.timings` (seconds).
 STAGES = ("bmode", "segmentation", "compounding", "surface", "levels", "completion",
           "uncertainty")
@@ -54,7 +54,7 @@ class PipelineConfig:
             again.
         uncertainty_samples: posterior draws per completed level (0: none, else >= 2).
         speckle_seed: scatterer texture of the B-mode simulator.
-        device: torch device of the simulator.
+        device: torch device of the simulator (``"cpu"``, or ``"cuda"`` where available).
         frames_per_batch: frames simulated and compounded together (bounds memory).
     """
 
@@ -69,25 +69,18 @@ class PipelineConfig:
     frames_per_batch: int = 256
 
     def __post_init__(self) -> None:
-        for name, hi in (("compound_spacing_m", 0.005), ("slice_thickness_m", 0.02),
-                         ("crop_margin_m", 0.05)):
-            val = getattr(self, name)
-            if not (np.isfinite(val) and 0 <= val <= hi and (val > 0 or name == "crop_margin_m")):
-                raise ValueError(f"{name} must be in (0, {hi}], got {val}")
-        if not (np.isfinite(self.recomplete_tol) and self.recomplete_tol >= 0):
-            raise ValueError(f"recomplete_tol must be a finite number >= 0, "
-                             f"got {self.recomplete_tol}")
+        check_range("compound_spacing_m", self.compound_spacing_m, 0.0, 0.005)
+        check_range("slice_thickness_m", self.slice_thickness_m, 0.0, 0.02)
+        if not (np.isfinite(self.crop_margin_m) and 0.0 <= self.crop_margin_m <= 0.05):
+            raise ValueError(f"crop_margin_m must be in [0, 0.05], got {self.crop_margin_m}")
+        check_non_negative("recomplete_tol", self.recomplete_tol)
         for name, lo in (("n_surface_points", 64), ("uncertainty_samples", 0),
                          ("frames_per_batch", 1), ("speckle_seed", 0)):
-            val = getattr(self, name)
-            if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
-                raise ValueError(f"{name} must be an integer >= {lo}, got {val!r}")
+            check_int(name, getattr(self, name), lo)
         if self.uncertainty_samples == 1:
             raise ValueError("uncertainty_samples must be 0 or >= 2 (a spread needs two draws)")
+        check_device(self.device)
 
-    @classmethod
-    def field_names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
 
 
 @dataclass(frozen=True)

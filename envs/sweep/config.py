@@ -10,40 +10,16 @@ from __future__ import annotations
 from dataclasses import dataclass, fields
 
 import numpy as np
-import torch
 
-from envs.pipeline import PERCEPTION_MODES, PipelineConfig
+from envs.core.checks import check_int, check_non_negative, check_range
+from envs.pipeline import PipelineConfig
 from envs.world.protocols import PROTOCOLS
 from envs.world.robot import MAX_TILT_RAD
 
+PERCEPTION_MODES = ("learned", "oracle")  #: both networks, or the true masks and levels
 REWARD_METRICS = ("cd", "f1")
 #: Default largest fan tilt (rad) of the env's fifth action (30 deg).
 DEFAULT_MAX_TILT_RAD = float(np.deg2rad(30.0))
-
-
-def _check_range(name: str, val, lo: float, hi: float) -> None:
-    if not (isinstance(val, (int, float, np.floating)) and not isinstance(val, bool)
-            and np.isfinite(val) and lo < val <= hi):
-        raise ValueError(f"{name} must be in ({lo}, {hi}], got {val!r}")
-
-
-def _check_device(device) -> None:
-    """A torch device name this torch build can run on (CUDA only where it is available)."""
-    try:
-        dev = torch.device(device)
-    except (TypeError, RuntimeError) as exc:
-        raise ValueError(f"device must be a torch device name such as 'cpu' or 'cuda', got "
-                         f"{device!r}") from exc
-    if dev.type == "cuda" and not torch.cuda.is_available():
-        raise ValueError(f"device={device!r}, but CUDA is not available in this torch build "
-                         f"(torch {torch.__version__}); use device='cpu'")
-    if dev.type not in ("cpu", "cuda"):
-        raise ValueError(f"device must be 'cpu' or 'cuda', got {device!r}")
-
-
-def _check_int(name: str, val, lo: int) -> None:
-    if isinstance(val, bool) or not isinstance(val, (int, np.integer)) or val < lo:
-        raise ValueError(f"{name} must be an integer >= {lo}, got {val!r}")
 
 
 @dataclass(frozen=True)
@@ -96,33 +72,28 @@ class SweepConfig:
                              ("path_budget_m", 0.0, 20.0), ("speed_m_s", 0.0, 0.1),
                              ("accel_m_s2", 0.0, 10.0), ("frame_spacing_m", 0.0, 0.02),
                              ("force_n", 0.0, 30.0), ("cd_scale_mm", 0.0, 1e3),
-                             ("compound_spacing_m", 0.0, 0.005), ("min_move_m", 0.0, 0.01),
-                             ("min_tilt_rad", 0.0, 0.2), ("tilt_depth_m", 0.0, 0.2),
-                             ("tilt_min_budget_m", 0.0, 0.1), ("settle_glide_m", 0.0, 0.02),
-                             ("depth_scale_m", 0.0, 1.0), ("spread_scale_mm", 0.0, 100.0)):
-            _check_range(name, getattr(self, name), lo, hi)
+                             ("min_move_m", 0.0, 0.01), ("min_tilt_rad", 0.0, 0.2),
+                             ("tilt_depth_m", 0.0, 0.2), ("tilt_min_budget_m", 0.0, 0.1),
+                             ("settle_glide_m", 0.0, 0.02), ("depth_scale_m", 0.0, 1.0),
+                             ("spread_scale_mm", 0.0, 100.0)):
+            check_range(name, getattr(self, name), lo, hi)
         if self.protocol_budget is not None:
-            _check_range("protocol_budget", self.protocol_budget, 0.0, 10.0)
+            check_range("protocol_budget", self.protocol_budget, 0.0, 10.0)
         if not (np.isfinite(self.force_limit_n) and self.force_limit_n > self.force_n):
             raise ValueError(f"force_limit_n ({self.force_limit_n}) must exceed force_n "
                              f"({self.force_n})")
         for name in ("quality_weight", "path_cost_per_m", "operator_error_m",
-                     "tracking_noise_m", "recomplete_tol"):
-            val = getattr(self, name)
-            if not (np.isfinite(val) and val >= 0):
-                raise ValueError(f"{name} must be a finite number >= 0, got {val}")
-        for name, lo in (("max_steps", 1), ("n_surface_points", 64), ("uncertainty_samples", 0),
-                         ("render_size", 32), ("emd_points", 8), ("speckle_seed", 0)):
-            _check_int(name, getattr(self, name), lo)
-        if self.uncertainty_samples == 1:
-            raise ValueError("uncertainty_samples must be 0 or >= 2 (a spread needs two draws)")
+                     "tracking_noise_m"):
+            check_non_negative(name, getattr(self, name))
+        for name, lo in (("max_steps", 1), ("render_size", 32), ("emd_points", 8)):
+            check_int(name, getattr(self, name), lo)
         shape = tuple(self.map_shape)
         if len(shape) != 2 or not all(isinstance(v, (int, np.integer)) for v in shape) \
                 or min(shape) < 36:
             raise ValueError(f"map_shape must be two integers >= 36 (the CNN's smallest "
                              f"input), got {self.map_shape}")
         object.__setattr__(self, "map_shape", (int(shape[0]), int(shape[1])))
-        _check_device(self.device)
+        self.pipeline()  # the pipeline's settings (points, draws, device) check themselves
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:

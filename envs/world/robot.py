@@ -34,6 +34,7 @@ import mujoco
 import numpy as np
 from scipy.spatial import cKDTree
 
+from envs.core.checks import check_range
 from envs.core.geometry import rotvec_to_matrix
 from envs.world.heightmap import HeightMap
 from envs.world.iiwa import (
@@ -183,14 +184,6 @@ def _check_transform(T, name: str) -> np.ndarray:
     if not np.allclose(T[3], [0, 0, 0, 1]):
         raise ValueError(f"{name} last row must be [0, 0, 0, 1], got {T[3].tolist()}")
     return T
-
-
-def _check_in_range(*checks: tuple[str, float, float, float]) -> None:
-    """Raise ValueError unless ``lo < value <= hi`` (and finite) for each
-    ``(name, value, lo, hi)``, in order."""
-    for name, val, lo, hi in checks:
-        if not (np.isfinite(val) and lo < val <= hi):
-            raise ValueError(f"{name} must be in ({lo}, {hi}], got {val}")
 
 
 def _check_affine(T, name: str) -> np.ndarray:
@@ -518,10 +511,11 @@ class RobotSim:
         t_wall = time.perf_counter()
         if not isinstance(trajectory, Trajectory):
             raise ValueError(f"trajectory must be a Trajectory, got {type(trajectory).__name__}")
-        _check_in_range(("speed_m_s", speed_m_s, 0.0, 0.1),
-                        ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
-                        ("force_n", force_n, 0.0, 30.0), ("accel_m_s2", accel_m_s2, 0.0, 10.0),
-                        ("yaw_rate_rad_s", yaw_rate_rad_s, 0.0, 10.0))
+        for check in (("speed_m_s", speed_m_s, 0.0, 0.1),
+                      ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
+                      ("force_n", force_n, 0.0, 30.0), ("accel_m_s2", accel_m_s2, 0.0, 10.0),
+                      ("yaw_rate_rad_s", yaw_rate_rad_s, 0.0, 10.0)):
+            check_range(*check)
         if not (np.isfinite(force_limit_n) and force_limit_n > force_n):
             raise ValueError(f"force_limit_n ({force_limit_n}) must exceed force_n ({force_n})")
         if not (0 < contact_threshold_n < force_n):
@@ -624,9 +618,10 @@ class RobotSim:
             ValueError: bad arguments, or no steady contact to continue from.
         """
         t_wall = time.perf_counter()
-        _check_in_range(("abs(tilt_rad)", abs(tilt_rad), 0.0, MAX_TILT_RAD),
-                        ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
-                        ("rate_rad_s", rate_rad_s, 0.0, 5.0))
+        for check in (("abs(tilt_rad)", abs(tilt_rad), 0.0, MAX_TILT_RAD),
+                      ("frame_rate_hz", frame_rate_hz, 0.0, self.control_hz),
+                      ("rate_rad_s", rate_rad_s, 0.0, 5.0)):
+            check_range(*check)
         if self._carry is None:
             raise ValueError("tilt_sweep needs the probe in steady contact: call follow() "
                              "first (it must end without a fault)")
