@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from contextlib import contextmanager
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -173,14 +173,8 @@ class ScanPipeline:
         if level_classifier is None and oracle is None:
             raise ValueError("without a level_classifier the pipeline needs the oracle's "
                              "true levels (oracle=LevelOracle(...))")
-        for name, obj in (("segmenter", segmenter), ("level_classifier", level_classifier),
-                          ("oracle", oracle)):
-            if obj is not None and not callable(getattr(obj, "predict", None)):
-                raise ValueError(f"{name} must have a predict() method, got {type(obj).__name__}")
-        if completer is not None and not isinstance(completer, Completer):
-            raise ValueError(f"completer must have n_in, complete_many() and "
-                             f"complete_with_uncertainty() (completion.completer.Completer), "
-                             f"got {type(completer).__name__}")
+        check_stages(segmenter=segmenter, level_classifier=level_classifier, oracle=oracle,
+                     completer=completer)
         self.phantom, self.probe = phantom, CurvilinearProbe() if probe is None else probe
         self.segmenter, self.level_classifier = segmenter, level_classifier
         self.completer, self.oracle, self.levels = completer, oracle, tuple(levels)
@@ -208,14 +202,14 @@ class ScanPipeline:
                 raise ValueError(f"T_world_image has {len(T_world_image)} poses for "
                                  f"{len(T_world_probe)} probe poses")
         step = self.config.frames_per_batch
-        kept, images, last_pose = [], [], None
+        kept, last_image, last_pose = [], None, None
         for s in range(0, len(T_world_probe), step):
             part = slice(s, s + step)
             T_img, image, pose = self._add_batch(
                 T_world_probe[part], None if T_world_image is None else T_world_image[part])
             kept.append(T_img)
             if pose is not None:
-                images, last_pose = image, pose
+                last_image, last_pose = image, pose
         T_all = np.concatenate(kept) if kept else np.zeros((0, 4, 4))
         self.frames += len(T_all)
         if last_pose is None:
@@ -224,10 +218,10 @@ class ScanPipeline:
             # The true masks need no pixels, so only the last frame gets them
             # (what a viewer shows); pixels never change the masks.
             with self.timings.timed("bmode"):
-                images = simulate_bmode(self.phantom, last_pose, self.probe,
-                                        seed=self.config.speckle_seed,
-                                        device=self.config.device).images[0]
-        return Frames(len(T_all), T_all, images.copy())
+                last_image = simulate_bmode(self.phantom, last_pose, self.probe,
+                                            seed=self.config.speckle_seed,
+                                            device=self.config.device).images[0]
+        return Frames(len(T_all), T_all, last_image.copy())
 
     def _add_batch(self, T_world_probe: np.ndarray, T_world_image: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
@@ -238,17 +232,16 @@ class ScanPipeline:
         with self.timings.timed("bmode"):
             res = simulate_bmode(self.phantom, T_world_probe, self.probe, seed=cfg.speckle_seed,
                                  device=cfg.device, pixels=not oracle)
-        keep = np.asarray(res.in_contact, dtype=bool)
-        if not keep.any():
+        keep = np.flatnonzero(res.in_contact)
+        if len(keep) == 0:
             return np.zeros((0, 4, 4)), None, None
-        images = res.images[keep]
         T_img = (res.T_world_image if T_world_image is None else T_world_image)[keep]
         with self.timings.timed("segmentation"):
             masks = (res.bone_masks[keep] if oracle
-                     else np.asarray(self.segmenter.predict(images), dtype=bool))
+                     else np.asarray(self.segmenter.predict(res.images[keep]), dtype=bool))
         with self.timings.timed("compounding"):
             self.compounder.add(masks, T_img)
-        return T_img, images[-1], T_world_probe[np.flatnonzero(keep)[-1]]
+        return T_img, res.images[keep[-1]], T_world_probe[keep[-1]]
 
     # ------------------------------------------------------------------ shapes
     def update(self, rng: np.random.Generator | None = None) -> ScanEstimate:
@@ -258,7 +251,7 @@ class ScanPipeline:
         with self.timings.timed("surface"):
             pts = extract_surface_points(self.compounder, n=self.config.n_surface_points)
         if len(pts) == 0:
-            self.estimate = _replace(self.estimate, changed=())
+            self.estimate = replace(self.estimate, changed=())
             return self.estimate
         with self.timings.timed("levels"):
             labels = np.asarray(self.oracle.predict(pts) if self.level_classifier is None
@@ -286,7 +279,7 @@ class ScanPipeline:
                   ) -> ScanEstimate:
         est = self.estimate
         if not names or self.completer is None:
-            self.estimate = _replace(est, changed=())
+            self.estimate = replace(est, changed=())
             return self.estimate
         partials = [est.points_m[est.crops[n].indices] for n in names]
         outs, spreads = self._run_completer(partials, names, draws, rng)
@@ -303,7 +296,7 @@ class ScanPipeline:
             levels[name] = LevelEstimate(name, partial, int(est.crops[name].n_level), out,
                                          np.asarray(spread, dtype=np.float64),
                                          Normalization.from_partial(partial), est.surface_version)
-        self.estimate = _replace(est, levels=levels, changed=tuple(names))
+        self.estimate = replace(est, levels=levels, changed=tuple(names))
         return self.estimate
 
     def _run_completer(self, partials: list[np.ndarray], names: list[str], draws: int,
@@ -326,10 +319,16 @@ class ScanPipeline:
         return self.finish()
 
 
-def _replace(est: ScanEstimate, **changes) -> ScanEstimate:
-    kw = {f.name: getattr(est, f.name) for f in fields(ScanEstimate)}
-    kw.update(changes)
-    return ScanEstimate(**kw)
+def check_stages(completer=None, **predictors) -> None:
+    """ValueError unless each given predictor (segmenter, level classifier, oracle) has
+    ``predict()`` and the completer is a :class:`completion.completer.Completer`."""
+    for name, obj in predictors.items():
+        if obj is not None and not callable(getattr(obj, "predict", None)):
+            raise ValueError(f"{name} must have a predict() method, got {type(obj).__name__}")
+    if completer is not None and not isinstance(completer, Completer):
+        raise ValueError(f"completer must have n_in, complete_many() and "
+                         f"complete_with_uncertainty() (completion.completer.Completer), got "
+                         f"{type(completer).__name__}")
 
 
 @contextmanager

@@ -3,9 +3,9 @@ when those are missing)."""
 
 from __future__ import annotations
 
-from completion.completer import Completer
 from completion.model import ShapeCompleter
 from envs.core.io import WeightsError
+from envs.pipeline import check_stages
 from perception.levels import LevelClassifier
 from perception.segmentation import BoneSegmenter
 
@@ -32,11 +32,5 @@ def load_components(perception: str, device: str, segmenter=None, level_classifi
         if level_classifier is None:
             level_classifier = _load("vertebra level PointNet", "level_classifier",
                                      lambda: LevelClassifier.pretrained(device=device))
-    for name, obj in (("segmenter", segmenter), ("level_classifier", level_classifier)):
-        if obj is not None and not callable(getattr(obj, "predict", None)):
-            raise ValueError(f"{name} must have a predict() method, got {type(obj).__name__}")
-    if not isinstance(completer, Completer):
-        raise ValueError(f"completer must have n_in, complete_many() and "
-                         f"complete_with_uncertainty() (completion.completer.Completer), got "
-                         f"{type(completer).__name__}")
+    check_stages(segmenter=segmenter, level_classifier=level_classifier, completer=completer)
     return segmenter, level_classifier, completer

@@ -30,6 +30,8 @@ from envs.world.protocols import PROTOCOLS, make, operator_points
 from envs.world.robot import Trajectory, UnreachableError
 from envs.world.ultrasound import CurvilinearProbe, env_probe
 
+#: Names of the settings (fields of SweepConfig), looked up on every attribute access.
+_SETTINGS = frozenset(SweepConfig.field_names())
 #: Stages of ``env.timings`` (seconds of the last step).
 STAGES = ("robot", *PIPELINE_STAGES, "metrics", "maps")
 
@@ -251,12 +253,12 @@ class LumbarSweepEnv(gym.Env):
     def __getattr__(self, name: str):
         """The settings read as attributes (``env.max_steps`` is ``env.config.max_steps``)."""
         config = self.__dict__.get("config")
-        if config is not None and name in SweepConfig.field_names():
+        if config is not None and name in _SETTINGS:
             return getattr(config, name)
         raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def __setattr__(self, name: str, value) -> None:
-        if name in SweepConfig.field_names():
+        if name in _SETTINGS:
             raise AttributeError(f"{name} is a setting of env.config (a frozen SweepConfig); "
                                  f"change it with env.config = dataclasses.replace(env.config, "
                                  f"{name}=...)")
@@ -580,7 +582,7 @@ def _make_config(config: SweepConfig | None, settings: dict) -> SweepConfig:
             raise ValueError(f"config must be an envs.sweep.config.SweepConfig, got "
                              f"{type(config).__name__}")
         return config
-    unknown = sorted(set(settings) - set(SweepConfig.field_names()))
+    unknown = sorted(set(settings) - _SETTINGS)
     if unknown:
         raise ValueError(f"unknown LumbarSweepEnv argument(s) {unknown}; the settings are "
                          f"{list(SweepConfig.field_names())}")
