@@ -302,8 +302,8 @@ class ScanPipeline:
     def _run_completer(self, partials: list[np.ndarray], names: list[str], draws: int,
                        rng: np.random.Generator | None) -> tuple[list, list]:
         n_in = int(self.completer.n_in)
-        inputs = [resample(p, n_in, np.random.default_rng(0)) for p in partials]
-        with self.timings.timed("completion"):
+        with self.timings.timed("completion"):  # the input resampling is part of the stage
+            inputs = [resample(p, n_in, np.random.default_rng(0)) for p in partials]
             if draws:
                 # One encoder pass; the draws through the coarse decoder only.
                 with _seeded_torch(rng):
