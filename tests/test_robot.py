@@ -10,6 +10,7 @@ import pytest
 import trimesh
 
 from agents.scripted import PROTOCOLS, linear, make, operator_points, u_shape, zigzag
+from envs.world import control_kernel
 from envs.world.anatomy import sample_spine
 from envs.world.heightmap import HeightMap, grid_surface_mesh, synthetic_back_height
 from envs.world.iiwa import JOINT_LIMITS_RAD, TORQUE_LIMITS_NM
@@ -248,6 +249,53 @@ def test_skin_falling_away_reports_lost_contact(flat_robot):
         sim.heightmap = hm
     assert sw.stopped_reason == "contact_lost"
     assert not sw.in_contact[-1]
+
+
+# ------------------------------------------------------------ compiled loop
+def _run_both(sim, run):
+    """``run(sim)`` with the compiled control loop and with the Python one."""
+    out = []
+    for compiled in (True, False):
+        sim.compiled = compiled
+        try:
+            out.append(run(sim))
+        finally:
+            sim.compiled = True
+    return out
+
+
+def _assert_same_sweep(a, b):
+    assert a.stopped_reason == b.stopped_reason and a.n_frames == b.n_frames
+    np.testing.assert_allclose(a.qpos, b.qpos, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(a.forces, b.forces, rtol=0, atol=1e-7)
+    assert a.force_max_n == pytest.approx(b.force_max_n, abs=1e-7)
+    assert a.max_torque_ratio == pytest.approx(b.max_torque_ratio, abs=1e-9)
+    assert a.sim_time_s == b.sim_time_s
+
+
+@pytest.mark.skipif(not control_kernel.available(), reason="no compiled control loop here")
+def test_compiled_loop_computes_what_the_python_loop_does(patient_sim, flat_robot):
+    """Sweeps, a fan that continues in contact, a force-limit stop and a lost contact:
+    the same frames, forces, faults and step counts to rounding."""
+
+    def sweep_and_fan(sim):
+        sw = sim.follow(zigzag([-0.02, 0.02, 0.0], [0.02, -0.02, 0.0]), speed_m_s=0.03)
+        return sw, sim.tilt_sweep(0.3, rate_rad_s=1.0)
+
+    for a, b in zip(*_run_both(patient_sim, sweep_and_fan), strict=True):
+        _assert_same_sweep(a, b)
+    hm = flat_robot.heightmap
+    ys = hm.y0_m + hm.spacing_m * np.arange(hm.shape[0])
+    for wrong in (hm.heights_m - 0.02 * (ys < -0.01)[:, None],  # a step: force limit
+                  hm.heights_m + 0.05 * np.clip((-0.01 - ys) / 0.02, 0, 1)[:, None]):
+        flat_robot.heightmap = dataclasses.replace(hm, heights_m=wrong)
+        try:
+            a, b = _run_both(flat_robot, lambda s: s.follow(
+                linear([0.0, 0.02, 0.0], [0.0, -0.05, 0.0]), speed_m_s=0.02))
+        finally:
+            flat_robot.heightmap = hm
+        assert a.stopped_reason in ("force_limit", "contact_lost")
+        _assert_same_sweep(a, b)
 
 
 # ------------------------------------------------------------------- bad input

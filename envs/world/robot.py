@@ -36,6 +36,7 @@ from scipy.spatial import cKDTree
 
 from envs.core.checks import check_range
 from envs.core.geometry import rotvec_to_matrix
+from envs.world import control_kernel
 from envs.world.heightmap import HeightMap
 from envs.world.iiwa import (
     DEFAULT_T_EE_PROBE,
@@ -291,6 +292,8 @@ class RobotSim:
         # Controller state after the last sweep that ended in steady contact (see
         # ``follow(continue_contact=True)``); None when the robot must start afresh.
         self._carry: _LoopState | None = None
+        #: Run the compiled control loop where it is available (see :meth:`_loop`).
+        self.compiled = True
 
     @property
     def tissue_stiffness_n_m(self) -> float:
@@ -655,8 +658,48 @@ class RobotSim:
         every ``frames.steps_per_frame`` steps into ``frames``. Stops early on a fault
         (``st.reason``) and leaves the controller's state in ``st``.
 
-        Kept to a few NumPy calls per step: the loop is what sets the sweep's wall time.
+        Runs the compiled loop of :mod:`envs.world.control_kernel` where it is available
+        and :attr:`compiled` is set, else :meth:`_loop_python`; both compute the same.
         """
+        run = control_kernel.kernel() if self.compiled else None
+        if run is None:
+            self._loop_python(plan, st, settle, frames)
+            return
+        m, d, g = self.model, self.data, self.gains
+        dt = 1.0 / self.control_hz
+        A, b, c, vel_d = _wrench_terms(plan, g, dt, settle)
+        n_ref = len(A)
+        R_ref = np.array(plan.R_ref[:n_ref], dtype=np.float64)  # writable: one signature
+        prm = np.array([dt, g.force_gain_m_ns, g.max_depth_rate_m_s, g.max_depth_m,
+                        dt / (dt + 1.0 / (2.0 * np.pi * self.force_filter_hz)), st.force_n,
+                        st.force_limit_n, st.threshold_n,
+                        9.81 * (PROBE_MASS_KG + TIP_MASS_KG), g.null_stiffness_nm_rad,
+                        g.null_damping_nms_rad, g.lateral_stiffness_n_m,
+                        g.axial_stiffness_n_m, g.rot_stiffness_nm_rad, g.damping_ratio])
+        st_f = np.array([st.depth, st.f_ax, st.f_mag, st.f_max, st.torque_ratio])
+        st_i = np.array([int(st.contact), st.out_steps, int(st.settled), st.steps, 0,
+                         frames.count if frames is not None else 0, st.lost_steps],
+                        dtype=np.int64)
+        if frames is None:
+            frames = _Frames.allocate(1, 1)
+        run(m._address, d._address, self._probe_site, self._ft_site, A, b, c, vel_d, R_ref,
+            settle, len(plan.p_ref_m), g.inertia_update_steps, int(0.2 * self.control_hz),
+            np.ascontiguousarray(st.q_posture, dtype=np.float64),
+            np.ascontiguousarray(self.T_ee_probe[:3, 2]), TORQUE_LIMITS_NM, prm, st_f, st_i,
+            d.qpos, d.qvel, d.qfrc_bias, d.ctrl, d.sensordata, d.site_xpos, d.site_xmat,
+            frames.qpos_rad, frames.forces_n, frames.step, frames.steps_per_frame)
+        st.depth, st.f_ax, st.f_mag, st.f_max, st.torque_ratio = (float(v) for v in st_f)
+        st.contact, st.out_steps = bool(st_i[0]), int(st_i[1])
+        st.settled = st.settled or bool(st_i[2])
+        st.steps = int(st_i[3])
+        if st_i[4]:
+            st.reason = control_kernel.REASONS[int(st_i[4])]
+        frames.count = int(st_i[5])
+
+    def _loop_python(self, plan: _Plan, st: _LoopState, settle: bool = False,
+                     frames: _Frames | None = None) -> None:
+        """:meth:`_loop` in Python: the readable reference of the compiled loop and its
+        fallback where that cannot be built. Kept to a few NumPy calls per step."""
         m, d, g = self.model, self.data, self.gains
         dt = 1.0 / self.control_hz
         command_torque = self._impedance_torque(plan, st.q_posture, settle)
