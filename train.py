@@ -31,7 +31,10 @@ class TrainConfig:
 
     seed: int = opt(0, "seeds the policy, the env patients and the evaluation split")
     total_timesteps: int = opt(12288, "PPO environment steps (one step = one sweep segment)")
-    n_envs: int = opt(2, "environments in subprocesses")
+    n_envs: int = opt(2, "training environments")
+    vec: str = opt("batched", "'batched': the envs over --workers processes, their network "
+                              "calls batched (envs.sweep.vector); 'subproc': one process per env")
+    workers: int = opt(2, "processes of the batched vector env (at most --n-envs)")
     perception: str = opt("oracle", "training fidelity: 'oracle' (true masks, levels) or 'learned'")
     eval_perception: str = opt("learned", "the evaluation always uses the learned chain")
     eval_every: int = opt(2048, "timesteps between evaluations on held-out patients")
@@ -84,6 +87,8 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         if getattr(cfg, name) not in ("oracle", "learned"):
             parser.error(f"--{name.replace('_', '-')} must be 'oracle' or 'learned', "
                          f"got {getattr(cfg, name)!r}")
+    if cfg.vec not in ("batched", "subproc"):
+        parser.error(f"--vec must be 'batched' or 'subproc', got {cfg.vec!r}")
     if cfg.actions not in ("menu", "box"):
         parser.error(f"--actions must be 'menu' or 'box', got {cfg.actions!r}")
     if cfg.start_protocol not in PROTOCOLS:
@@ -92,7 +97,7 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         parser.error(f"--resume: no checkpoint at {cfg.resume}")
     if not 0 <= cfg.protocol_budget <= 10:
         parser.error(f"--protocol-budget must be in [0, 10], got {cfg.protocol_budget}")
-    for name in ("total_timesteps", "n_envs", "n_steps", "batch_size", "n_epochs",
+    for name in ("total_timesteps", "n_envs", "workers", "n_steps", "batch_size", "n_epochs",
                  "eval_every", "eval_patients", "checkpoint_every", "torch_threads"):
         if getattr(cfg, name) < 1:
             parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")

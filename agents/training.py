@@ -1,9 +1,11 @@
 """PPO training of the scanning policy (stable-baselines3), driven by ``train.py``.
 
 ``run_training(cfg)`` trains ``MultiInputPolicy`` with the :class:`agents.features.SweepFeatures`
-extractor on ``cfg.n_envs`` :class:`envs.sweep.env.LumbarSweepEnv` workers in
-subprocesses (``SubprocVecEnv``), each with its own slice of the training patients
-(:data:`agents.evaluate.TRAIN_SEEDS`, kept built in the worker). With
+extractor on ``cfg.n_envs`` :class:`envs.sweep.env.LumbarSweepEnv`, each with its own
+slice of the training patients (:data:`agents.evaluate.TRAIN_SEEDS`, kept built in its
+process): by default (``cfg.vec="batched"``) spread over ``cfg.workers`` processes that
+batch their envs' network calls (:mod:`envs.sweep.vector`), else one subprocess per env
+(``SubprocVecEnv``). With
 ``cfg.actions="menu"`` (the default) the policy picks one of the segments of
 :data:`agents.segments.MENU` or stops. Every ``cfg.eval_every`` steps the deterministic
 policy runs on ``cfg.eval_patients`` validation patients (seeds from
@@ -29,6 +31,7 @@ import dataclasses
 import json
 import shutil
 import time
+from functools import partial
 from pathlib import Path
 
 import gymnasium as gym
@@ -44,7 +47,9 @@ from agents.evaluate import POLICY_FILE, TRAIN_SEEDS, VAL_SEED0, make_env
 from agents.features import SweepFeatures
 from agents.rollout import finite_stats, run_episode
 from agents.segments import MenuPolicy, SegmentActions
+from agents.vec_env import SB3VecEnv
 from envs.core.io import atomic_path, save_figure, update_manifest, write_json_atomic
+from envs.sweep.vector import ProcessVectorEnv
 from envs.world.patients import CACHE_SIZE, SyntheticPatients
 
 #: Columns of ``eval.csv`` after ``timesteps``: means over the held-out patients.
@@ -65,6 +70,25 @@ def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
         return env
 
     return thunk
+
+
+def _worker_envs(thunks: list) -> list:
+    """The envs of one worker of the batched vector env (runs in the worker)."""
+    return [t() for t in thunks]
+
+
+def _vec_env(cfg, fns: list):
+    """The training envs: ``cfg.vec="batched"``, a :class:`envs.sweep.vector.ProcessVectorEnv`
+    of ``cfg.workers`` processes, each batching the network calls of its envs (through
+    :class:`agents.vec_env.SB3VecEnv`); ``"subproc"``, SB3's ``SubprocVecEnv`` (one process
+    per env; ``DummyVecEnv`` for one env)."""
+    if cfg.vec == "batched":
+        workers = min(cfg.workers, len(fns))
+        shares = np.array_split(np.arange(len(fns)), workers)
+        return SB3VecEnv(ProcessVectorEnv([partial(_worker_envs, [fns[i] for i in idx])
+                                           for idx in shares]))
+    return (SubprocVecEnv(fns, start_method="forkserver") if len(fns) > 1
+            else DummyVecEnv(fns))
 
 
 def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
@@ -284,8 +308,7 @@ def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
     """The PPO (resumed from ``cfg.resume`` or new) on its monitored worker envs."""
     fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i, cfg.actions)
            for i, s in enumerate(worker_seeds(cfg.n_envs))]
-    venv = (SubprocVecEnv(fns, start_method="forkserver") if cfg.n_envs > 1
-            else DummyVecEnv(fns))
+    venv = _vec_env(cfg, fns)
     model = None
     if cfg.resume is not None:
         model = PPO.load(cfg.resume, env=venv, device="cpu",

@@ -28,8 +28,10 @@ class Completer(Protocol):
         the named levels (``"L1"``..``"L5"``), in one batch."""
         ...
 
-    def complete_with_uncertainty(self, clouds: list[np.ndarray], levels: list[str], k: int
+    def complete_with_uncertainty(self, clouds: list[np.ndarray], levels: list[str], k: int,
+                                  generators: list | None = None
                                   ) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """As :meth:`complete_many`, with a per-point spread (metres, (n_out,) per cloud)
-        from ``k >= 2`` posterior draws."""
+        from ``k >= 2`` posterior draws; ``generators``, one ``torch.Generator`` per cloud
+        (None: torch's global one), seed the draws, clouds sharing one drawing in turn."""
         ...

@@ -335,7 +335,8 @@ class ShapeCompleter(nn.Module):
         draws = [n.invert(fine[1:, i]) for i, n in enumerate(norms)]
         return means, draws
 
-    def complete_with_uncertainty(self, clouds: list[np.ndarray], levels: list[str], k: int
+    def complete_with_uncertainty(self, clouds: list[np.ndarray], levels: list[str], k: int,
+                                  generators: list[torch.Generator] | None = None
                                   ) -> tuple[list[np.ndarray], list[np.ndarray]]:
         """Posterior-mean completions of several vertebrae and a per-point uncertainty
         from ``k`` posterior draws of the inferred shape, at about half the cost of
@@ -347,12 +348,20 @@ class ShapeCompleter(nn.Module):
         so it takes that coarse point's spread, and the points refined from observed
         ones take none.
 
+        ``generators`` (one per cloud, default torch's global generator) seed the draws:
+        clouds that share a generator draw from it in turn, so a batch of several
+        callers' clouds, each with its caller's generator, gets what each caller would
+        get alone.
+
         Returns:
             (means, spreads): per cloud, the (n_out, 3) mean completion (as
             :meth:`complete`) and (n_out,) spreads, metres (the norm of the per-axis
             standard deviation over the draws).
         """
         _check_draws(k)
+        if generators is not None and len(generators) != len(clouds):
+            raise ValueError(f"need one generator per cloud, got {len(generators)} for "
+                             f"{len(clouds)} clouds")
         c = self.config
         with self._inference():
             norms, x, idx, tpl = self._batch(list(clouds), list(levels))
@@ -360,7 +369,7 @@ class ShapeCompleter(nn.Module):
             mu, logvar = self.posterior(cond)
             _, fine = self.decode(mu, cond, x, tpl)
             std = (0.5 * logvar).exp()
-            z = torch.cat([mu + torch.randn_like(mu) * std for _ in range(k)])
+            z = torch.cat([mu + _standard_normal(mu, generators) * std for _ in range(k)])
             coarse = self.decode_coarse(z, cond.repeat(k, 1), tpl.repeat(k, 1, 1))
         coarse = coarse.cpu().numpy().astype(np.float64).reshape(k, len(x), c.n_coarse, 3)
         fine = fine.cpu().numpy().astype(np.float64)
@@ -440,6 +449,15 @@ def _merge_subset(partial: torch.Tensor, n: int) -> torch.Tensor:
     crowd one region; a stride spreads the merged points over the whole partial."""
     step = max(1, partial.shape[1] // n)
     return partial[:, ::step][:, :n]
+
+
+def _standard_normal(like: torch.Tensor, generators: list | None) -> torch.Tensor:
+    """N(0, 1) of ``like``'s shape (B, z): from torch's global generator, or row i from
+    ``generators[i]``."""
+    if generators is None:
+        return torch.randn_like(like)
+    return torch.cat([torch.randn((1, like.shape[1]), generator=g, dtype=like.dtype)
+                      for g in generators]).to(like.device)
 
 
 def _check_draws(k) -> None:

@@ -63,6 +63,7 @@ def _register() -> None:
 
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(id=ENV_ID, entry_point="envs.sweep.env:LumbarSweepEnv",
+                           vector_entry_point="envs.sweep.vector:make_vector_env",
                            max_episode_steps=None)
 
 

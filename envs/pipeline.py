@@ -17,7 +17,6 @@ World frame (DESIGN.md), metres.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -305,9 +304,13 @@ class ScanPipeline:
         with self.timings.timed("completion"):  # the input resampling is part of the stage
             inputs = [resample(p, n_in, np.random.default_rng(0)) for p in partials]
             if draws:
-                # One encoder pass; the draws through the coarse decoder only.
-                with _seeded_torch(rng):
-                    return self.completer.complete_with_uncertainty(inputs, names, draws)
+                # One encoder pass; the draws through the coarse decoder only, from a
+                # generator of this pipeline's own (thread-safe, and batchable with other
+                # pipelines' levels: see envs.sweep.batching).
+                seed = 0 if rng is None else int(rng.integers(2**31))
+                gen = torch.Generator().manual_seed(seed)
+                return self.completer.complete_with_uncertainty(inputs, names, draws,
+                                                                [gen] * len(inputs))
             return self.completer.complete_many(inputs, names), [None] * len(names)
 
     # ------------------------------------------------------------------ one call
@@ -329,16 +332,6 @@ def check_stages(completer=None, **predictors) -> None:
         raise ValueError(f"completer must have n_in, complete_many() and "
                          f"complete_with_uncertainty() (completion.completer.Completer), got "
                          f"{type(completer).__name__}")
-
-
-@contextmanager
-def _seeded_torch(rng: np.random.Generator | None):
-    """Torch's global generator, which the completer draws from, seeded from ``rng`` (so
-    that equal seeds give equal estimates) and restored afterwards."""
-    seed = 0 if rng is None else int(rng.integers(2**31))
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        yield
 
 
 def completed_points(estimate: ScanEstimate) -> tuple[np.ndarray, np.ndarray]:

@@ -91,6 +91,25 @@ class LevelClassifier:
         proba = self.predict_proba(points)
         return proba.argmax(axis=1).astype(np.int64)
 
+    @torch.inference_mode()
+    def predict_many(self, clouds: list[np.ndarray]) -> list[np.ndarray]:
+        """:meth:`predict` of several clouds, those of equal size in one batch."""
+        pts = [_as_points(p) for p in clouds]
+        out: list[np.ndarray | None] = [None] * len(pts)
+        self.model.eval()
+        for n in sorted({len(p) for p in pts}):
+            idx = [i for i, p in enumerate(pts) if len(p) == n]
+            if n == 0:
+                for i in idx:
+                    out[i] = np.zeros(0, dtype=np.int64)
+                continue
+            x = torch.from_numpy(np.stack([normalize_points(pts[i]) for i in idx]))
+            labels = torch.softmax(self.model(x.to(self.device)), dim=-1).argmax(dim=-1)
+            labels = labels.cpu().numpy()
+            for i, lab in zip(idx, labels, strict=True):
+                out[i] = lab.astype(np.int64)
+        return out
+
 
 @dataclass(frozen=True)
 class LevelCrop:

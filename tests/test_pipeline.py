@@ -39,7 +39,7 @@ class CountingCompleter:
         self.calls.append(tuple(levels))
         return [np.asarray(c) + [0.0, 0.0, 1e-3] for c in clouds]
 
-    def complete_with_uncertainty(self, clouds, levels, k):
+    def complete_with_uncertainty(self, clouds, levels, k, generators=None):
         outs = self.complete_many(clouds, levels)
         return outs, [np.full(len(o), 1e-3 * k) for o in outs]
 

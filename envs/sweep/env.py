@@ -27,7 +27,7 @@ from envs.sweep.observation import VECTOR_FIELDS
 from envs.sweep.render import bmode_panel, scene_panel
 from envs.world.patients import Patient, make_source
 from envs.world.protocols import PROTOCOLS, make, operator_points
-from envs.world.robot import Trajectory, UnreachableError
+from envs.world.robot import RobotSim, Trajectory, UnreachableError
 from envs.world.ultrasound import CurvilinearProbe, env_probe
 
 #: Names of the settings (fields of SweepConfig), looked up on every attribute access.
@@ -248,6 +248,7 @@ class LumbarSweepEnv(gym.Env):
         self._renderer = None
         self.timings = StageTimes(STAGES)
         self.patient: Patient | None = None
+        self.robot: RobotSim | None = None  # this env's robot over the patient (reset)
         self.pipeline: ScanPipeline | None = None
 
     def __getattr__(self, name: str):
@@ -293,6 +294,9 @@ class LumbarSweepEnv(gym.Env):
             raise ValueError(f"options['protocol'] must be one of {PROTOCOLS}, got {protocol!r}")
         self.patient = (self.source.get(options["patient"]) if "patient" in options
                         else self.source.draw(self.np_random))
+        # The cached patient may be shared by other envs of this process: sweep it with a
+        # robot state of this env's own.
+        self.robot = self.patient.robot.fork()
         self.episode_protocol = protocol
         self._place_operator_points(protocol)
         self.orientation = "transverse"
@@ -430,7 +434,7 @@ class LumbarSweepEnv(gym.Env):
         of the previous segment (no lift-off between segments) when the segment starts
         where that one ended in the same orientation."""
         cfg = self.config
-        return self.patient.robot.follow(
+        return self.robot.follow(
             traj, speed_m_s=cfg.speed_m_s, frame_rate_hz=self._frame_rate_hz(),
             accel_m_s2=cfg.accel_m_s2, force_n=cfg.force_n, force_limit_n=cfg.force_limit_n,
             tracking_noise_m=cfg.tracking_noise_m, rng=int(self.np_random.integers(2**31)),
@@ -439,7 +443,7 @@ class LumbarSweepEnv(gym.Env):
     def _frame_rate_hz(self) -> float:
         """Rate (Hz) at which the robot records poses: two per ``frame_spacing_m`` at the
         probe speed, so that :meth:`_acquire` finds a frame in every spacing."""
-        return min(self.patient.robot.control_hz,
+        return min(self.robot.control_hz,
                    2.0 * self.config.speed_m_s / self.config.frame_spacing_m)
 
     def _tilt(self, angle_rad: float) -> tuple[float, int, str | None]:
@@ -450,7 +454,7 @@ class LumbarSweepEnv(gym.Env):
             return 0.0, 0, None
         try:
             with self.timings.timed("robot"):
-                sweep = self.patient.robot.tilt_sweep(
+                sweep = self.robot.tilt_sweep(
                     angle_rad, frame_rate_hz=self._frame_rate_hz(),
                     rate_rad_s=cfg.speed_m_s / cfg.tilt_depth_m,
                     tracking_noise_m=cfg.tracking_noise_m, rng=int(self.np_random.integers(2**31)))

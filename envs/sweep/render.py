@@ -61,7 +61,7 @@ def scene_panel(env, size: int) -> np.ndarray:
 
     The :class:`envs.render.scene.RobotScene` is kept in ``env._renderer`` (made again
     when the patient's robot model changes); ``env.close()`` closes it."""
-    model = env.patient.robot.model
+    model = env.robot.model
     if env._renderer is None or env._renderer.model is not model:
         if env._renderer is not None:
             env._renderer.close()

@@ -26,6 +26,7 @@ A waypoint or pose out of the arm's reach raises :class:`UnreachableError`, a
 
 from __future__ import annotations
 
+import copy
 import math
 import time
 from dataclasses import dataclass, field, replace
@@ -294,6 +295,15 @@ class RobotSim:
         self._carry: _LoopState | None = None
         #: Run the compiled control loop where it is available (see :meth:`_loop`).
         self.compiled = True
+
+    def fork(self) -> RobotSim:
+        """A robot of its own over the same scene: it shares this one's MuJoCo model,
+        height map and settings (read-only in a sweep) and has its own simulation state,
+        so that several envs can sweep one patient at once. Built in microseconds."""
+        twin = copy.copy(self)
+        twin.data, twin._ik_data = mujoco.MjData(self.model), mujoco.MjData(self.model)
+        twin._carry = None
+        return twin
 
     @property
     def tissue_stiffness_n_m(self) -> float:

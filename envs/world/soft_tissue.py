@@ -9,6 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from matplotlib.path import Path as MplPath  # at import: importing it in threads races
 from numba import njit
 from scipy import ndimage
 
@@ -204,8 +205,6 @@ def add_ligaments(labels, landmarks: dict, origin, spacing, value,
     """Interspinous ligament and ligamentum flavum in the midline (free voxels only):
     the quadrilateral lamina_k - spinous tip_k - spinous tip_k+1 - lamina_k+1,
     reaching 5 mm forward of the laminae, +-``half_width_m`` in x."""
-    from matplotlib.path import Path as MplPath
-
     shape = np.asarray(labels.shape)
     levels = [n for n in ("T12", *LUMBAR) if f"{n}/lamina_center" in landmarks]
     for up, lo in zip(levels[:-1], levels[1:], strict=True):
