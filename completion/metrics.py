@@ -246,6 +246,18 @@ def split_metrics(pred_m: np.ndarray, truth_m: np.ndarray,
     return out
 
 
+def _nearest_distances(tree: cKDTree, points: np.ndarray, order: np.ndarray) -> np.ndarray:
+    """(N,) distance from each of ``points`` (N, 3) to its nearest point of ``tree``.
+
+    The queries run in ``order`` (a permutation of the points: a k-d tree's ``indices``,
+    so neighbouring queries walk the same branches, about 10 % faster) and come back
+    in the input order; each distance is the one a plain query gives.
+    """
+    out = np.empty(len(points))
+    out[order] = tree.query(points[order])[0]
+    return out
+
+
 def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int = 256,
                   truth_tree=None, emd: bool = True) -> dict[str, float | None]:
     """The figures of :func:`completion.metrics.all_metrics` from one pair of k-d tree
@@ -265,8 +277,14 @@ def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int
     Returns:
         ``cd``, ``emd``, ``f1`` (paper units) and ``cd_mm``, ``emd_mm``, ``f1_mm``.
     """
-    d1 = (truth_tree if truth_tree is not None else cKDTree(truth_m)).query(pred_m)[0]
-    d2 = cKDTree(pred_m).query(truth_m)[0]
+    pred_m = np.asarray(pred_m, dtype=np.float64)
+    truth_m = np.asarray(truth_m, dtype=np.float64)
+    if truth_tree is None:
+        truth_tree = cKDTree(truth_m)
+    pred_tree = cKDTree(pred_m, balanced_tree=False)  # builds faster, same answers
+    d1 = _nearest_distances(truth_tree, pred_m, pred_tree.indices)
+    d2 = _nearest_distances(pred_tree, truth_m, truth_tree.indices
+                            if truth_tree.n == len(truth_m) else np.arange(len(truth_m)))
     s = float(norm.scale_per_m)
     sq = float(np.mean(d1**2) + np.mean(d2**2))
 

@@ -6,6 +6,8 @@ its vertices by farthest point sampling; the result is a world-frame point cloud
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from envs.core.geometry import farthest_points
@@ -23,19 +25,34 @@ def _surface_edges(binary: np.ndarray, facing_step: np.ndarray | None
     towards the probe; the face behind it lies at the mask's arbitrary thickness
     inside the bone.
     """
-    padded = np.pad(binary, 1)
+    padded = np.zeros(tuple(n + 2 for n in binary.shape), dtype=bool)
+    padded[1:-1, 1:-1, 1:-1] = binary
     flat = padded.reshape(-1)
     strides = np.array([padded.shape[1] * padded.shape[2], padded.shape[2], 1])
     inside = np.flatnonzero(flat)
     if facing_step is not None:
         inside = inside[~flat[inside + int(facing_step @ strides)]]
-    idx, steps = [], []
+    rows, steps = [], []
     for d in np.concatenate([np.eye(3, dtype=np.int64), -np.eye(3, dtype=np.int64)]):
-        sel = inside[~flat[inside + int(d @ strides)]]
-        idx.append(sel)
+        sel = np.flatnonzero(~flat[inside + int(d @ strides)])
+        rows.append(sel)
         steps.append(np.broadcast_to(d, (len(sel), 3)))
-    ijk = np.stack(np.unravel_index(np.concatenate(idx), padded.shape), axis=1) - 1
-    return ijk, np.concatenate(steps)
+    # Indices of each inside voxel once, then one row per edge.
+    ijk = np.stack(np.unravel_index(inside, padded.shape), axis=1) - 1
+    return ijk[np.concatenate(rows)], np.concatenate(steps)
+
+
+def _inside(values: np.ndarray, level: float) -> np.ndarray:
+    """``values >= level`` (bool, same shape). Integer values compare with the integer
+    ``ceil(level)`` in their own dtype: the same mask without a float64 copy."""
+    if not np.issubdtype(values.dtype, np.integer):
+        return values >= level
+    info, thr = np.iinfo(values.dtype), math.ceil(level)
+    if thr > info.max:
+        return np.zeros(values.shape, dtype=bool)
+    if thr <= info.min:
+        return np.ones(values.shape, dtype=bool)
+    return values >= values.dtype.type(thr)
 
 
 def _edge_midpoints(ijk: np.ndarray, steps: np.ndarray) -> np.ndarray:
@@ -123,7 +140,7 @@ def extract_surface_points(volume: Volume | Compounder, n: int = 4096, level: fl
             raise ValueError(f"facing must be a non-zero 3-vector or None, got {facing}")
     if volume.values.size == 0:
         return np.zeros((0, 3))
-    binary = volume.values >= level
+    binary = _inside(volume.values, level)
     if not binary.any():
         return np.zeros((0, 3))
     step = None

@@ -7,9 +7,11 @@ import json
 import numpy as np
 import pytest
 import torch
+import trimesh
 
 from envs.core import io as io_utils
 from envs.core.io import WeightsError
+from envs.world.level_truth import LevelOracle
 from perception.levels import (
     REBUILD_COMMAND,
     WEIGHTS_FILE,
@@ -225,3 +227,37 @@ def test_init_provenance_names_the_shipped_run_it_fine_tunes(tmp_path, monkeypat
         "command": "python -m x --steps 5", "steps_done": 5, "held_out": {"a": 1}}
     assert init_provenance("", weights, "net") is None
     assert init_provenance(str(tmp_path / "other.pt"), weights, "net") is None
+
+
+def test_level_oracle_lookup_matches_brute_force_nearest_sample():
+    """The voxel lookup in front of the k-d tree gives the brute-force answer, cold and
+    warm, next to level boundaries (2 mm gaps), beyond the limit and outside its box."""
+    meshes = {"L1": trimesh.creation.box([0.03, 0.02, 0.02]),
+              "L2": trimesh.creation.box([0.03, 0.02, 0.02]),
+              "S": trimesh.creation.icosphere(2, radius=0.012)}
+    meshes["L2"].apply_translation([0.0, 0.022, 0.0])
+    meshes["S"].apply_translation([0.0, 0.049, 0.0])
+    oracle = LevelOracle(meshes, samples=600)
+    samples, levels = oracle.tree.data, oracle.sample_levels
+    rng = np.random.default_rng(1)
+    pts = np.concatenate([samples[rng.integers(0, len(samples), 3000)]
+                          + rng.normal(0.0, 0.003, (3000, 3)),
+                          rng.uniform([-0.03, -0.03, -0.03], [0.03, 0.08, 0.03], (1000, 3)),
+                          [[0.0, 0.0, 1.0], [5.0, -5.0, 0.0]]])
+
+    def brute(p, limit):
+        d2 = ((p[:, None, :] - samples[None]) ** 2).sum(-1)
+        nn = d2.argmin(1)
+        return np.where(np.sqrt(d2[np.arange(len(p)), nn]) <= limit, levels[nn], 0)
+
+    want = brute(pts, oracle.max_dist_m)
+    assert set(np.unique(want)) == {0, 1, 2}
+    for _ in range(2):  # the first call fills the table, the second reads it
+        got = oracle.predict(pts)
+        assert got.dtype == np.int64
+        np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(oracle.predict(pts, 0.002), brute(pts, 0.002))
+    np.testing.assert_array_equal(oracle.predict(pts[::-1][:7]), want[::-1][:7])
+    table = oracle._lookup.state
+    assert (table >= 0).sum() > 0 and (table == -1).sum() > 0  # both kinds of voxel
+    assert oracle.predict(np.zeros((0, 3))).shape == (0,)

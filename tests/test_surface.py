@@ -8,7 +8,13 @@ from scipy.spatial.distance import pdist
 from skimage.measure import marching_cubes
 
 from perception.compounding import Compounder, Volume
-from perception.surface import extract_surface_points, farthest_points, marching_cubes_vertices
+from perception.surface import (
+    _inside,
+    _surface_edges,
+    extract_surface_points,
+    farthest_points,
+    marching_cubes_vertices,
+)
 
 
 def test_vertices_equal_scikit_image_marching_cubes():
@@ -101,3 +107,35 @@ def test_bad_arguments():
         extract_surface_points(vol, level=float("nan"))
     assert extract_surface_points(vol, level=2).shape == (0, 3)
     assert extract_surface_points(Compounder()).shape == (0, 3)
+
+
+def test_surface_edges_in_order_match_a_voxel_loop():
+    """Edges come direction by direction (+x, +y, +z, -x, -y, -z), each in flat voxel
+    order, as a plain loop over the zero-padded volume finds them."""
+    rng = np.random.default_rng(3)
+    binary = rng.random((9, 7, 8)) < 0.4
+    padded = np.pad(binary, 1)
+    dirs = np.concatenate([np.eye(3, dtype=np.int64), -np.eye(3, dtype=np.int64)])
+    for facing in (None, np.array([0, 0, 1]), np.array([-1, 0, 0])):
+        want_ijk, want_steps = [], []
+        for d in dirs:
+            for ijk in np.argwhere(binary):
+                p = ijk + 1
+                if facing is not None and padded[tuple(p + facing)]:
+                    continue
+                if not padded[tuple(p + d)]:
+                    want_ijk.append(ijk)
+                    want_steps.append(d)
+        ijk, steps = _surface_edges(binary, facing)
+        assert ijk.dtype == np.int64 and steps.dtype == np.int64
+        np.testing.assert_array_equal(ijk, np.array(want_ijk).reshape(-1, 3))
+        np.testing.assert_array_equal(steps, np.array(want_steps).reshape(-1, 3))
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.int16, np.float32])
+def test_inside_mask_is_the_plain_comparison(dtype):
+    rng = np.random.default_rng(4)
+    values = rng.integers(-5 if dtype is np.int16 else 0, 256, (6, 5, 4)).astype(dtype)
+    huge = () if dtype is np.float32 else (-1e300, 1e300)  # beyond float32: a cast warning
+    for level in (0.5, 1, 1.0001, 127.5, 128, -3.0, 0.0, 255, 255.5, 300.0, *huge):
+        np.testing.assert_array_equal(_inside(values, level), values >= level)

@@ -6,8 +6,10 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+import torch
 
 from envs.core import labels as lab
+from envs.world import ultrasound as us
 from envs.world.acoustics import TISSUES
 from envs.world.anatomy import Spine
 from envs.world.phantom import Phantom
@@ -317,3 +319,66 @@ def test_gallery_views_on_synthetic_landmarks(plate):
     assert rgb.shape == (256, 516, 3) and rgb.dtype == np.uint8
     with pytest.raises(ValueError, match="outside"):
         skin_point(plate, 1.0, 0.0)
+
+
+# --- the masks' line work against a plain line-by-line reference ------------------------
+def _random_line_labels(rng, B, L, S, gap):
+    """(B, L, S) uint8 piecewise-constant lines: an air gap of up to the face's
+    allowance ``gap`` (L,) plus one sample, then runs of tissue, bone and (rarely) air."""
+    choices = np.array([lab.SKIN, lab.FAT, lab.MUSCLE, lab.L3, lab.L4, lab.AIR])
+    out = np.empty((B, L, S), np.uint8)
+    for b in range(B):
+        for ln in range(L):
+            line = np.full(S, lab.AIR, np.uint8)
+            s = int(rng.integers(0, gap[ln] + 2))
+            while s < S:
+                n = int(rng.integers(1, 30))
+                line[s:s + n] = rng.choice(choices, p=[0.2, 0.2, 0.25, 0.15, 0.1, 0.1])
+                s += n
+            out[b, ln] = line
+    out[0, 0] = lab.L3  # a line that starts in bone
+    out[0, 1] = lab.AIR  # one that never leaves the air
+    return out
+
+
+def test_line_hits_and_masks_match_a_line_by_line_reference():
+    probe = us._resolve_probe(CurvilinearProbe(), "patient")
+    tab = us._tables(probe, None, torch.device("cpu"))
+    L, S, nthick, min_coupled = probe.n_lines, probe.n_samples, 2, 0.5
+    gap = tab.max_gap_np
+    labels = _random_line_labels(np.random.default_rng(0), 4, L, S, gap)
+    labels[3, :, :40] = lab.AIR  # a frame out of contact
+    coupled, fb, fa = us._line_hits(tab, labels)
+    in_contact = us._in_contact(torch.from_numpy(coupled).view(4, L), min_coupled).numpy()
+    masks, depth = us._bone_masks(tab, probe, (coupled, fb, fa), in_contact, nthick)
+
+    ref_mask = np.zeros((4, L * S + 1), bool)
+    ref_depth = np.full((4, L), np.nan, np.float32)
+    ref_contact = np.zeros(4, bool)
+    for b in range(4):
+        n_coupled = 0
+        for ln in range(L):
+            lv = labels[b, ln].tolist()
+            first = next((s for s in range(S) if lv[s] != lab.AIR), S)
+            bone = next((s for s in range(S) if tab.is_bone_np[lv[s]]), S)
+            air = next((s for s in range(first + 1, S) if lv[s] == lab.AIR), S)
+            ok = first < S and first <= gap[ln]
+            assert (coupled[b * L + ln], fb[b * L + ln], fa[b * L + ln]) == (ok, bone, air)
+            n_coupled += ok
+            if bone < S and ok and bone < air:
+                ref_depth[b, ln] = tab.depths_np[bone]
+                for s in range(bone, bone + nthick):
+                    ref_mask[b, ln * S + min(s, S - 1)] = True
+        ref_contact[b] = np.float32(n_coupled / L) >= min_coupled
+        ref_mask[b] &= ref_contact[b]
+    np.testing.assert_array_equal(in_contact, ref_contact)
+    assert ref_contact[:3].all() and not ref_contact[3]
+    np.testing.assert_array_equal(depth, ref_depth)
+    np.testing.assert_array_equal(masks.reshape(4, -1), ref_mask[:, tab.nearest_np])
+    assert masks[:3].any()
+    # The interface list of the pixel stages agrees on the coupling and the contact.
+    t = torch.from_numpy(labels)
+    ifc = us._find_interfaces(us._Lines(None, None, None, None, None, t, t.int()), tab,
+                              min_coupled)
+    np.testing.assert_array_equal(ifc.coupled.numpy(), coupled)
+    np.testing.assert_array_equal(ifc.in_contact.numpy(), in_contact)

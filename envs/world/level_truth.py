@@ -7,6 +7,7 @@ clouds of the completion data, the labels of the PointNet's training clouds) ask
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -19,6 +20,12 @@ from envs.core.labels import LUMBAR, VERSE_LEVELS
 DEFAULT_SAMPLES = 6000
 #: Points farther than this (m) from every bone get level 0 (noise, soft-tissue echoes).
 DEFAULT_MAX_DIST_M = 0.004
+#: Voxel (m) of the lookup table that answers most queries without the k-d tree.
+LOOKUP_VOXEL_M = 1.5e-3
+#: Most voxels (one byte each) of a lookup table; a larger box takes coarser voxels.
+LOOKUP_MAX_VOXELS = 1 << 24
+#: Allowance (m) for rounding in the lookup's bounds, far above float64 error here.
+_SLACK_M = 1e-9
 
 
 class LevelOracle:
@@ -26,7 +33,9 @@ class LevelOracle:
 
     Distances go to ``samples`` seeded uniform surface samples of each mesh (k-d tree),
     exact to the sample spacing (about 1 mm on a lumbar vertebra with the default) and
-    far faster than exact point-mesh distances.
+    far faster than exact point-mesh distances. At the oracle's own ``max_dist_m`` a
+    voxel table (:class:`_LevelLookup`), filled as queries reach it, answers the points
+    whose answer it can prove, with the same result as the tree.
 
     Args:
         meshes: level name (``"L1"``.. ``"L5"``, ``"S"``, ``"T12"``, ...) -> mesh in
@@ -54,6 +63,7 @@ class LevelOracle:
         self.tree = cKDTree(points_m)
         self.sample_levels = np.asarray(levels, dtype=np.int64)
         self.max_dist_m = float(max_dist_m)
+        self._lookup: _LevelLookup | None = None  # built by the first predict()
 
     @classmethod
     def from_phantom(cls, phantom, samples: int = DEFAULT_SAMPLES,
@@ -85,8 +95,94 @@ class LevelOracle:
         if len(pts) == 0:
             return np.zeros(0, dtype=np.int64)
         limit = self.max_dist_m if max_dist_m is None else float(max_dist_m)
+        if limit != self.max_dist_m:
+            return self._query(pts, limit)
+        lookup = getattr(self, "_lookup", None)  # None: built now (or unpickled from before)
+        if lookup is None:
+            lookup = self._lookup = _LevelLookup(self.tree, self.sample_levels, limit)
+        out = lookup.levels(pts)
+        rest = np.flatnonzero(out < 0)
+        if len(rest):
+            out[rest] = self._query(pts[rest], limit)
+        return out
+
+    def _query(self, pts: np.ndarray, limit: float) -> np.ndarray:
+        """The k-d tree's answer: level of the nearest sample, 0 beyond ``limit`` (m)."""
         dist, idx = self.tree.query(pts)
         return np.where(dist <= limit, self.sample_levels[idx], 0).astype(np.int64)
+
+
+class _LevelLookup:
+    """The oracle's answers at one distance limit, cached per voxel as queries reach
+    them (world metres).
+
+    A voxel (centre ``c``, half-diagonal ``r``) holds a level only when the tree's
+    answer is provably that level for every point in it: all of it lies beyond the
+    limit of every sample (level 0), or all of it lies within the limit of its nearest
+    sample while every sample of another level is farther from each of its points
+    than that one (``d_other(c) - r > d_near(c) + r``). Other voxels, and points
+    outside the table, are left to the tree: the answers are exactly the tree's.
+
+    Args:
+        tree: k-d tree of the (P, 3) samples (world metres).
+        levels: (P,) int64 level of each sample.
+        limit_m: largest distance (m) of a labelled point.
+        voxel_m: voxel edge (m), coarsened to keep the table under
+            :data:`LOOKUP_MAX_VOXELS`.
+    """
+
+    def __init__(self, tree: cKDTree, levels: np.ndarray, limit_m: float,
+                 voxel_m: float = LOOKUP_VOXEL_M) -> None:
+        pts = tree.data
+        reach = limit_m + 2 * voxel_m
+        while True:
+            self.lo = pts.min(axis=0) - reach
+            self.shape = np.ceil((pts.max(axis=0) + reach - self.lo) / voxel_m).astype(np.int64)
+            if int(np.prod(self.shape)) <= LOOKUP_MAX_VOXELS:
+                break
+            voxel_m *= 2.0
+        self.voxel_m, self.limit_m = voxel_m, limit_m
+        self.r = voxel_m * math.sqrt(3.0) / 2.0 + _SLACK_M
+        self.tree, self.sample_levels = tree, levels
+        # Per level: k-d tree and bounding box (lo, hi) of its samples.
+        self.per_level = {}
+        for k in np.unique(levels):
+            p = pts[levels == k]
+            self.per_level[int(k)] = (cKDTree(p), p.min(axis=0), p.max(axis=0))
+        self.state = np.full(int(np.prod(self.shape)), -2, dtype=np.int8)  # -2: not yet
+
+    def levels(self, pts: np.ndarray) -> np.ndarray:
+        """(N,) int64 level of each (N, 3) point, -1 where the tree must answer."""
+        q = np.floor((pts - self.lo) / self.voxel_m)
+        ok = np.all((q >= 0) & (q < self.shape), axis=1)
+        ids = np.zeros(len(pts), dtype=np.int64)
+        ids[ok] = np.ravel_multi_index(q[ok].astype(np.int64).T, self.shape)
+        new = np.unique(ids[ok & (self.state[ids] == -2)])
+        if len(new):
+            self.state[new] = self._fill(new)
+        return np.where(ok, self.state[ids], -1).astype(np.int64)
+
+    def _fill(self, ids: np.ndarray) -> np.ndarray:
+        """(K,) int8 entries of the voxels ``ids``: a level, or -1 (the tree answers)."""
+        c = self.lo + self.voxel_m * (np.stack(np.unravel_index(ids, self.shape), 1) + 0.5)
+        r, limit = self.r, self.limit_m
+        d, i = self.tree.query(c, distance_upper_bound=limit + r + _SLACK_M)
+        out = np.full(len(ids), -1, dtype=np.int8)
+        out[~(d - r - _SLACK_M <= limit)] = 0  # every point beyond the limit (inf: none near)
+        near = np.flatnonzero(d + r + _SLACK_M <= limit)
+        lv, cn = self.sample_levels[i[near]], c[near]
+        # Samples of another level beyond ``bound`` of a centre cannot spoil its voxel.
+        bound = d[near] + 2 * r + 2 * _SLACK_M
+        top, other = float(bound.max(initial=0.0)), np.full(len(near), np.inf)
+        for j, (tree, lo, hi) in self.per_level.items():
+            box = (cn > lo - bound[:, None]) & (cn < hi + bound[:, None])
+            by = np.flatnonzero((lv != j) & box.all(axis=1))
+            if len(by):
+                dj = tree.query(cn[by], distance_upper_bound=top)[0]
+                other[by] = np.minimum(other[by], dj)
+        sure = other - r > d[near] + r + _SLACK_M
+        out[near[sure]] = lv[sure]
+        return out
 
 
 def _level_class(name: str) -> int:

@@ -194,6 +194,11 @@ class _Tables:
                 + np.rint(sample).clip(0, probe.n_samples - 1)).reshape(-1)
         near[~probe.fan_mask.reshape(-1)] = probe.n_lines * probe.n_samples
         self.nearest = torch.from_numpy(near.astype(np.int64)).to(device)
+        # Host copies for the bone masks (integer work on small arrays).
+        self.is_bone_np = self.is_bone.cpu().numpy()
+        self.depths_np = self.depths.cpu().numpy()
+        self.max_gap_np = self.max_gap_samples.cpu().numpy()
+        self.nearest_np = self.nearest.cpu().numpy()
         self.sobel = torch.tensor(_SOBEL, **f32)
 
 
@@ -292,14 +297,17 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
     env_lines = (np.zeros((n, probe.n_lines, probe.n_samples), np.float32)
                  if return_envelope else None)
     nthick = max(1, int(round(bone_thickness_m / probe.sample_spacing_m)))
-    noise_amp = None if noise_db is None else _noise_amplitude(probe, tab, noise_db, dev)
+    noise_amp = (None if noise_db is None or not pixels
+                 else _noise_amplitude(probe, tab, noise_db, dev))
     with torch.no_grad():
         for a in range(0, n, int(chunk_frames)):
             b = min(n, a + int(chunk_frames))
             out = _simulate_chunk(vol, probe, tab, texture, tex, T[a:b], gain_db,
                                   dynamic_range_db, return_envelope, nthick,
                                   min_coupled_fraction, noise_amp, int(seed), pixels)
-            images[a:b], masks[a:b], contact[a:b], depth[a:b] = out[:4]
+            masks[a:b], depth[a:b], contact[a:b] = out[1:4]
+            if pixels:
+                images[a:b] = out[0]
             if return_envelope:
                 env_img[a:b], env_lines[a:b] = out[4], out[5]
     T_world_image = T @ probe.T_probe_image
@@ -361,7 +369,8 @@ class _Lines:
         Ai: (B, 3) float32 ``A`` in voxel coordinates, plus 0.5 so truncation rounds.
         Ui: (B, L, 3) float32 ``U`` in voxels per metre.
         labels: (B, L, S) uint8 label of each sample (nearest voxel).
-        labels_i: ``labels`` as int32, the index into the property tables.
+        labels_i: ``labels`` as int32, the index into the property tables (None when
+            only the masks are wanted).
     """
 
     A: np.ndarray
@@ -370,7 +379,7 @@ class _Lines:
     Ai: torch.Tensor
     Ui: torch.Tensor
     labels: torch.Tensor
-    labels_i: torch.Tensor
+    labels_i: torch.Tensor | None
 
 
 @dataclass
@@ -404,9 +413,11 @@ class _Interfaces:
     in_contact: torch.Tensor
 
 
-def _march_lines(vol: _Volume, probe: CurvilinearProbe, T: np.ndarray) -> _Lines:
+def _march_lines(vol: _Volume, probe: CurvilinearProbe, T: np.ndarray,
+                 as_int: bool = True) -> _Lines:
     """Ray march: the label of every sample of every scan line of the (B, 4, 4) probe
-    poses ``T`` (world, metres), by nearest voxel, in one gather."""
+    poses ``T`` (world, metres), by nearest voxel, in one gather (``as_int``: with
+    the int32 copy of the labels that the pixel stages index their tables with)."""
     f32 = dict(dtype=torch.float32, device=vol.flat.device)
     A, U, radii = line_geometry(T, probe)
     r = torch.tensor(radii, **f32)
@@ -415,7 +426,7 @@ def _march_lines(vol: _Volume, probe: CurvilinearProbe, T: np.ndarray) -> _Lines
     Ui = torch.tensor(U / vol.spacing_m, **f32)
     labels = vol.flat.index_select(0, _axis_indices(Ai, Ui, r, vol.dims, vol.index_dtype)
                                    .view(-1)).view(len(T), probe.n_lines, probe.n_samples)
-    return _Lines(A, U, r, Ai, Ui, labels, labels.to(torch.int32))
+    return _Lines(A, U, r, Ai, Ui, labels, labels.to(torch.int32) if as_int else None)
 
 
 def _find_interfaces(lines: _Lines, tab: _Tables, min_coupled: float) -> _Interfaces:
@@ -437,36 +448,58 @@ def _find_interfaces(lines: _Lines, tab: _Tables, min_coupled: float) -> _Interf
     air_first = _first_per_line(line_id[before == lab.AIR], si[before == lab.AIR], B * L, S)
     first = torch.where(lab0 != lab.AIR, torch.zeros_like(air_first), air_first)
     coupled = (first < S) & (first <= tab.max_gap_samples.repeat(B))
-    in_contact = coupled.view(B, L).to(torch.float32).mean(-1) >= min_coupled
+    in_contact = _in_contact(coupled.view(B, L), min_coupled)
     return _Interfaces(bi, li, si, line_id, after, before, lab0, first, coupled, in_contact)
 
 
-def _bone_masks(tab: _Tables, probe: CurvilinearProbe, ifc: _Interfaces,
-                nthick: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """True bone masks (B, H, W) bool and first-bone depths (B * L,) float32 (metres
-    from the array surface, NaN where no bone is reached) of a chunk: the first bone
-    hit per line, if the beam gets there through no air, as a band ``nthick`` samples
-    thick; frames out of contact get none."""
+def _first_true(mask: np.ndarray) -> np.ndarray:
+    """(R,) int64 index of the first True of each row of ``mask`` (R, S) bool, S where
+    a row has none."""
+    idx = mask.argmax(-1)  # the first maximum
+    return np.where(mask[np.arange(len(mask)), idx], idx, mask.shape[-1])
+
+
+def _line_hits(tab: _Tables, labels: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per line of a chunk's (B, L, S) uint8 line labels, each (B * L,): ``(coupled,
+    fb, fa)``: coupled into the skin as in :func:`_find_interfaces` (its first tissue
+    sample, the first non-air one, within ``tab.max_gap_samples``), the first bone
+    sample (0 when it starts in bone, S when it reaches none) and the first air sample
+    below the first tissue sample (S when none). Each is where the label changes, so
+    these are the interfaces' firsts, found without the interface list."""
+    B, L, S = labels.shape
+    lines = labels.reshape(B * L, S)
+    first = _first_true(lines != lab.AIR)
+    coupled = (first < S) & (first <= np.tile(tab.max_gap_np, B))
+    fb = _first_true(np.take(tab.is_bone_np, lines))
+    fa = _first_true((lines == lab.AIR) & (np.arange(S) > first[:, None]))
+    return coupled, fb, fa
+
+
+def _bone_masks(tab: _Tables, probe: CurvilinearProbe, hits: tuple[np.ndarray, ...],
+                in_contact: np.ndarray, nthick: int) -> tuple[np.ndarray, np.ndarray]:
+    """True bone masks (B, H, W) bool and first-bone depths (B, L) float32 (metres
+    from the array surface, NaN where no bone is reached) of a chunk, from its
+    :func:`_line_hits`: the first bone hit per line, if the beam gets there through
+    no air, as a band ``nthick`` samples thick; frames out of contact (``in_contact``
+    (B,) False) get no mask. Integer work on small arrays, done on the host."""
     L, S = probe.n_lines, probe.n_samples
-    B = len(ifc.in_contact)
-    BL = B * L
-    dev = ifc.si.device
-    after, before, line_id, si = ifc.after, ifc.before, ifc.line_id, ifc.si
-    into_bone = tab.is_bone[after] & ~tab.is_bone[before]
-    fb = _first_per_line(line_id[into_bone], si[into_bone], BL, S)
-    fb = torch.where(tab.is_bone[ifc.lab0], torch.zeros_like(fb), fb)
-    into_air = (after == lab.AIR) & (si > ifc.first[line_id])
-    fa = _first_per_line(line_id[into_air], si[into_air], BL, S)
-    reached = (fb < S) & ifc.coupled & (fb < fa)
-    band = torch.zeros((B, L * S + 1), dtype=torch.bool, device=dev)  # last: off-fan
-    rl = torch.nonzero(reached).view(-1)
-    cols = (fb[rl, None] + torch.arange(nthick, device=dev)).clamp_(max=S - 1)
+    B = len(in_contact)
+    coupled, fb, fa = hits
+    rl = np.flatnonzero((fb < S) & coupled & (fb < fa))
+    depth = np.full(B * L, np.nan, dtype=np.float32)
+    depth[rl] = tab.depths_np[fb[rl]]
+    rl = rl[in_contact[rl // L]]  # frames out of contact: no mask
+    band = np.zeros((B, L * S + 1), dtype=bool)  # last column: off the fan
+    cols = np.minimum(fb[rl, None] + np.arange(nthick), S - 1)
     band[(rl // L)[:, None], (rl % L)[:, None] * S + cols] = True
-    mimg = band.index_select(1, tab.nearest).view(B, *tab.fan.shape)
-    depth = torch.full((BL,), float("nan"), dtype=torch.float32, device=dev)
-    depth[rl] = tab.depths[fb[rl]]
-    mimg[~ifc.in_contact] = False
-    return mimg, depth
+    mimg = np.take(band, tab.nearest_np, axis=1)
+    return mimg.reshape(B, *tab.fan.shape), depth.reshape(B, L)
+
+
+def _in_contact(coupled: torch.Tensor, min_coupled: float) -> torch.Tensor:
+    """(B,) bool: a fraction >= ``min_coupled`` of the lines of each frame coupled
+    (``coupled`` (B, L) bool)."""
+    return coupled.to(torch.float32).mean(-1) >= min_coupled
 
 
 def _axis_indices(origin: torch.Tensor, direction: torch.Tensor, r: torch.Tensor,
@@ -650,18 +683,19 @@ def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
                     gain_db: float, dr_db: float, want_env: bool, nthick: int,
                     min_coupled: float, noise_amp: torch.Tensor | None, seed: int,
                     pixels: bool = True) -> list[np.ndarray]:
-    """Frames of the (B, 4, 4) poses ``T``: ``[images, bone_masks, in_contact,
-    bone_depth_m]`` (+ ``[envelope, envelope_lines]`` when ``want_env``) as in
-    :class:`BModeResult`; ``pixels=False`` leaves the images black and skips their
-    stages (reflection to scan conversion)."""
+    """Frames of the (B, 4, 4) poses ``T``: ``[images, bone_masks, bone_depth_m,
+    in_contact]`` (+ ``[envelope, envelope_lines]`` when ``want_env``) as in
+    :class:`BModeResult`; ``pixels=False`` gives None for the images (black) and
+    skips their stages (interface list, reflection to scan conversion)."""
     B, L = len(T), probe.n_lines
-    lines = _march_lines(vol, probe, T)
+    lines = _march_lines(vol, probe, T, as_int=pixels)
+    hits = _line_hits(tab, lines.labels.cpu().numpy())
+    if not pixels:  # the masks only: no interface list
+        in_contact = _in_contact(torch.from_numpy(hits[0]).view(B, L), min_coupled).numpy()
+        return [None, *_bone_masks(tab, probe, hits, in_contact, nthick), in_contact]
     ifc = _find_interfaces(lines, tab, min_coupled)
-    mimg, depth = _bone_masks(tab, probe, ifc, nthick)
-    out = [np.zeros((B, *tab.fan.shape), np.uint8), mimg.cpu().numpy(),
-           ifc.in_contact.cpu().numpy(), depth.view(B, L).cpu().numpy()]
-    if not pixels:
-        return out
+    in_contact = ifc.in_contact.cpu().numpy()
+    out = [None, *_bone_masks(tab, probe, hits, in_contact, nthick), in_contact]
     refl, trans, at_contact = _reflection(tab, ifc)
     echo_gain, gain = _attenuation(tab, lines, ifc, trans, at_contact)
     echo = _specular_echoes(vol, tab, probe, lines, ifc, refl, echo_gain)
