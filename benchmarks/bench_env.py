@@ -1,7 +1,8 @@
 """Env benchmark: LumbarSweepEnv steps per second (oracle and learned) with the time per
 stage, gymnasium's Pusher-v5 in the same run for scale, and an optional robustness run.
 
-``python -m benchmarks.bench_env [--out results/bench] [--repeats 3] [--robustness N]``
+``python -m benchmarks.bench_env [--out results/bench] [--repeats 5] [--robustness N]
+[--vector-sizes 1,2,4,8,16] [--vector-steps 12] [--workers 2] [--vector-robustness N]``
 
 Each repeat resets the env on the same patient and drives the Zig-Zag protocol from
 the episode's operator points (about twenty segments of up to 40 mm), one env step per
@@ -9,6 +10,13 @@ segment; steps per second is the median over repeats of steps / wall time. Every
 runs on one core. Until the trained weights ship, freshly initialised networks of the
 default sizes stand in for the U-Net, the PointNet and the completion network (the
 cost of a forward pass does not depend on the weights).
+
+The vector env (:func:`envs.sweep.vector.make_vector_env`, ``--workers`` processes, each
+batching its envs' network calls) runs ``--vector-steps`` vector steps of random actions
+per size N of ``--vector-sizes`` and mode (learned up to N = 8), reporting env steps per
+second in total and the resident memory per env (in one process, N = 4).
+``--vector-robustness N`` drives N random vector steps of 8 envs and counts exceptions,
+non-finite values, the largest force and the growth of the workers' memory.
 
 ``--robustness N`` also runs N random actions per mode (episodes restart when they
 end; the stop channel keeps its random value in 5 % of them, else it says "go on")
@@ -23,9 +31,11 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before NumPy loads its BLAS
 
 import argparse  # noqa: E402
+import gc  # noqa: E402
 import statistics  # noqa: E402
 import time  # noqa: E402
 
+import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
@@ -34,6 +44,7 @@ from benchmarks._common import DEFAULT_OUT, write_report  # noqa: E402
 from completion.model import ShapeCompleter  # noqa: E402
 from envs.core.io import WeightsError  # noqa: E402
 from envs.sweep.env import STAGES, LumbarSweepEnv  # noqa: E402
+from envs.sweep.vector import make_vector_env  # noqa: E402
 from envs.world.patients import SyntheticPatients  # noqa: E402
 from perception.levels import LevelClassifier  # noqa: E402
 from perception.segmentation import BoneSegmenter  # noqa: E402
@@ -129,6 +140,105 @@ def robustness(perception: str, source, n_actions: int, seed: int = 0) -> dict:
             "rss_growth_mb": _rss_mb() - (rss0 if rss0 is not None else _rss_mb())}
 
 
+def _random_actions(rng: np.random.Generator, n: int) -> np.ndarray:
+    a = rng.uniform(-1, 1, size=(n, 5)).astype(np.float32)
+    a[:, 3] = np.where(rng.random(n) < STOP_SHARE, a[:, 3], -1.0)
+    return a
+
+
+def _tree_rss_mb(pids: list[int]) -> float:
+    total = 0.0
+    for pid in pids:
+        with open(f"/proc/{pid}/statm") as f:
+            total += int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    return total
+
+
+def _make_vector(perception: str, source, n: int, workers: int | None):
+    """The batched vector env over ``workers`` processes; None: Gymnasium's
+    ``SyncVectorEnv`` of ``n`` single envs (the reference, one core)."""
+    comp = _components(perception)["components"]
+    if workers is None:
+        return gym.vector.SyncVectorEnv(
+            [lambda: LumbarSweepEnv(patients=source, perception=perception, **comp)] * n,
+            autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+    return make_vector_env(n, patients=source, perception=perception,
+                           workers=min(workers, n), **comp)
+
+
+def _vector_rate(venv, n: int, steps: int) -> float:
+    rng = np.random.default_rng(0)
+    venv.reset(seed=0)
+    venv.step(_random_actions(rng, n))  # warm-up: the workers build their patients
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        venv.step(_random_actions(rng, n))
+    rate = n * steps / (time.perf_counter() - t0)
+    venv.close()
+    return rate
+
+
+def bench_vector(perception: str, source, n: int, workers: int, steps: int) -> dict:
+    """Env steps per second in total of ``n`` envs under random actions: the batched
+    vector env on ``workers`` processes, and (for n <= 2) SyncVectorEnv on one core."""
+    out = {"n_envs": n, "workers": min(workers, n),
+           "env_steps_per_s": _vector_rate(_make_vector(perception, source, n, workers),
+                                           n, steps)}
+    if n <= 2:
+        out["sync_env_steps_per_s"] = _vector_rate(
+            _make_vector(perception, source, n, None), n, steps)
+    return out
+
+
+def rss_per_env(spacing_m: float, n: int = 4, seed0: int = 100) -> float:
+    """Resident memory (MB) each oracle env adds in one process, after a few steps; each
+    env has a patient of its own (built, and cached, in this process)."""
+    gc.collect()
+    base = _rss_mb()
+    sources = [SyntheticPatients([seed0 + i], spacing_m=spacing_m, mesh_spacing_m=spacing_m)
+               for i in range(n)]
+    venv = _make_vector("oracle", sources, n, 1)
+    rng = np.random.default_rng(0)
+    venv.reset(seed=0)
+    for _ in range(3):
+        venv.step(_random_actions(rng, n))
+    per_env = (_rss_mb() - base) / n
+    venv.close()
+    return per_env
+
+
+def vector_robustness(perception: str, source, steps: int, n: int, workers: int) -> dict:
+    venv = _make_vector(perception, source, n, workers)
+    pids = [p.pid for p in getattr(venv, "_procs", [])] or [os.getpid()]
+    rng = np.random.default_rng(1)
+    venv.reset(seed=1)
+    errors, nonfinite, force_max, rss0, episodes = [], 0, 0.0, None, 0
+    for t in range(steps):
+        try:
+            obs, r, term, trunc, info = venv.step(_random_actions(rng, n))
+        except Exception as exc:  # noqa: BLE001 - counting every failure is the point
+            errors.append(f"{type(exc).__name__}: {exc}"[:200])
+            venv.reset()
+            continue
+        nonfinite += int((~np.isfinite(r)).sum() + (~np.isfinite(obs["vector"])).any(1).sum())
+        ended = term | trunc
+        episodes += int(ended.sum())
+        finals = info.get("final_info", {}).get("episode_force_max_n")
+        live = info["episode_force_max_n"]
+        force_max = max(force_max, float(np.max(live)),
+                        float(np.max(finals[ended])) if finals is not None and ended.any()
+                        else 0.0)
+        if rss0 is None and t >= min(50, steps // 4):
+            rss0 = _tree_rss_mb(pids)
+    rss1 = _tree_rss_mb(pids)
+    venv.close()
+    return {"vector_steps": steps, "n_envs": n, "workers": min(workers, n),
+            "env_steps": steps * n, "episodes_ended": episodes, "exceptions": len(errors),
+            "first_errors": errors[:3], "nonfinite": nonfinite, "force_max_n": force_max,
+            "force_limit_n": 15.0,
+            "rss_growth_mb": rss1 - (rss0 if rss0 is not None else rss1)}
+
+
 def pusher_steps_per_s(n: int = 2000) -> float:
     import gymnasium
 
@@ -148,7 +258,13 @@ def pusher_steps_per_s(n: int = 2000) -> float:
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default=DEFAULT_OUT, help="folder for the JSON report")
-    p.add_argument("--repeats", type=int, default=3, help="timed episodes per mode")
+    p.add_argument("--repeats", type=int, default=5, help="timed episodes per mode")
+    p.add_argument("--vector-sizes", default="1,2,4,8,16",
+                   help="comma-separated numbers of envs of the vector env ('' skips it)")
+    p.add_argument("--vector-steps", type=int, default=12, help="timed vector steps per size")
+    p.add_argument("--workers", type=int, default=2, help="processes of the vector env")
+    p.add_argument("--vector-robustness", type=int, default=0, metavar="N",
+                   help="also run N random vector steps of 8 oracle envs")
     p.add_argument("--robustness", type=int, default=0, metavar="N",
                    help="also run N random actions per mode")
     p.add_argument("--seed", type=int, default=0, help="anatomy seed of the patient")
@@ -168,6 +284,21 @@ def main(argv: list[str] | None = None) -> int:
               {k: round(v, 1) for k, v in figures[mode]["stage_ms_mean"].items()})
     figures["pusher_v5_steps_per_s"] = pusher_steps_per_s()
     print(f"Pusher-v5 {figures['pusher_v5_steps_per_s']:.0f} steps/s")
+    sizes = [int(v) for v in args.vector_sizes.split(",") if v.strip()]
+    for mode in ("oracle", "learned") if sizes else ():
+        figures[f"vector_{mode}"] = [
+            bench_vector(mode, source, n, args.workers, args.vector_steps)
+            for n in sizes if mode == "oracle" or n <= 8]
+        print(mode, "vector", [(r["n_envs"], round(r["env_steps_per_s"], 2))
+                               for r in figures[f"vector_{mode}"]])
+    if sizes:
+        figures["rss_per_env_mb"] = rss_per_env(sp)
+        print(f"RSS per env {figures['rss_per_env_mb']:.0f} MB")
+        figures["pusher_v5_steps_per_s_after"] = pusher_steps_per_s()
+    if args.vector_robustness:
+        figures["vector_robustness_oracle"] = vector_robustness(
+            "oracle", source, args.vector_robustness, 8, args.workers)
+        print(figures["vector_robustness_oracle"])
     if args.robustness:
         for mode in ("oracle", "learned"):
             figures[f"robustness_{mode}"] = robustness(mode, source, args.robustness)

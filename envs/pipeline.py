@@ -39,6 +39,10 @@ STAGES = ("bmode", "segmentation", "compounding", "surface", "levels", "completi
           "uncertainty")
 
 
+#: Frames per pass of the B-mode simulation when only bone masks are needed.
+MASK_CHUNK_FRAMES = 32
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
     """Settings of a :class:`ScanPipeline` (SI units).
@@ -229,8 +233,10 @@ class ScanPipeline:
         cfg = self.config
         oracle = self.segmenter is None
         with self.timings.timed("bmode"):
+            # Masks alone are light: larger chunks (same result, fewer passes).
             res = simulate_bmode(self.phantom, T_world_probe, self.probe, seed=cfg.speckle_seed,
-                                 device=cfg.device, pixels=not oracle)
+                                 device=cfg.device, pixels=not oracle,
+                                 chunk_frames=MASK_CHUNK_FRAMES if oracle else 8)
         keep = np.flatnonzero(res.in_contact)
         if len(keep) == 0:
             return np.zeros((0, 4, 4)), None, None
