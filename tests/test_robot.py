@@ -265,18 +265,19 @@ def _run_both(sim, run):
 
 
 def _assert_same_sweep(a, b):
+    """Bit for bit: the evaluation downstream amplifies rounding (docs/results.md)."""
     assert a.stopped_reason == b.stopped_reason and a.n_frames == b.n_frames
-    np.testing.assert_allclose(a.qpos, b.qpos, rtol=0, atol=1e-9)
-    np.testing.assert_allclose(a.forces, b.forces, rtol=0, atol=1e-7)
-    assert a.force_max_n == pytest.approx(b.force_max_n, abs=1e-7)
-    assert a.max_torque_ratio == pytest.approx(b.max_torque_ratio, abs=1e-9)
+    np.testing.assert_array_equal(a.qpos, b.qpos)
+    np.testing.assert_array_equal(a.forces, b.forces)
+    assert a.force_max_n == b.force_max_n
+    assert a.max_torque_ratio == b.max_torque_ratio
     assert a.sim_time_s == b.sim_time_s
 
 
 @pytest.mark.skipif(not control_kernel.available(), reason="no compiled control loop here")
 def test_compiled_loop_computes_what_the_python_loop_does(patient_sim, flat_robot):
     """Sweeps, a fan that continues in contact, a force-limit stop and a lost contact:
-    the same frames, forces, faults and step counts to rounding."""
+    the same frames, forces, faults and step counts, bit for bit."""
 
     def sweep_and_fan(sim):
         sw = sim.follow(zigzag([-0.02, 0.02, 0.0], [0.02, -0.02, 0.0]), speed_m_s=0.03)

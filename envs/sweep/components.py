@@ -24,7 +24,8 @@ def load_components(perception: str, device: str, segmenter=None, level_classifi
     """(segmenter, level_classifier, completer): the given ones, else the shipped ones;
     the learned perception stages only for ``perception="learned"``."""
     if completer is None:
-        completer = _load("shape-completion network", "completer", ShapeCompleter.pretrained)
+        completer = _load("shape-completion network", "completer",
+                          lambda: ShapeCompleter.pretrained().to(device))
     if perception == "learned":
         if segmenter is None:
             segmenter = _load("bone segmentation U-Net", "segmenter",

@@ -87,82 +87,30 @@ def _call_md_ppi(typingctx, fn, m, d, x, y, n):
 
 
 @njit(nogil=True, cache=True)
-def _inverse6(M, out):
-    """``out`` = inverse of the (6, 6) ``M`` by Gauss-Jordan elimination with partial
-    pivoting (``M`` is overwritten); the ridge of the caller keeps it regular."""
-    n = 6
-    for i in range(n):
-        for j in range(n):
-            out[i, j] = 1.0 if i == j else 0.0
-    for col in range(n):
-        piv = col
-        for r in range(col + 1, n):
-            if abs(M[r, col]) > abs(M[piv, col]):
-                piv = r
-        if piv != col:
-            for j in range(n):
-                M[col, j], M[piv, j] = M[piv, j], M[col, j]
-                out[col, j], out[piv, j] = out[piv, j], out[col, j]
-        inv_p = 1.0 / M[col, col]
-        for j in range(n):
-            M[col, j] *= inv_p
-            out[col, j] *= inv_p
-        for r in range(n):
-            if r != col:
-                f = M[r, col]
-                if f != 0.0:
-                    for j in range(n):
-                        M[r, j] -= f * M[col, j]
-                        out[r, j] -= f * out[col, j]
-
-
-@njit(nogil=True, cache=True)
 def _refresh(fns, m_addr, d_addr, jac, out, R_d, prm, q_posture, qpos, qvel, D6, tau_null):
     """Task inertia, critical damping ``D6`` and null-space torque ``tau_null``, as
-    :func:`envs.world.opspace.task_inertia` and :func:`~envs.world.opspace.axis_damping`."""
+    :func:`envs.world.opspace.task_inertia` and :func:`~envs.world.opspace.axis_damping`,
+    with the same BLAS and LAPACK calls in the same order (bit-identical results)."""
     nv = jac.shape[1]
     _call_md_ppi(fns[3], m_addr, d_addr, out.ctypes.data, jac.ctypes.data, 6)  # M^-1 J^T
-    G = np.empty((6, 6))
-    for r in range(6):
-        for s in range(6):
-            acc = 0.0
-            for j in range(nv):
-                acc += jac[r, j] * out[s, j]
-            G[r, s] = acc + (1e-6 if r == s else 0.0)
-    lam = np.empty((6, 6))
-    _inverse6(G, lam)
-    # N^T = I - J^T Lambda J M^-1 = I - J^T Lambda out; only its first 7 rows are used.
-    lam_out = np.zeros((6, nv))
-    for r in range(6):
-        for s in range(6):
-            for j in range(nv):
-                lam_out[r, j] += lam[r, s] * out[s, j]
-    tau0 = np.zeros(nv)
-    for j in range(7):
-        tau0[j] = prm[P_KN] * (q_posture[j] - qpos[j]) - prm[P_DN] * qvel[j]
-    for i in range(7):
-        acc = tau0[i]
-        for j in range(nv):
-            nt = 0.0
-            for r in range(6):
-                nt += jac[r, i] * lam_out[r, j]
-            acc -= nt * tau0[j]
-        tau_null[i] = acc
-    stiff = (prm[P_KLAT], prm[P_KLAT], prm[P_KAX])
-    for r in range(3):
-        for s in range(3):
-            D6[r, s] = 0.0
-    for i in range(3):
-        m_ax = 0.0
+    minv_jt = np.ascontiguousarray(out.T)
+    lam = np.linalg.solve(jac @ minv_jt + 1e-6 * np.eye(6), np.eye(6))  # numpy's inv: gesv
+    n_t = np.eye(nv) - jac.T @ lam @ minv_jt.T
+    stiff = np.array([prm[P_KLAT], prm[P_KLAT], prm[P_KAX]])
+    m_axes = np.zeros(3)
+    for i in range(3):  # einsum("ji,jk,ki->i"): j outer, k inner, products left to right
+        acc = 0.0
         for j in range(3):
             for kk in range(3):
-                m_ax += R_d[j, i] * lam[j, kk] * R_d[kk, i]
-        dd = 2.0 * prm[P_ZETA] * math.sqrt(stiff[i] * max(m_ax, 1e-3))
-        for r in range(3):
-            for s in range(3):
-                D6[r, s] += R_d[r, i] * dd * R_d[s, i]
+                acc += R_d[j, i] * lam[j, kk] * R_d[kk, i]
+        m_axes[i] = acc
+    d = 2.0 * prm[P_ZETA] * np.sqrt(stiff * np.maximum(m_axes, 1e-3))
+    D6[:3, :3] = (R_d * d) @ R_d.T
     i_rot = max((lam[3, 3] + lam[4, 4] + lam[5, 5]) / 3.0, 1e-4)
-    D6[3, 3] = D6[4, 4] = D6[5, 5] = 2.0 * prm[P_ZETA] * math.sqrt(prm[P_KROT] * i_rot)
+    D6[3, 3] = D6[4, 4] = D6[5, 5] = 2.0 * prm[P_ZETA] * np.sqrt(prm[P_KROT] * i_rot)
+    tau0 = np.zeros(nv)
+    tau0[:7] = prm[P_KN] * (q_posture - qpos[:7]) - prm[P_DN] * qvel[:7]
+    tau_null[:] = (n_t @ tau0)[:7]
 
 
 @njit(nogil=True, cache=True)
@@ -176,7 +124,8 @@ def _run(fns, m_addr, d_addr, sid, ft_sid, A, b, c, vel_d, R_ref, settle, n_step
     out = np.zeros((6, nv))
     D6 = np.zeros((6, 6))
     tau_null = np.zeros(7)
-    s12, v_err, wrench = np.zeros(12), np.zeros(6), np.zeros(6)
+    s12 = np.zeros(12)
+    inv_lim = 1.0 / lim
     jac_addr, jacr_addr = jac.ctypes.data, jac.ctypes.data + 3 * nv * 8
     dt, kf, vmax, dmax = prm[P_DT], prm[P_KF], prm[P_VMAX], prm[P_DMAX]
     alpha, f_des, f_lim, thr, mg = prm[P_ALPHA], prm[P_FDES], prm[P_FLIM], prm[P_THR], prm[P_MG]
@@ -196,35 +145,20 @@ def _run(fns, m_addr, d_addr, sid, ft_sid, A, b, c, vel_d, R_ref, settle, n_step
             s12[j] = site_xpos[sid, j]
         for j in range(9):
             s12[3 + j] = site_xmat[sid, j]
-        for r in range(6):  # v_err = vel_d - J qdot
-            acc = 0.0
-            for j in range(nv):
-                acc += jac[r, j] * qvel[j]
-            v_err[r] = vel_d[k, r] - acc
-        for r in range(6):  # wrench = A s + b + depth c + D v_err
-            acc = 0.0
-            for j in range(12):
-                acc += A[k, r, j] * s12[j]
-            dv = 0.0
-            for j in range(6):
-                dv += D6[r, j] * v_err[j]
-            wrench[r] = acc + b[k, r] + depth * c[k, r] + dv
-        ratio = 0.0
-        for j in range(7):  # tau = J^T wrench + null-space torque + bias
-            t = 0.0
-            for r in range(6):
-                t += jac[r, j] * wrench[r]
-            t = t + tau_null[j] + bias[j]
-            ratio = max(ratio, abs(t) / lim[j])
-            ctrl[j] = min(max(t, -lim[j]), lim[j])
+        wrench = A[k] @ s12 + b[k] + depth * c[k] + D6 @ (vel_d[k] - jac @ qvel)
+        tau = wrench @ np.ascontiguousarray(jac[:, :7])  # numpy: jac[:, :7].T @ wrench
+        tau += tau_null
+        tau += bias[:7]
+        ratio = np.max(np.abs(tau) * inv_lim)
+        for j in range(7):
+            ctrl[j] = min(max(tau[j], -lim[j]), lim[j])
         if ratio > torque_ratio:
             torque_ratio = ratio
         _call_md(fns[1], m_addr, d_addr)
-        f_w = sensor[0] * site_xmat[ft_sid, 6] + sensor[1] * site_xmat[ft_sid, 7] \
-            + sensor[2] * site_xmat[ft_sid, 8]
-        f_z = sensor[0] * z_ft[0] + sensor[1] * z_ft[1] + sensor[2] * z_ft[2]
-        f_ax += alpha * (f_z - mg * site_xmat[sid, 8] - f_ax)
-        f_ss = sensor[0] * sensor[0] + sensor[1] * sensor[1] + sensor[2] * sensor[2]
+        f_s = sensor[:3]
+        f_w = np.dot(f_s, site_xmat[ft_sid, 6:9])
+        f_ax += alpha * (np.dot(f_s, z_ft) - mg * site_xmat[sid, 8] - f_ax)
+        f_ss = np.dot(f_s, f_s)
         f_mag += alpha * (math.sqrt(max(f_ss - 2.0 * mg * f_w + mg * mg, 0.0)) - f_mag)
         depth += dt * min(max(kf * (f_des - f_ax), -vmax), vmax)
         depth = min(max(depth, -0.05), dmax)
