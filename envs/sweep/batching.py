@@ -61,6 +61,7 @@ class StageBatcher:
         self._state: list[str] = []  # per env thread: _RUN, _WAIT (in a call) or _DONE
         self._turn: int | None = None  # the env thread that may run
         self._local = threading.local()
+        self._direct = False  # True while a single job runs in the caller's thread
         #: Batched calls run so far, by kind, and the calls they merged.
         self.batches: dict[str, list[int]] = {}
         #: Wall time (s) spent in batched calls so far.
@@ -85,8 +86,15 @@ class StageBatcher:
     def submit(self, kind: tuple, *args, **extra):
         """Called from an env's thread: wait for the batch ``kind`` lands in, return its
         rows (or raise its error)."""
-        me = self._local.index
         call = _Call(kind, args, extra=extra)
+        if self._direct:  # one job, run in the caller's thread: no batch to wait for
+            t0 = time.perf_counter()
+            self._serve([call])
+            self.serve_s += time.perf_counter() - t0
+            if call.error is not None:
+                raise call.error
+            return call.result
+        me = self._local.index
         with self._cond:
             self._pending.append(call)
             self._state[me] = _WAIT
@@ -111,6 +119,12 @@ class StageBatcher:
         turns (one runs at a time, as coroutines would: no contention for the GIL, and
         the same order, hence the same batches, on every run). The first job's error,
         if any, is raised after all have ended."""
+        if len(jobs) == 1:  # nothing to batch with: no threads
+            self._direct = True
+            try:
+                return [jobs[0]()]
+            finally:
+                self._direct = False
         results: list[Any] = [None] * len(jobs)
         errors: list[BaseException | None] = [None] * len(jobs)
 
