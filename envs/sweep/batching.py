@@ -1,14 +1,15 @@
 """Run several envs' steps at once, with their network calls merged into one batch each.
 
-:class:`StageBatcher` steps a list of :class:`envs.sweep.env.LumbarSweepEnv` in threads,
-one per env. Each env's networks are replaced by proxies of one shared network each
-(:meth:`StageBatcher.attach`): a proxy call blocks its thread until every env still
-stepping is blocked in a proxy call too (or done); then the calls of one kind (the U-Net,
+:class:`StageBatcher` steps a list of :class:`envs.sweep.env.LumbarSweepEnv`, each in a
+thread of its own. Each env's networks are replaced by proxies of one shared network each
+(:meth:`StageBatcher.attach`): a proxy call parks its thread until every env still
+stepping is parked in a proxy call too (or done); then the calls of one kind (the U-Net,
 the PointNet, the completer) are merged into one batched forward pass and each thread
-gets its own rows back. Everything else (the robot, the B-mode ray march, compounding,
-surface, metrics) runs in the envs' own threads; the robot's compiled control loop and
-NumPy's larger kernels release the GIL, so robots of different envs step on different
-cores at once.
+gets its own rows back. Everything else (robot, B-mode ray march, compounding, surface,
+metrics) runs in the envs' own threads, one at a time: the threads take turns like
+coroutines, so they never contend for the GIL and every run forms the same batches.
+Parallelism across CPU cores comes from processes (:class:`envs.sweep.vector.ProcessVectorEnv`);
+a batch pays off where a batched forward pass is cheaper than its parts (a GPU).
 
 What an env computes does not depend on the batch it lands in, up to float32 rounding
 of the batched kernels: each call keeps its own inputs, the completer's posterior draws
@@ -22,7 +23,7 @@ from __future__ import annotations
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -39,7 +40,6 @@ class _Call:
     result: Any = None
     error: BaseException | None = None
     done: bool = False
-    extra: dict = field(default_factory=dict)
 
 
 class StageBatcher:
@@ -83,10 +83,10 @@ class StageBatcher:
         batches (call it from the jobs of :meth:`run`)."""
         return _CompleterProxy(self)
 
-    def submit(self, kind: tuple, *args, **extra):
+    def submit(self, kind: tuple, *args):
         """Called from an env's thread: wait for the batch ``kind`` lands in, return its
         rows (or raise its error)."""
-        call = _Call(kind, args, extra=extra)
+        call = _Call(kind, args)
         if self._direct:  # one job, run in the caller's thread: no batch to wait for
             t0 = time.perf_counter()
             self._serve([call])
