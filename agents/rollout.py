@@ -3,10 +3,9 @@ or a trained policy, and summarise it as one row of the evaluation tables.
 
 A row holds per level (L1..L5) the paper's CD, EMD and F1 of the final completed shape
 against the true vertebra, their mean over the five levels, the path length (m), the
-simulated scan time (s) and the frames acquired. A level the scan never saw has no
-completion: it is counted in ``levels_unseen`` and enters the mean CD and EMD at the
-worst value of its metric over the levels that were seen in the same episode (F1 at
-0), so that skipping a vertebra never looks better than scanning it badly.
+simulated scan time (s) and the frames acquired: the env's ``info["final"]``
+(:func:`envs.sweep.observation.final_figures` says how a level the scan never saw
+enters the means).
 """
 
 from __future__ import annotations
@@ -37,28 +36,20 @@ def finite_stats(values) -> tuple[float, float, int]:
 
 
 def summarise(info: dict) -> dict[str, Any]:
-    """The row of one finished episode from its last ``info``."""
-    row: dict[str, Any] = {"patient": info["patient"]}
-    levels = info["levels"]
-    seen = [lv for lv in LUMBAR if levels[lv]["seen"]]
-    # No level seen: the metrics are undefined (NaN); ``quality`` is still 0.
+    """The row of one finished episode from its last ``info`` (its ``final`` figures,
+    :func:`envs.sweep.observation.final_info`; a level's metric is None where the scan
+    never saw it)."""
+    final = info["final"]
+    row: dict[str, Any] = {"patient": str(info["patient"])}
     for m in METRICS:
-        vals = []
         for lv in LUMBAR:
-            v = levels[lv][m]
-            row[f"{m}_{lv}"] = None if v is None else float(v)
-            vals.append(v)
-        if m == "f1":
-            filled = [0.0 if v is None else v for v in vals]
-        else:
-            worst = max((v for v in vals if v is not None), default=float("nan"))
-            filled = [worst if v is None else v for v in vals]
-        row[m] = float(np.mean(filled)) if seen or m == "f1" else float("nan")
-    row.update(levels_unseen=len(LUMBAR) - len(seen), path_m=float(info["path_m"]),
-               scan_time_s=float(info["scan_time_s"]), frames=int(info["frames"]),
-               steps=int(info["steps"]), quality=float(info["quality"]),
-               end_reason=info["end_reason"],
-               force_max_n=float(info["episode_force_max_n"]))
+            v = float(final[f"{m}_{lv}"])
+            row[f"{m}_{lv}"] = None if np.isnan(v) else v
+        row[m] = float(final[m])
+    row.update(levels_unseen=int(final["levels_unseen"]), path_m=float(final["path_m"]),
+               scan_time_s=float(final["scan_time_s"]), frames=int(final["frames"]),
+               steps=int(final["steps"]), quality=float(final["quality"]),
+               end_reason=str(final["end_reason"]), force_max_n=float(final["force_max_n"]))
     return row
 
 

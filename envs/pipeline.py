@@ -226,6 +226,16 @@ class ScanPipeline:
                                             device=self.config.device).images[0]
         return Frames(len(T_all), T_all, last_image.copy())
 
+    def preview(self, T_world_probe: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """B-mode frames at probe poses ``T_world_probe`` ((N, 4, 4) world) for display
+        only: ``(images (N, H, W) uint8, T_world_image (N, 4, 4), in_contact (N,))``.
+        Nothing is compounded or timed, and no random state is drawn."""
+        res = simulate_bmode(self.phantom, np.asarray(T_world_probe, dtype=np.float64)
+                             .reshape(-1, 4, 4), self.probe, seed=self.config.speckle_seed,
+                             device=self.config.device)
+        return res.images, res.T_world_image, np.asarray(res.in_contact, dtype=bool)
+
     def _add_batch(self, T_world_probe: np.ndarray, T_world_image: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """(image poses compounded, last B-mode image, last probe pose in contact) of one

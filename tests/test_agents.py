@@ -29,28 +29,32 @@ from agents.segments import (
 from agents.training import worker_seeds
 from envs.core.labels import LUMBAR
 from envs.sweep.maps import CHANNELS
-from envs.sweep.observation import VECTOR_FIELDS
+from envs.sweep.observation import VECTOR_FIELDS, final_figures
 from envs.world.patients import CACHE_SIZE
 from train import parse_config
 
 
 def _info(cds, path=0.1):
+    nan = float("nan")
     levels = {}
     for lv, cd in zip(LUMBAR, cds, strict=True):
         seen = cd is not None
-        levels[lv] = {"seen": seen, "cd": cd, "emd": None if not seen else cd / 100,
-                      "f1": None if not seen else 0.2}
-    return {"patient": "seed-1", "levels": levels, "path_m": path, "scan_time_s": 3.0,
-            "frames": 10, "steps": 2, "quality": 0.1, "end_reason": "stop",
-            "episode_force_max_n": 5.5}
+        levels[lv] = {"seen": seen, "cd": nan if not seen else cd,
+                      "emd": nan if not seen else cd / 100, "f1": nan if not seen else 0.2}
+    final = {**final_figures(levels), "path_m": path, "scan_time_s": 3.0, "frames": 10,
+             "steps": 2, "quality": 0.1, "end_reason": np.array("stop"), "force_max_n": 5.5,
+             "return": 0.05}
+    return {"patient": np.array("seed-1"), "levels": levels, "final": final}
 
 
 def test_summarise_counts_unseen_levels_at_the_worst_seen_value():
     row = summarise(_info([10.0, 20.0, None, 30.0, None]))
     assert row["levels_unseen"] == 2
     assert row["cd"] == pytest.approx(np.mean([10, 20, 30, 30, 30]))
+    assert row["emd"] == pytest.approx(np.mean([10, 20, 30, 30, 30]) / 100)
     assert row["f1"] == pytest.approx(0.2 * 3 / 5)
-    assert row["cd_L3"] is None
+    assert row["cd_L3"] is None and row["cd_L4"] == 30.0
+    assert row["end_reason"] == "stop" and row["patient"] == "seed-1"
     none = summarise(_info([None] * 5))
     assert np.isnan(none["cd"]) and none["f1"] == 0.0 and none["levels_unseen"] == 5
 

@@ -27,9 +27,11 @@ import envs
 from envs.core.io import WeightsError
 from envs.sweep.actions import trajectory_to_actions
 from envs.sweep.config import SweepConfig
-from envs.sweep.env import LumbarSweepEnv
+from envs.sweep.env import RENDER_VIEWS_PER_SWEEP, LumbarSweepEnv
 from envs.sweep.maps import ScanMaps
 from envs.sweep.observation import VECTOR_FIELDS
+from envs.sweep.render import frame_boxes, frame_shape
+from envs.sweep.video import RecordVideo as SweepRecordVideo
 from envs.world.anatomy import sample_spine
 from envs.world.patients import (
     GelPhantom,
@@ -81,11 +83,16 @@ def test_import_registers_and_stays_light():
             "print('torch' in sys.modules, 'mujoco' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "False"]
+    by_module = ("import gymnasium; env = gymnasium.make('envs:RoboUS/LumbarSweepMenuOracle-v1');"
+                 " print(type(env.unwrapped).__name__, env.spec.max_episode_steps)")
+    out = subprocess.run([sys.executable, "-c", by_module], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.split() == ["LumbarSweepMenuEnv", "50"]
 
 
 # ---------------------------------------------------------------------- API checks
 @pytest.mark.parametrize("perception", ["oracle", pytest.param("learned", marks=pytest.mark.slow)])
-def test_gymnasium_check_env_without_warnings(perception, make_kwargs):
+def test_gymnasium_check_env_without_warnings(perception, make_kwargs, nan_equal_checker):
     env = gymnasium.make(envs.ENV_ID, **make_kwargs(perception))
     with warnings.catch_warnings(record=True) as record:
         warnings.simplefilter("always")
@@ -157,7 +164,7 @@ def test_scripted_linear_scan_reports_every_level(oracle_env):
             if term or trunc:
                 break
             seen_now = [m for m in info["levels"].values() if m["seen"]]
-            assert all(m["emd"] is None and m["cd"] is not None for m in seen_now)
+            assert all(np.isnan(m["emd"]) and np.isfinite(m["cd"]) for m in seen_now)
     finally:
         oracle_env.config = dataclasses.replace(oracle_env.config, max_steps=FAST["max_steps"])
     assert info["end_reason"] == "stop"
@@ -216,17 +223,33 @@ def test_out_of_range_actions_are_clipped(oracle_env):
     assert big[1] == unit[1]
 
 
-def test_leaving_the_region_terminates(oracle_env):
-    oracle_env.reset(seed=0)
+def test_leaving_the_region_terminates_with_region_edge_end(make_env):
+    env = make_env(region_edge="end")
+    env.reset(seed=0)
     done, info = False, None
     for _ in range(FAST["max_steps"]):
-        _, _, term, trunc, info = oracle_env.step(np.array([-1.0, 0.0, -1.0, -1.0, 0.0]))
+        _, _, term, trunc, info = env.step(np.array([-1.0, 0.0, -1.0, -1.0, 0.0]))
         if term or trunc:
             done = term
             break
     assert done and info["end_reason"] == "left_region"
-    lo, _ = oracle_env.patient.region_m
+    lo, _ = env.patient.region_m
     assert info["probe_xy_m"][0] == pytest.approx(lo[0])
+
+
+def test_region_edge_clip_cuts_the_segment_and_goes_on(oracle_env):
+    """The default: a segment that would leave the region ends at its edge, and the
+    episode goes on (a step that pushes on outwards moves nothing)."""
+    oracle_env.reset(seed=0)
+    lo, _ = oracle_env.patient.region_m
+    xs = []
+    for _ in range(FAST["max_steps"] - 1):
+        _, _, term, trunc, info = oracle_env.step(np.array([-1.0, 0.0, -1.0, -1.0, 0.0]))
+        assert not term, info["end_reason"]
+        xs.append(info["probe_xy_m"][0])
+    assert xs[-1] == pytest.approx(lo[0]) and info["step_path_m"] == 0.0
+    _, _, term, trunc, info = oracle_env.step(np.array([-1.0, 0.0, -1.0, -1.0, 0.0]))
+    assert trunc and info["end_reason"] == "step_budget"
     with pytest.raises(RuntimeError, match="reset"):
         oracle_env.step(np.zeros(4, dtype=np.float32))
 
@@ -281,22 +304,55 @@ def test_render_shows_bmode_and_scene(make_env):
     diff = np.abs(u.last_image.astype(int) - again)
     assert diff.mean() < 2.0 and np.corrcoef(u.last_image.ravel(), again.ravel())[0, 1] > 0.95
     env.close()
-    assert before.shape == after.shape == (64, 128, 3) and after.dtype == np.uint8
-    assert before[:, :64].max() == 0 and after[:, :64].max() > 0  # a B-mode appeared
-    assert after[:, 64:].std() > 1  # the 3D view draws something
+    assert before.shape == after.shape == frame_shape(u.config) and after.dtype == np.uint8
+    boxes = frame_boxes(u.config)
+
+    def part(img, name):
+        t, left, h, w = boxes[name]
+        return img[t:t + h, left:left + w]
+
+    assert part(before, "bmode").std() > 5  # a B-mode frame at reset already
+    assert part(after, "scene").std() > 1  # the 3D view draws something
+    assert part(after, "coverage").mean() > part(before, "coverage").mean() + 5  # swept
+    assert not np.array_equal(part(before, "status"), part(after, "status"))
 
 
-@pytest.mark.slow
-def test_record_video_writes_a_file(tmp_path, make_kwargs):
+def test_rgb_array_list_gives_several_frames_per_step_and_changes_nothing(make_env):
+    """``rgb_array_list``: the frames of the robot's motion in the last step (several
+    per sweep and per fan), without changing what the episode computes."""
+    watched, plain = make_env(render_mode="rgb_array_list"), make_env()
+    watched.reset(seed=1)
+    plain.reset(seed=1)
+    assert len(watched.render()) == 1  # the start contact
+    fan_and_move = np.array([0.0, -1.0, -1.0, -1.0, 0.8], dtype=np.float32)
+    got, want = watched.step(fan_and_move), plain.step(fan_and_move)
+    assert got[1] == want[1] and np.array_equal(got[0]["maps"], want[0]["maps"])
+    frames = watched.render()
+    assert len(frames) == 2 * RENDER_VIEWS_PER_SWEEP
+    assert all(f.shape == frame_shape(watched.config) for f in frames)
+    assert len({f.tobytes() for f in frames}) == len(frames)  # the robot moves
+    assert len(watched.render()) == 1  # nothing new: the latest frame again
+    watched.close()
+    plain.close()
+
+
+def test_record_video_of_a_linear_episode_has_20_frames_or_more(tmp_path, make_kwargs):
+    """envs.sweep.video.RecordVideo keeps every frame of the list render (Gymnasium's
+    keeps one per step: 8 for this scan)."""
     pytest.importorskip("moviepy")
-    env = RecordVideo(gymnasium.make(envs.ENV_ID, **make_kwargs("oracle", render_mode="rgb_array")),
-                      video_folder=str(tmp_path / "videos"), episode_trigger=lambda ep: True,
-                      disable_logger=True)
-    env.reset(seed=0)
-    for a in ([0.0, -1.0, -1.0, -1.0, 0.0], [0.0, 0.0, 0.0, 1.0, 0.0]):
-        env.step(np.array(a, dtype=np.float32))
+    kw = make_kwargs("oracle", render_mode="rgb_array_list", render_size=32, max_steps=50)
+    env = SweepRecordVideo(gymnasium.make(envs.ENV_ID, **kw),
+                           video_folder=str(tmp_path / "v"), episode_trigger=lambda ep: True,
+                           disable_logger=True)
+    env.reset(seed=0, options={"protocol": "linear"})
+    for a in env.unwrapped.scripted_actions():
+        _, _, term, trunc, _ = env.step(a)
+        if term or trunc:
+            break
+    frames = len(env.recorded_frames)
     env.close()
-    videos = list((tmp_path / "videos").glob("*.mp4"))
+    assert frames >= 20, frames
+    videos = list((tmp_path / "v").glob("*.mp4"))
     assert len(videos) == 1 and videos[0].stat().st_size > 0
 
 
@@ -468,7 +524,7 @@ def test_fan_needs_path_left(make_env):
     _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, -1.0, 1.0]))
     assert info["frames_step"] > 0 and info["path_m"] <= info["path_budget_m"]
     for _ in range(3):
-        if info["end_reason"] is not None:
+        if info["end_reason"]:
             break
         _, _, _, _, info = env.step(np.array([0.0, 0.0, -1.0, -1.0, 1.0]))
         assert info["path_m"] <= info["path_budget_m"] + 1e-9

@@ -57,7 +57,7 @@ def _assert_infos_close(a: dict, b: dict) -> None:
         elif np.asarray(va).dtype.kind in "fc":
             np.testing.assert_allclose(va.astype(float), vb.astype(float), rtol=1e-5,
                                        atol=1e-6, equal_nan=True, err_msg=key)
-        elif np.asarray(va).dtype.kind in "biu":
+        elif np.asarray(va).dtype.kind in "biuU":
             np.testing.assert_array_equal(va, vb, err_msg=key)
 
 

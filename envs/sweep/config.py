@@ -18,6 +18,9 @@ from envs.world.robot import MAX_TILT_RAD
 
 PERCEPTION_MODES = ("learned", "oracle")  #: both networks, or the true masks and levels
 REWARD_METRICS = ("cd", "f1")
+#: What a segment that would leave the scan region does: cut at the edge and go on
+#: ("clip"), or cut at the edge and end the episode ("end", ``"left_region"``).
+REGION_EDGES = ("clip", "end")
 #: Default largest fan tilt (rad) of the env's fifth action (30 deg).
 DEFAULT_MAX_TILT_RAD = float(np.deg2rad(30.0))
 
@@ -32,6 +35,8 @@ class SweepConfig:
     max_step_m: float = 0.04
     max_tilt_rad: float = DEFAULT_MAX_TILT_RAD
     max_steps: int = 50
+    stop_threshold: float = 0.8
+    region_edge: str = "clip"
     path_budget_m: float = 1.0
     protocol_budget: float | None = None
     speed_m_s: float = 0.03
@@ -65,7 +70,8 @@ class SweepConfig:
 
     def __post_init__(self) -> None:
         for name, choices in (("perception", PERCEPTION_MODES), ("protocol", PROTOCOLS),
-                              ("reward_metric", REWARD_METRICS)):
+                              ("reward_metric", REWARD_METRICS),
+                              ("region_edge", REGION_EDGES)):
             if getattr(self, name) not in choices:
                 raise ValueError(f"{name} must be one of {choices}, got {getattr(self, name)!r}")
         for name, lo, hi in (("max_step_m", 0.0, 0.2), ("max_tilt_rad", 0.0, MAX_TILT_RAD),
@@ -77,6 +83,7 @@ class SweepConfig:
                              ("settle_glide_m", 0.0, 0.02), ("depth_scale_m", 0.0, 1.0),
                              ("spread_scale_mm", 0.0, 100.0)):
             check_range(name, getattr(self, name), lo, hi)
+        check_range("stop_threshold", self.stop_threshold, -1.0, 1.0)
         if self.protocol_budget is not None:
             check_range("protocol_budget", self.protocol_budget, 0.0, 10.0)
         if not (np.isfinite(self.force_limit_n) and self.force_limit_n > self.force_n):

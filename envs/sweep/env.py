@@ -7,6 +7,7 @@ patient's right, y cranial, z up (posterior); the L3 body centre at x = y = 0.
 
 from __future__ import annotations
 
+import copy
 from typing import Any
 
 import gymnasium as gym
@@ -22,14 +23,19 @@ from envs.sweep import observation
 from envs.sweep.actions import check_action, trajectory_to_actions
 from envs.sweep.components import load_components
 from envs.sweep.config import SweepConfig
+from envs.sweep.limits import outer_step_limit
 from envs.sweep.maps import CHANNELS, ScanMaps
 from envs.sweep.observation import VECTOR_FIELDS
-from envs.sweep.render import bmode_panel, scene_panel
+from envs.sweep.render import RenderView, render_frame
 from envs.world.patients import Patient, make_source
 from envs.world.protocols import PROTOCOLS, make, operator_points
 from envs.world.robot import RobotSim, Trajectory, UnreachableError
 from envs.world.ultrasound import CurvilinearProbe, env_probe
 
+#: Views rendered per sweep or fan in ``render_mode="rgb_array_list"``.
+RENDER_VIEWS_PER_SWEEP = 4
+#: The learned stages (attributes of the env and of its pipeline).
+COMPONENTS = ("segmenter", "level_classifier", "completer")
 #: Names of the settings (fields of SweepConfig), looked up on every attribute access.
 _SETTINGS = frozenset(SweepConfig.field_names())
 #: Stages of ``env.timings`` (seconds of the last step).
@@ -61,7 +67,7 @@ class LumbarSweepEnv(gym.Env):
     | 0   | displacement along world x (to the right) | -1  | 1   | x ``max_step_m`` (m) |
     | 1   | displacement along world y (cranial)      | -1  | 1   | x ``max_step_m`` (m) |
     | 2   | probe orientation: > 0 sagittal, else transverse | -1 | 1 | -              |
-    | 3   | stop: > 0 ends the episode without moving | -1  | 1   | -                    |
+    | 3   | stop: > ``stop_threshold`` (0.8) ends the episode without moving | -1 | 1 | - |
     | 4   | tilt before the segment (fan in place)    | -1  | 1   | x ``max_tilt_rad``   |
 
     A tilt of 1 deg or more first rocks the probe in place about its array axis to
@@ -74,8 +80,13 @@ class LumbarSweepEnv(gym.Env):
     left the fan is skipped.
 
     A displacement shorter than 1 mm moves nothing (the step only sets the
-    orientation). A segment that would leave the scan region is cut at its edge and
-    ends the episode; one longer than the path left is cut to it.
+    orientation). A segment that would leave the scan region is cut at its edge; with
+    ``region_edge="clip"`` (default) the episode goes on, with ``"end"`` it ends
+    (``"left_region"``). A segment longer than the path left is cut to it. The stop
+    needs ``a[3] > stop_threshold`` (0.8), so a zero-mean exploring policy stops on a
+    tenth of its steps at most (uniform random actions: 10 %), not on half of them.
+    The registered ``RoboUS/LumbarSweepMenu-v1`` takes ``Discrete(8)`` menu indices
+    instead (:mod:`envs.sweep.menu`).
     :func:`envs.sweep.actions.trajectory_to_actions` turns a scripted
     :class:`envs.world.robot.Trajectory` into actions (and :meth:`scripted_actions`
     the protocol of the episode).
@@ -131,8 +142,13 @@ class LumbarSweepEnv(gym.Env):
     ## Episode End
     Termination: the stop action; a fault of the force-controlled sweep
     (``"force_limit"``, ``"contact_lost"``, ``"unreachable"``); leaving the scan region
-    (``"left_region"``). Truncation: path budget (``"path_budget"``: less than 1 mm
-    left) or step budget (``"step_budget"``) spent. ``info["end_reason"]`` says which.
+    with ``region_edge="end"`` (``"left_region"``). Truncation: path budget
+    (``"path_budget"``: less than 1 mm left) or step budget (``"step_budget"``) spent.
+    ``info["end_reason"]`` says which. The step budget is ``max_steps``, or the smaller
+    ``max_episode_steps`` of a TimeLimit wrapper around the env (the registered ids
+    have 50, ``gymnasium.make(..., max_episode_steps=K)`` sets K): the env finds it at
+    reset (:mod:`envs.sweep.limits`) and ends that step itself, with all the
+    end-of-episode work below.
     The path budget is ``path_budget_m``, or with ``protocol_budget`` that multiple of
     the path the episode's protocol plans between its operator points
     (``info["path_budget_m"]``), so that a policy can be held to the path of the scan it
@@ -140,14 +156,26 @@ class LumbarSweepEnv(gym.Env):
     surface is completed again from the last one, so the final shapes use all the data.
 
     ## Info
+    The same keys with the same dtypes at reset and at every step, so that infos stack
+    in vector envs without object arrays: floats are NaN for "not yet", never None;
+    text is a 0-d fixed-width numpy string array (``str(info["end_reason"])``, ``""``
+    while the episode runs; compare with ``==``).
     ``levels`` (per level: ``cd``, ``emd``, ``f1`` in the paper's units, ``cd_mm``,
     ``emd_mm``, ``f1_mm``, ``quality``, ``n_points``, ``uncertainty_mm``, ``seen``;
-    metrics ``None`` while unseen; ``emd`` and ``emd_mm``, an exact matching and the
-    costliest figure, only once the episode has ended), ``quality``, ``reward_quality``,
+    metrics NaN while unseen; ``emd`` and ``emd_mm``, an exact matching and the
+    costliest figure, NaN until the episode has ended), ``quality``, ``reward_quality``,
     ``reward_path``, ``path_m``, ``path_left_m``, ``path_budget_m``, ``scan_time_s``
     (simulated time of the motion along the segments, s), ``step_path_m``, ``steps``,
-    ``frames``, ``frames_step``, ``force_mean_n``, ``force_max_n``, ``force_min_n`` (last segment),
-    ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``. The wall time per
+    ``frames``, ``frames_step``, ``force_mean_n``, ``force_max_n``, ``force_min_n``
+    (last segment), ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``,
+    ``probe_xy_m``, ``orientation``. When the episode ends, ``final`` is a flat dict of
+    its figures (:func:`envs.sweep.observation.final_info`): per level and mean CD,
+    EMD and F1 (an unseen level at the worst seen value), ``levels_unseen``,
+    ``quality``, ``return``, ``path_m``, ``scan_time_s``, ``frames``, ``steps``,
+    ``force_max_n``, ``end_reason``. (Gymnasium's ``check_env`` compares the infos of
+    two identical runs with ``==``, under which NaN never equals itself; the env is
+    deterministic, and the project's tests run the checker with NaN equal to NaN.)
+    The wall time per
     stage of the last step is ``env.unwrapped.timings`` (seconds; the posterior draws
     of the shipped completer are timed under ``completion``); it enters ``info`` as
     ``timings_s`` only with ``timings_in_info=True`` because it differs between
@@ -172,6 +200,8 @@ class LumbarSweepEnv(gym.Env):
     | ``max_step_m`` | float | 0.04 | largest displacement per axis and step (m) |
     | ``max_tilt_rad`` | float | 0.52 | largest tilt of a fan (rad, 30 deg) |
     | ``max_steps`` | int | 50 | step budget |
+    | ``stop_threshold`` | float | 0.8 | the stop action ends the episode above it (1: never) |
+    | ``region_edge`` | str | "clip" | a segment leaving the region: "clip" or "end" |
     | ``path_budget_m`` | float | 1.0 | path budget (m) |
     | ``protocol_budget`` | float | None | budget: this x the protocol's planned path |
     | ``speed_m_s`` | float | 0.03 | probe speed along the skin (m/s) |
@@ -195,7 +225,7 @@ class LumbarSweepEnv(gym.Env):
     | ``completer`` | Completer | ``ShapeCompleter.pretrained()`` | :mod:`completion.completer` |
     | ``config`` | SweepConfig | None | all settings at once (instead of keywords) |
     | ``device`` | str | "cpu" | torch device of simulator and networks |
-    | ``render_mode`` | str | None | "rgb_array": B-mode with overlay beside a 3D view |
+    | ``render_mode`` | str | None | "rgb_array" or "rgb_array_list", see Rendering |
     | ``render_size`` | int | 256 | height and width (px) of each panel |
     | ``timings_in_info`` | bool | False | add ``timings_s`` to ``info`` |
     | ``emd_points`` | int | 256 | points of the exact EMD matching |
@@ -208,19 +238,43 @@ class LumbarSweepEnv(gym.Env):
     | ``depth_scale_m`` | float | 0.12 | depth at the top of the depth maps (m) |
     | ``spread_scale_mm`` | float | 5.0 | spread at the top of the uncertainty map and vector (mm) |
 
+    ## Rendering
+    A frame (:func:`envs.sweep.render.render_frame`) shows the latest B-mode with the
+    completed (green) and observed (red) bone in its plane, the robot over the patient
+    in 3D (a camera that frames the whole arm and the scan region), the agent's four
+    maps with the probe marked, and a text line: step, reward, quality, path left, end
+    reason. ``"rgb_array"`` renders the robot's latest posture (at reset: the start
+    contact and its B-mode); ``"rgb_array_list"`` the frames of the last step,
+    :data:`RENDER_VIEWS_PER_SWEEP` per sweep and per fan (their B-mode simulated for
+    display only: rendering changes nothing the episode computes).
+    :class:`envs.sweep.video.RecordVideo` records all of them (Gymnasium's keeps one
+    per step).
+
+    ## Registered ids
+    ``RoboUS/LumbarSweep-v1`` (this class), ``RoboUS/LumbarSweepMenu-v1``
+    (:class:`envs.sweep.menu.LumbarSweepMenuEnv`, ``Discrete(8)``) and their Oracle
+    variants ``RoboUS/LumbarSweepOracle-v1`` and ``RoboUS/LumbarSweepMenuOracle-v1``
+    (``perception="oracle"``); each has ``max_episode_steps=50`` and a vector entry
+    point (:mod:`envs.sweep.vector`).
+
     ## Example
     >>> import gymnasium as gym, envs
-    >>> env = gym.make("RoboUS/LumbarSweep-v1", perception="oracle", protocol="linear")
+    >>> env = gym.make("RoboUS/LumbarSweepOracle-v1", protocol="linear")
     >>> obs, info = env.reset(seed=0)
     >>> obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
 
     ## Version History
     - v0: first version.
     - v1: a fifth action, the tilt of a fan in place before the segment; the skin stays
-      level cranial of L1 (the torso goes on above the modelled bones).
+      level cranial of L1 (the torso goes on above the modelled bones). Since
+      2026-12-18: stop above ``stop_threshold`` (was > 0), segments cut at the
+      region's edge without ending the episode (``region_edge``), ``max_episode_steps``
+      50 in the spec, NaN instead of None in ``info`` and its ``final`` figures, the
+      Menu and Oracle ids; the scripted and menu actions (stop +1, go on -1) act as
+      before.
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    metadata = {"render_modes": ["rgb_array", "rgb_array_list"], "render_fps": 8}
 
     def __init__(self, patients="synthetic", *, probe: CurvilinearProbe | None = None,
                  segmenter=None, level_classifier=None, completer=None,
@@ -236,6 +290,8 @@ class LumbarSweepEnv(gym.Env):
                              f"{type(probe).__name__}")
         self.source = make_source(patients)
         self.probe, self.render_mode = probe, render_mode
+        # Networks loaded from the shipped weights are not pickled (loaded again).
+        self._shipped = tuple(c is None for c in (segmenter, level_classifier, completer))
         self.segmenter, self.level_classifier, self.completer = load_components(
             self.config.perception, self.config.device, segmenter, level_classifier, completer)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(5,), dtype=np.float32)
@@ -270,6 +326,13 @@ class LumbarSweepEnv(gym.Env):
     def estimate(self) -> ScanEstimate:
         """The scan pipeline's last estimate (empty before the first frames)."""
         return ScanEstimate() if self.pipeline is None else self.pipeline.estimate
+
+    @property
+    def step_limit(self) -> int:
+        """The episode's step budget: ``max_steps``, or the smaller ``max_episode_steps``
+        of an outer TimeLimit found at reset (:mod:`envs.sweep.limits`)."""
+        outer = self.__dict__.get("outer_step_limit")
+        return self.config.max_steps if outer is None else min(self.config.max_steps, outer)
 
     @property
     def points_m(self) -> np.ndarray:
@@ -320,6 +383,11 @@ class LumbarSweepEnv(gym.Env):
         self.last_image: np.ndarray | None = None
         self.last_T_world_image: np.ndarray | None = None
         self.end_reason: str | None = None
+        self.last_reward = self.episode_return = 0.0
+        self.outer_step_limit = outer_step_limit(self)
+        self._views: list[RenderView] = []  # views of the last step, for render()
+        self._new_views = self._rendered = False
+        self._capture(sweep, 1)
         self.timings.zero()
         return observation_dict(self), observation.info(self, 0.0, 0.0, 0.0, 0)
 
@@ -365,6 +433,7 @@ class LumbarSweepEnv(gym.Env):
         self.pipeline.timings.zero()
         a = check_action(action)
         self.steps += 1
+        self._new_views = True  # the step's first sweep replaces the views
         step_path, frames, reason = self._act(a)
         if frames:
             self._observe_shapes(self.pipeline.update(self.np_random))
@@ -374,7 +443,8 @@ class LumbarSweepEnv(gym.Env):
         q_prev, self.quality = self.quality, self._total_quality()
         r_quality = self.config.quality_weight * (self.quality - q_prev)
         r_path = -self.config.path_cost_per_m * step_path
-        self.end_reason = reason
+        self.end_reason, self.last_reward = reason, float(r_quality + r_path)
+        self.episode_return += self.last_reward
         self.timings.update({k: self.pipeline.timings[k] for k in PIPELINE_STAGES})
         info = observation.info(self, r_quality, r_path, step_path, frames)
         terminated = reason is not None and not truncated
@@ -382,7 +452,7 @@ class LumbarSweepEnv(gym.Env):
 
     def _act(self, a: np.ndarray) -> tuple[float, int, str | None]:
         """Stop, or fan then sweep the segment: (path m, frames, end reason or None)."""
-        if a[3] > 0:
+        if a[3] > self.config.stop_threshold:
             return 0.0, 0, "stop"
         path, frames, reason = self._tilt(a[4] * self.config.max_tilt_rad)
         if reason is None:
@@ -396,7 +466,7 @@ class LumbarSweepEnv(gym.Env):
             return reason, False
         if self.budget_m - self.path_m < self.config.min_move_m:  # no move is left
             return "path_budget", True
-        if self.steps >= self.config.max_steps:
+        if self.steps >= self.step_limit:
             return "step_budget", True
         return None, False
 
@@ -463,6 +533,7 @@ class LumbarSweepEnv(gym.Env):
         reason = self._record_forces(sweep)
         if sweep.n_frames == 0:
             return 0.0, 0, reason
+        self._capture(sweep)
         pos = sweep.T_world_probe[:, :3, 3]
         # The face slides out and back while it rocks: count twice its farthest excursion
         # across the skin (the control loop's sub-millimetre jitter is not travel).
@@ -486,7 +557,8 @@ class LumbarSweepEnv(gym.Env):
         region = self.patient.region_m
         target = self.xy + a[:2] * self.config.max_step_m
         clipped = np.clip(target, region[0], region[1])
-        reason = "left_region" if np.linalg.norm(clipped - target) > 1e-9 else None
+        outside = np.linalg.norm(clipped - target) > 1e-9
+        reason = "left_region" if outside and self.config.region_edge == "end" else None
         d = clipped - self.xy
         length = float(np.linalg.norm(d))
         left = self.budget_m - self.path_m
@@ -509,6 +581,7 @@ class LumbarSweepEnv(gym.Env):
         except UnreachableError:
             return 0.0, 0, "unreachable"
         self._record_forces(sweep)
+        self._capture(sweep)
         if sweep.stopped_reason is None:
             moved, self.xy = length, target
         else:
@@ -556,15 +629,76 @@ class LumbarSweepEnv(gym.Env):
         return trajectory_to_actions(traj, self.config.max_step_m, stop=stop)
 
     # ------------------------------------------------------------------ render
+    def _capture(self, sweep, n: int = RENDER_VIEWS_PER_SWEEP) -> None:
+        """With a render mode, keep ``n`` views spread evenly over ``sweep``'s recorded
+        poses (the last one its end), their B-mode frames simulated for display only
+        (nothing the episode computes changes); the first sweep of a step replaces the
+        views of the step before."""
+        if self.render_mode is None or sweep.n_frames == 0:
+            return
+        if self._new_views:
+            self._views, self._new_views = [], False
+        idx = np.unique(np.linspace(0, sweep.n_frames - 1, n + 1)[1:].round().astype(int))
+        images, T_image, contact = self.pipeline.preview(sweep.T_world_probe[idx])
+        for k, i in enumerate(idx):
+            self._views.append(RenderView(
+                qpos=sweep.qpos[i].copy(), image=images[k] if contact[k] else None,
+                T_world_image=T_image[k] if contact[k] else None,
+                probe_xy=sweep.T_world_probe[i, :2, 3].copy()))
+        self._rendered = False
+
     def render(self):
+        """``"rgb_array"``: the frame of the robot's latest posture; ``"rgb_array_list"``:
+        the frames of the last step (several per sweep and fan, at least one). Each frame
+        is :func:`envs.sweep.render.render_frame`: B-mode, 3D view, the agent's maps and a
+        text line."""
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode; pass "
                             "render_mode='rgb_array'")
             return None
         if self.patient is None:
             raise RuntimeError("call reset() before render()")
-        size = self.config.render_size
-        return np.concatenate([bmode_panel(self, size), scene_panel(self, size)], axis=1)
+        if self.render_mode == "rgb_array":
+            return render_frame(self, self._views[-1])
+        views = self._views[-1:] if self._rendered else self._views
+        self._rendered = True
+        return [render_frame(self, v) for v in views]
+
+    # ------------------------------------------------------------------ pickling
+    def __getstate__(self) -> dict:
+        """The env without what it can rebuild: the patient (its phantom and robot model,
+        rebuilt by key from ``source``), the shipped networks (loaded again from their
+        weights), the renderer. The robot keeps its simulation state and the pipeline its
+        volume, estimate and counts, so an unpickled env goes on where this one is."""
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        for name, shipped in zip(COMPONENTS, self._shipped, strict=True):
+            if shipped:
+                state[name] = None
+        if self.patient is not None:
+            state["patient"] = self.patient.key
+            state["robot"] = self.robot.sim_state()
+            pipeline = copy.copy(self.pipeline)
+            pipeline.phantom = pipeline.oracle = None
+            pipeline.segmenter = pipeline.level_classifier = pipeline.completer = None
+            state["pipeline"] = pipeline
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        cfg = self.config
+        loaded = load_components(cfg.perception, cfg.device,
+                                 *(getattr(self, name) for name in COMPONENTS))
+        self.__dict__.update(zip(COMPONENTS, loaded, strict=True))
+        if isinstance(self.patient, str):
+            self.patient = self.source.get(self.patient)
+            self.robot = self.patient.robot.fork(state["robot"])
+            learned = cfg.perception == "learned"
+            pipeline = self.pipeline
+            pipeline.phantom, pipeline.oracle = self.patient.phantom, self.patient.levels
+            pipeline.segmenter = self.segmenter if learned else None
+            pipeline.level_classifier = self.level_classifier if learned else None
+            pipeline.completer = self.completer
 
     def close(self) -> None:
         if self._renderer is not None:

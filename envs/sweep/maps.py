@@ -3,7 +3,7 @@
 The region is an axis-aligned rectangle of the world x-y plane (metres) seen from
 above (from +z, posterior). A map is an (H, W) grid: row 0 is the cranial edge
 (largest y), row H - 1 the caudal one; column 0 is the smallest x (the patient's
-right), column W - 1 the largest. Each cell holds one channel value per map:
+left), column W - 1 the largest (the right). Each cell holds one channel value per map:
 
 ========  ==================  =======================================================
 channel   name                value (uint8)

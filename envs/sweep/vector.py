@@ -45,6 +45,7 @@ from gymnasium.vector.utils import (
 
 from envs.sweep.batching import StageBatcher
 from envs.sweep.env import LumbarSweepEnv
+from envs.sweep.menu import LumbarSweepMenuEnv
 
 AUTORESET_MODES = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP)
 
@@ -357,19 +358,23 @@ class ProcessVectorEnv(_PerEnvVectorEnv):
 
 
 # ---------------------------------------------------------------------- entry point
-def _shared_envs(sources: list, kwargs: dict) -> list[LumbarSweepEnv]:
-    """One env per source, all sharing the first env's networks."""
-    first = LumbarSweepEnv(sources[0], **kwargs)
+def _shared_envs(sources: list, kwargs: dict, env_class: type = LumbarSweepEnv
+                 ) -> list[LumbarSweepEnv]:
+    """One ``env_class`` env per source, all sharing the first env's networks."""
+    first = env_class(sources[0], **kwargs)
     shared = {k: getattr(first, k) for k in ("completer", "segmenter", "level_classifier")}
-    return [first] + [LumbarSweepEnv(s, **{**kwargs, **shared}) for s in sources[1:]]
+    return [first] + [env_class(s, **{**kwargs, **shared}) for s in sources[1:]]
 
 
 def make_vector_env(num_envs: int = 1, patients="synthetic", *, workers: int = 1,
                     autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
                     copy: bool = True, torch_threads: int | None = None,
-                    max_episode_steps: int | None = None, **kwargs: Any) -> _PerEnvVectorEnv:
-    """``num_envs`` :class:`LumbarSweepEnv` of the same settings (the env's keywords) over
-    ``workers`` processes: the vector entry point of ``RoboUS/LumbarSweep-v1``.
+                    max_episode_steps: int | None = None, env_class: type = LumbarSweepEnv,
+                    **kwargs: Any) -> _PerEnvVectorEnv:
+    """``num_envs`` ``env_class`` envs (a :class:`LumbarSweepEnv` or a subclass) of the
+    same settings (the env's keywords) over ``workers`` processes: the vector entry point
+    of ``RoboUS/LumbarSweep-v1`` and its Oracle variant (:func:`make_menu_vector_env`
+    that of the Menu ids).
 
     ``patients`` is one source for all envs (each draws its own patients from its own
     seed) or a list of ``num_envs`` sources; ``workers`` = 1 (default) batches all envs in
@@ -391,7 +396,14 @@ def make_vector_env(num_envs: int = 1, patients="synthetic", *, workers: int = 1
                          f"{len(sources)}")
     opts = {"autoreset_mode": autoreset_mode, "copy": copy, "torch_threads": torch_threads}
     if workers == 1:
-        return BatchedVectorEnv(_shared_envs(sources, kwargs), **opts)
+        return BatchedVectorEnv(_shared_envs(sources, kwargs, env_class), **opts)
     shares = np.array_split(np.arange(num_envs), workers)
-    return ProcessVectorEnv([partial(_shared_envs, [sources[i] for i in idx], kwargs)
-                             for idx in shares], **opts)
+    return ProcessVectorEnv([partial(_shared_envs, [sources[i] for i in idx], kwargs,
+                                     env_class) for idx in shares], **opts)
+
+
+def make_menu_vector_env(num_envs: int = 1, patients="synthetic", **kwargs: Any
+                         ) -> _PerEnvVectorEnv:
+    """:func:`make_vector_env` of :class:`envs.sweep.menu.LumbarSweepMenuEnv`: the vector
+    entry point of ``RoboUS/LumbarSweepMenu-v1`` and its Oracle variant."""
+    return make_vector_env(num_envs, patients, env_class=LumbarSweepMenuEnv, **kwargs)

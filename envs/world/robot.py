@@ -296,14 +296,26 @@ class RobotSim:
         #: Run the compiled control loop where it is available (see :meth:`_loop`).
         self.compiled = True
 
-    def fork(self) -> RobotSim:
+    def fork(self, state: dict | None = None) -> RobotSim:
         """A robot of its own over the same scene: it shares this one's MuJoCo model,
         height map and settings (read-only in a sweep) and has its own simulation state,
-        so that several envs can sweep one patient at once. Built in microseconds."""
+        so that several envs can sweep one patient at once. Built in microseconds.
+
+        ``state`` (from :meth:`sim_state` of a robot over the same scene, e.g. unpickled)
+        is the simulation state the fork starts from; default a fresh one."""
         twin = copy.copy(self)
-        twin.data, twin._ik_data = mujoco.MjData(self.model), mujoco.MjData(self.model)
-        twin._carry = None
+        if state is None:
+            twin.data, twin._ik_data = mujoco.MjData(self.model), mujoco.MjData(self.model)
+            twin._carry = None
+        else:
+            twin.data, twin._ik_data, twin._carry = (state["data"], state["ik_data"],
+                                                     state["carry"])
         return twin
+
+    def sim_state(self) -> dict:
+        """What :meth:`fork` does not share: the MuJoCo data, the IK scratch data and the
+        controller's carry between segments (picklable, under a megabyte)."""
+        return {"data": self.data, "ik_data": self._ik_data, "carry": self._carry}
 
     @property
     def tissue_stiffness_n_m(self) -> float:
