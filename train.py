@@ -6,6 +6,7 @@ the run. The machinery lives in ``agents/``.
     python train.py                      # the default run (finishes on a 2-core CPU)
     python train.py --total-timesteps 20000 --n-envs 2 --seed 1
     python train.py --resume runs/ppo/checkpoints/last.zip
+    python train.py --ray auto --n-envs 16 --workers 16   # env workers on a Ray cluster
 """
 
 from __future__ import annotations
@@ -34,7 +35,11 @@ class TrainConfig:
     n_envs: int = opt(2, "training environments")
     vec: str = opt("batched", "'batched': the envs over --workers processes, their network "
                               "calls batched (envs.sweep.vector); 'subproc': one process per env")
-    workers: int = opt(2, "processes of the batched vector env (at most --n-envs)")
+    workers: int = opt(2, "processes of the batched vector env, or Ray actors with --ray "
+                          "(at most --n-envs)")
+    ray: str = opt("", "Ray cluster address ('local', 'auto' or HOST:PORT): the envs run in "
+                       "--workers Ray actors over the cluster (agents.ray_vec_env); "
+                       "'' (default): on this machine")
     perception: str = opt("oracle", "training fidelity: 'oracle' (true masks, levels) or 'learned'")
     eval_perception: str = opt("learned", "the evaluation always uses the learned chain")
     eval_every: int = opt(2048, "timesteps between evaluations on held-out patients")

@@ -29,6 +29,7 @@ import io
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +38,8 @@ import torch
 from scipy.stats import wilcoxon
 from stable_baselines3 import PPO
 
+from agents.ray_cluster import connect
+from agents.ray_eval import evaluate_on_ray
 from agents.rollout import METRICS, finite_stats, run_episode
 from agents.scripted import PROTOCOLS, FanFirst
 from agents.segments import MenuPolicy, env_scale_of
@@ -228,6 +231,37 @@ def make_env(patients, perception: str, env_kwargs: dict | None = None, **stages
                           **stages)
 
 
+def build_eval(source, perception: str, env_kwargs: dict, protocols: tuple[str, ...],
+               policy_path: str | None, fan_reference: bool, stages: dict | None = None
+               ) -> tuple[LumbarSweepEnv, dict[str, Any]]:
+    """The evaluation env over ``source`` and its policies by name: the ``protocols``,
+    ``"ppo"`` (the checkpoint at ``policy_path``, if any) and ``"linear_fan"``
+    (:class:`agents.scripted.FanFirst`, with ``fan_reference``). A Ray worker calls it
+    once per evaluation (:mod:`agents.ray_eval`)."""
+    env = make_env(source, perception, env_kwargs, **(stages or {}))
+    policies: dict[str, Any] = {p: p for p in protocols}
+    if policy_path is not None:
+        policies["ppo"] = load_policy(policy_path)[0]
+    if fan_reference:
+        policies["linear_fan"] = FanFirst(env)
+    return env, policies
+
+
+def run_rows(args, source, protocols: tuple[str, ...], env_kwargs: dict, start: str,
+             policy_path: str | None, fan_reference: bool, stages: dict | None = None
+             ) -> tuple[LumbarSweepEnv | None, list[str], list[dict]]:
+    """``(local env or None, policy names, rows)`` of every (patient, policy) of
+    ``source``: in this process, or as Ray tasks with ``args.ray``."""
+    build = partial(build_eval, source, args.perception, env_kwargs, protocols, policy_path,
+                    fan_reference)
+    if args.ray:
+        names = [*protocols, *(["ppo"] if policy_path else []),
+                 *(["linear_fan"] if fan_reference else [])]
+        return None, names, evaluate_on_ray(build, source.keys(), names, args.seed, start)
+    env, policies = build(stages=stages)
+    return env, list(policies), evaluate(env, policies, source.keys(), args.seed, start)
+
+
 def stages_of(env) -> dict[str, Any]:
     """The networks of ``env``, for :func:`make_env` to reuse instead of loading again."""
     return {"segmenter": env.segmenter, "level_classifier": env.level_classifier,
@@ -279,6 +313,10 @@ def _parser() -> argparse.ArgumentParser:
                         default=True, help="also run Linear with a cranial fan first "
                         "(agents.scripted.FanFirst), a reference beside the paper's protocols")
     parser.add_argument("--seed", type=int, default=0, help="reset seed of every episode")
+    parser.add_argument("--ray", default=None, metavar="ADDRESS",
+                        help="run every (patient, policy) episode as a Ray task on the "
+                        "cluster at ADDRESS ('auto', 'local' or HOST:PORT; "
+                        "agents.ray_cluster); Table II stays in this process")
     parser.add_argument("--out", type=Path, default=Path("results/agents"))
     return parser
 
@@ -310,8 +348,9 @@ def _extra_tables(args, protocols, env, env_kwargs: dict, report: dict) -> None:
     """Table I (the protocols on the gel phantom) and Table II (population against
     refined network), as ``args`` asks; their paths go into ``report``."""
     if args.phantom and protocols:
-        ph = make_env(GelPhantom(), args.perception, env_kwargs, **stages_of(env))
-        ph_rows = evaluate(ph, {p: p for p in protocols}, ph.source.keys(), args.seed)
+        stages = stages_of(env) if env is not None else None
+        _, _, ph_rows = run_rows(args, GelPhantom(), protocols, env_kwargs, "linear", None,
+                                 False, stages)
         write_text_atomic(args.out / "table_i.md", metric_table(
             ph_rows, protocols, "Table I: the three protocols on the gel phantom") + "\n"
             + scan_table(ph_rows, protocols))
@@ -319,7 +358,7 @@ def _extra_tables(args, protocols, env, env_kwargs: dict, report: dict) -> None:
         report["table_i"] = str(args.out / "table_i.md")
     if args.refine_patients:
         text, t2_rows = table_ii(args.refine_patients, args.perception, args.seed, env_kwargs,
-                                 stages=stages_of(env))
+                                 stages=stages_of(env) if env is not None else None)
         write_text_atomic(args.out / "table_ii.md", text)
         write_csv(t2_rows, args.out / "table_ii.csv")
         report["table_ii"] = str(args.out / "table_ii.md")
@@ -337,22 +376,21 @@ def main(argv: list[str] | None = None) -> dict:
                      f"{args.patients} and {args.refine_patients}")
     torch.set_num_threads(1)
     t_start = time.perf_counter()
-    policies: dict[str, Any] = {p: p for p in protocols}
     meta: dict[str, Any] = {}
-    if str(args.policy).lower() != "none":
+    policy_path = None if str(args.policy).lower() == "none" else str(args.policy)
+    if policy_path is not None:
         try:
-            model, meta = load_policy(args.policy)
+            meta = load_policy(policy_path)[1]
         except FileNotFoundError as exc:
             parser.error(str(exc))
-        policies["ppo"] = model
     env_kwargs = meta.get("env_kwargs", {})
     start = meta.get("start_protocol", "linear")
+    if args.ray:
+        connect(args.ray)
     source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)])
-    env = make_env(source, args.perception, env_kwargs)
-    if args.fan_reference:
-        policies["linear_fan"] = FanFirst(env)
-    rows = evaluate(env, policies, source.keys(), args.seed, start)
-    names = list(policies)
+    env, names, rows = run_rows(args, source, protocols, env_kwargs, start, policy_path,
+                                args.fan_reference)
+    policies = dict.fromkeys(names)
     best = best_protocol(rows, protocols) if protocols else None
     report: dict[str, Any] = {"patients": source.keys(), "perception": args.perception,
                               "policy": _display_path(args.policy) if "ppo" in policies else None,

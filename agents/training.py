@@ -45,6 +45,8 @@ import envs  # noqa: F401  (registers RoboUS/LumbarSweep-v1)
 from agents import evaluate as ev
 from agents.evaluate import POLICY_FILE, TRAIN_SEEDS, VAL_SEED0, make_env
 from agents.features import SweepFeatures
+from agents.ray_cluster import connect
+from agents.ray_vec_env import RayVecEnv
 from agents.rollout import finite_stats, run_episode
 from agents.segments import MenuPolicy, SegmentActions
 from agents.vec_env import SB3VecEnv
@@ -78,13 +80,17 @@ def _worker_envs(thunks: list) -> list:
 
 
 def _vec_env(cfg, fns: list):
-    """The training envs: ``cfg.vec="batched"``, a :class:`envs.sweep.vector.ProcessVectorEnv`
+    """The training envs: with ``cfg.ray``, :class:`agents.ray_vec_env.RayVecEnv` over
+    ``cfg.workers`` Ray actors; ``cfg.vec="batched"``, a :class:`envs.sweep.vector.ProcessVectorEnv`
     of ``cfg.workers`` processes, each batching the network calls of its envs (through
     :class:`agents.vec_env.SB3VecEnv`); ``"subproc"``, SB3's ``SubprocVecEnv`` (one process
     per env; ``DummyVecEnv`` for one env)."""
+    workers = min(cfg.workers, len(fns))
+    shares = np.array_split(np.arange(len(fns)), workers)
+    if cfg.ray:
+        connect(cfg.ray)
+        return RayVecEnv([[fns[i] for i in idx] for idx in shares])
     if cfg.vec == "batched":
-        workers = min(cfg.workers, len(fns))
-        shares = np.array_split(np.arange(len(fns)), workers)
         return SB3VecEnv(ProcessVectorEnv([partial(_worker_envs, [fns[i] for i in idx])
                                            for idx in shares]))
     return (SubprocVecEnv(fns, start_method="forkserver") if len(fns) > 1
