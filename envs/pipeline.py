@@ -25,6 +25,7 @@ import torch
 from completion.completer import Completer
 from completion.metrics import Normalization
 from completion.partial import resample
+from completion.uncertainty import ErrorModel
 from envs.core.checks import check_device, check_int, check_non_negative, check_range
 from envs.core.labels import LUMBAR
 from envs.core.timing import StageTimes
@@ -114,6 +115,10 @@ class LevelEstimate:
         spread_m: (n_out,) per-point spread of sampled completions (m; 0 without draws).
         normalization: the paper's normalisation of ``partial_m`` (metrics units).
         surface_version: the surface (count of extractions) it was completed from.
+        error_mm: expected RMS Chamfer error of the completion (mm) from the pipeline's
+            :class:`completion.uncertainty.ErrorModel` (NaN without one).
+        point_error_m: (n_out,) expected distance of each completed point to the true
+            surface (m; NaN without an error model).
     """
 
     name: str
@@ -123,11 +128,24 @@ class LevelEstimate:
     spread_m: np.ndarray
     normalization: Normalization
     surface_version: int
+    error_mm: float = float("nan")
+    point_error_m: np.ndarray | None = None
+
+    @property
+    def spread_mm(self) -> float:
+        """Mean posterior spread over the completed points, millimetres."""
+        return float(self.spread_m.mean() * 1e3)
 
     @property
     def uncertainty_mm(self) -> float:
-        """Mean spread over the completed points, millimetres."""
-        return float(self.spread_m.mean() * 1e3)
+        """The uncertainty reported for the level (mm): the calibrated expected error
+        :attr:`error_mm`, or the raw :attr:`spread_mm` without an error model."""
+        return float(self.error_mm) if np.isfinite(self.error_mm) else self.spread_mm
+
+    @property
+    def point_uncertainty_m(self) -> np.ndarray:
+        """(n_out,) per-point uncertainty (m): :attr:`point_error_m`, else the spread."""
+        return self.spread_m if self.point_error_m is None else self.point_error_m
 
 
 @dataclass(frozen=True)
@@ -162,6 +180,8 @@ class ScanPipeline:
         level_classifier: ``predict(points) -> labels`` (1..5, 0 other); None: the
             ``oracle``'s true levels.
         completer: a :class:`completion.completer.Completer`; None: no completion.
+        error_model: a :class:`completion.uncertainty.ErrorModel` (the calibrated
+            expected error of each completion); None: the raw spread only.
         oracle: the true levels (needed without a level classifier).
         levels: the level names that may be completed (e.g. those the patient has).
     """
@@ -169,7 +189,8 @@ class ScanPipeline:
     def __init__(self, phantom, config: PipelineConfig | None = None, *,
                  probe: CurvilinearProbe | None = None, segmenter=None, level_classifier=None,
                  completer: Completer | None = None, oracle: LevelOracle | None = None,
-                 levels: tuple[str, ...] = LUMBAR) -> None:
+                 levels: tuple[str, ...] = LUMBAR, error_model: ErrorModel | None = None
+                 ) -> None:
         self.config = config = PipelineConfig() if config is None else config
         if not isinstance(config, PipelineConfig):
             raise ValueError(f"config must be a PipelineConfig, got {type(config).__name__}")
@@ -181,6 +202,10 @@ class ScanPipeline:
         self.phantom, self.probe = phantom, CurvilinearProbe() if probe is None else probe
         self.segmenter, self.level_classifier = segmenter, level_classifier
         self.completer, self.oracle, self.levels = completer, oracle, tuple(levels)
+        if error_model is not None and not isinstance(error_model, ErrorModel):
+            raise ValueError(f"error_model must be a completion.uncertainty.ErrorModel, got "
+                             f"{type(error_model).__name__}")
+        self.error_model = error_model
         self.timings = StageTimes(STAGES)
         self.reset()
 
@@ -308,9 +333,17 @@ class ScanPipeline:
             if spread is None:  # no draws: keep the previous spread where it fits
                 spread = (prev.spread_m if prev is not None and len(prev.spread_m) == len(out)
                           else np.zeros(len(out)))
-            levels[name] = LevelEstimate(name, partial, int(est.crops[name].n_level), out,
-                                         np.asarray(spread, dtype=np.float64),
-                                         Normalization.from_partial(partial), est.surface_version)
+            spread = np.asarray(spread, dtype=np.float64)
+            n_level = int(est.crops[name].n_level)
+            error_mm, point_error_m = float("nan"), None
+            if self.error_model is not None:
+                with self.timings.timed("uncertainty"):
+                    error_mm, point_mm = self.error_model.predict(partial, out, spread,
+                                                                  n_level, name)
+                point_error_m = point_mm * 1e-3
+            levels[name] = LevelEstimate(name, partial, n_level, out, spread,
+                                         Normalization.from_partial(partial),
+                                         est.surface_version, error_mm, point_error_m)
         self.estimate = replace(est, levels=levels, changed=tuple(names))
         return self.estimate
 
@@ -351,9 +384,10 @@ def check_stages(completer=None, **predictors) -> None:
 
 
 def completed_points(estimate: ScanEstimate) -> tuple[np.ndarray, np.ndarray]:
-    """All levels' completed points ((P, 3) world m) and their spreads ((P,) m)."""
+    """All levels' completed points ((P, 3) world m) and their uncertainty ((P,) m:
+    :attr:`LevelEstimate.point_uncertainty_m`)."""
     done = list(estimate.levels.values())
     if not done:
         return np.zeros((0, 3)), np.zeros(0)
     return (np.concatenate([lv.completion_m for lv in done]),
-            np.concatenate([lv.spread_m for lv in done]))
+            np.concatenate([lv.point_uncertainty_m for lv in done]))

@@ -19,7 +19,6 @@ import numpy as np
 import pytest
 import torch
 from gymnasium.utils.env_checker import check_env as gym_check_env
-from gymnasium.wrappers import RecordVideo
 from stable_baselines3 import PPO
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
@@ -422,7 +421,7 @@ def test_scan_maps_cells_and_encoding():
     assert np.count_nonzero(maps.maps[1]) == 2
     maps.set_completion(np.array([[0.0, 0.0, 0.15]]), np.array([0.01]))
     assert maps.maps[3, r[0], c[0]] == 255 and maps.maps[2, r[0], c[0]] > 0
-    with pytest.raises(ValueError, match="spread_m"):
+    with pytest.raises(ValueError, match="uncertainty_m"):
         maps.set_completion(np.zeros((2, 3)), np.zeros(3))
     with pytest.raises(ValueError, match="region_m"):
         ScanMaps(np.array([[0.0, 0.0], [0.0, 1.0]]), (40, 20), 0.2)
@@ -532,7 +531,7 @@ def test_fan_needs_path_left(make_env):
 
 # ---------------------------------------------------------------------- documentation
 #: The env's arguments that are objects, not settings (not fields of SweepConfig).
-NON_SETTINGS = ("patients", "probe", "segmenter", "level_classifier", "completer",
+NON_SETTINGS = ("patients", "probe", "segmenter", "level_classifier", "completer", "error_model",
                 "render_mode", "config")
 _NUMBER = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 

@@ -4,6 +4,7 @@ when those are missing)."""
 from __future__ import annotations
 
 from completion.model import ShapeCompleter
+from completion.uncertainty import ErrorModel
 from envs.core.io import WeightsError
 from envs.pipeline import check_stages
 from perception.levels import LevelClassifier
@@ -35,3 +36,16 @@ def load_components(perception: str, device: str, segmenter=None, level_classifi
                                      lambda: LevelClassifier.pretrained(device=device))
     check_stages(segmenter=segmenter, level_classifier=level_classifier, completer=completer)
     return segmenter, level_classifier, completer
+
+
+def load_error_model(error_model=None) -> ErrorModel | None:
+    """The given :class:`completion.uncertainty.ErrorModel`; None: the shipped fit;
+    False: none (the pipeline reports the network's raw spread)."""
+    if error_model is False:
+        return None
+    if error_model is None:
+        return _load("completion error model", "error_model", ErrorModel.pretrained)
+    if not isinstance(error_model, ErrorModel):
+        raise ValueError(f"error_model must be a completion.uncertainty.ErrorModel, got "
+                         f"{type(error_model).__name__}")
+    return error_model

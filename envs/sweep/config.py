@@ -66,7 +66,7 @@ class SweepConfig:
     tilt_min_budget_m: float = 0.012
     settle_glide_m: float = 2e-3
     depth_scale_m: float = 0.12
-    spread_scale_mm: float = 5.0
+    uncertainty_scale_mm: float = 10.0
 
     def __post_init__(self) -> None:
         for name, choices in (("perception", PERCEPTION_MODES), ("protocol", PROTOCOLS),
@@ -81,7 +81,7 @@ class SweepConfig:
                              ("min_move_m", 0.0, 0.01), ("min_tilt_rad", 0.0, 0.2),
                              ("tilt_depth_m", 0.0, 0.2), ("tilt_min_budget_m", 0.0, 0.1),
                              ("settle_glide_m", 0.0, 0.02), ("depth_scale_m", 0.0, 1.0),
-                             ("spread_scale_mm", 0.0, 100.0)):
+                             ("uncertainty_scale_mm", 0.0, 100.0)):
             check_range(name, getattr(self, name), lo, hi)
         check_range("stop_threshold", self.stop_threshold, -1.0, 1.0)
         if self.protocol_budget is not None:

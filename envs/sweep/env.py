@@ -21,7 +21,7 @@ from envs.pipeline import STAGES as PIPELINE_STAGES
 from envs.pipeline import ScanEstimate, ScanPipeline, completed_points
 from envs.sweep import observation
 from envs.sweep.actions import check_action, trajectory_to_actions
-from envs.sweep.components import load_components
+from envs.sweep.components import load_components, load_error_model
 from envs.sweep.config import SweepConfig
 from envs.sweep.limits import outer_step_limit
 from envs.sweep.maps import CHANNELS, ScanMaps
@@ -55,7 +55,9 @@ class LumbarSweepEnv(gym.Env):
     compounded into a 3D bone volume, turned into surface points, split into
     vertebra levels (PointNet, or the nearest true bone in oracle mode), and each
     level whose partial cloud changed is completed again by the shape-completion
-    network, with its uncertainty from sampled completions. The agent is rewarded for
+    network, with its expected error (the calibrated uncertainty of
+    :mod:`completion.uncertainty`, from how much of the level was seen and how far each
+    completed point lies from observed bone). The agent is rewarded for
     how much the completed shapes of L1-L5 improve per metre of probe path.
 
     ## Action Space
@@ -103,7 +105,7 @@ class LumbarSweepEnv(gym.Env):
       | 0       | coverage of the back  | 255 where an image plane passed                |
       | 1       | observed bone surface | depth below the start contact, 1..255 over 12 cm; 0 none |
       | 2       | completed shape       | same encoding                                  |
-      | 3       | completion uncertainty| spread of sampled completions, 1..255 over 5 mm |
+      | 3       | completion uncertainty| expected error of the completed points, 1..255 over 10 mm |
 
     - ``"vector"``: ``Box(-1, 1, (22,), float32)`` (fields in
       :data:`envs.sweep.observation.VECTOR_FIELDS`):
@@ -117,7 +119,7 @@ class LumbarSweepEnv(gym.Env):
       | 6     | steps used                                   | / ``max_steps``              |
       | 7-10  | operator's start and end points (x, y)       | region mapped to [-1, 1]     |
       | 11-15 | observed points per level L1..L5             | / ``n_surface_points``       |
-      | 16-20 | mean completion spread per level L1..L5      | / 5 mm, 1 for unseen levels  |
+      | 16-20 | expected completion error per level L1..L5   | / 10 mm, 1 for unseen levels |
       | 21    | largest measured force on the last segment   | / ``force_limit_n``          |
 
     Ground truth never enters the observation: forces, poses and path are what the
@@ -161,8 +163,9 @@ class LumbarSweepEnv(gym.Env):
     text is a 0-d fixed-width numpy string array (``str(info["end_reason"])``, ``""``
     while the episode runs; compare with ``==``).
     ``levels`` (per level: ``cd``, ``emd``, ``f1`` in the paper's units, ``cd_mm``,
-    ``emd_mm``, ``f1_mm``, ``quality``, ``n_points``, ``uncertainty_mm``, ``seen``;
-    metrics NaN while unseen; ``emd`` and ``emd_mm``, an exact matching and the
+    ``emd_mm``, ``f1_mm``, ``quality``, ``n_points``, ``uncertainty_mm`` (the calibrated
+    expected RMS Chamfer error of the completion, :mod:`completion.uncertainty`),
+    ``spread_mm`` (the network's raw posterior spread), ``seen``; metrics NaN while unseen; ``emd`` and ``emd_mm``, an exact matching and the
     costliest figure, NaN until the episode has ended), ``quality``, ``reward_quality``,
     ``reward_path``, ``path_m``, ``path_left_m``, ``path_budget_m``, ``scan_time_s``
     (simulated time of the motion along the segments, s), ``step_path_m``, ``steps``,
@@ -223,6 +226,7 @@ class LumbarSweepEnv(gym.Env):
     | ``segmenter`` | object | ``BoneSegmenter.pretrained()`` | ``predict(images) -> masks`` |
     | ``level_classifier`` | object | ``LevelClassifier.pretrained()`` | ``predict(points)`` |
     | ``completer`` | Completer | ``ShapeCompleter.pretrained()`` | :mod:`completion.completer` |
+    | ``error_model`` | ErrorModel | ``ErrorModel.pretrained()`` | calibrated uncertainty (:mod:`completion.uncertainty`); False: the raw spread |
     | ``config`` | SweepConfig | None | all settings at once (instead of keywords) |
     | ``device`` | str | "cpu" | torch device of simulator and networks |
     | ``render_mode`` | str | None | "rgb_array" or "rgb_array_list", see Rendering |
@@ -236,7 +240,7 @@ class LumbarSweepEnv(gym.Env):
     | ``tilt_min_budget_m`` | float | 0.012 | path a fan needs left, else skipped (m) |
     | ``settle_glide_m`` | float | 0.002 | glide that makes contact on reset (m) |
     | ``depth_scale_m`` | float | 0.12 | depth at the top of the depth maps (m) |
-    | ``spread_scale_mm`` | float | 5.0 | spread at the top of the uncertainty map and vector (mm) |
+    | ``uncertainty_scale_mm`` | float | 10.0 | expected error at the top of the uncertainty map and vector (mm) |
 
     ## Rendering
     A frame (:func:`envs.sweep.render.render_frame`) shows the latest B-mode with the
@@ -277,7 +281,7 @@ class LumbarSweepEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array", "rgb_array_list"], "render_fps": 8}
 
     def __init__(self, patients="synthetic", *, probe: CurvilinearProbe | None = None,
-                 segmenter=None, level_classifier=None, completer=None,
+                 segmenter=None, level_classifier=None, completer=None, error_model=None,
                  render_mode: str | None = None, config: SweepConfig | None = None,
                  **settings: Any) -> None:
         self.config = _make_config(config, settings)
@@ -294,6 +298,7 @@ class LumbarSweepEnv(gym.Env):
         self._shipped = tuple(c is None for c in (segmenter, level_classifier, completer))
         self.segmenter, self.level_classifier, self.completer = load_components(
             self.config.perception, self.config.device, segmenter, level_classifier, completer)
+        self.error_model = load_error_model(error_model)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(5,), dtype=np.float32)
         self.observation_space = spaces.Dict({
             "maps": spaces.Box(0, 255, shape=(len(CHANNELS), *self.config.map_shape),
@@ -367,14 +372,14 @@ class LumbarSweepEnv(gym.Env):
         self.z_ref_m = float(sweep.T_world_probe[-1, 2, 3])
         cfg = self.config
         self.maps = ScanMaps(self.patient.region_m, cfg.map_shape, self.z_ref_m,
-                             cfg.depth_scale_m, cfg.spread_scale_mm * 1e-3)
+                             cfg.depth_scale_m, cfg.uncertainty_scale_mm * 1e-3)
         learned = cfg.perception == "learned"  # oracle: the true masks and levels
         self.pipeline = ScanPipeline(
             self.patient.phantom, cfg.pipeline(), probe=self.probe,
             segmenter=self.segmenter if learned else None,
             level_classifier=self.level_classifier if learned else None,
             completer=self.completer, oracle=self.patient.levels,
-            levels=tuple(self.patient.truth_m))
+            levels=tuple(self.patient.truth_m), error_model=self.error_model)
         self.scores: dict[str, dict[str, float | None]] = {}
         self.quality, self.path_m, self.steps, self.scan_time_s = 0.0, 0.0, 0, 0.0
         self.last_force = (sweep.force_mean_n, sweep.force_max_n, sweep.force_min_n)

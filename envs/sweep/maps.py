@@ -11,13 +11,15 @@ channel   name                value (uint8)
 0         coverage            255 where an acquired image plane passed over the cell
 1         surface_depth       observed bone surface (topmost point of the cell)
 2         completion_depth    completed shape of every level (topmost point)
-3         uncertainty         spread of the sampled completions (largest in the cell)
+3         uncertainty         expected error of the completed points (largest in the cell)
 ========  ==================  =======================================================
 
 Depths are encoded as ``1 + 254 * clip((z_ref - z) / depth_scale_m, 0, 1)`` with
 ``z_ref`` the probe face height at the start of the episode, so 0 means "nothing
 here" and larger values lie deeper; uncertainty as
-``1 + 254 * clip(spread / uncertainty_scale_m, 0, 1)``.
+``1 + 254 * clip(error / uncertainty_scale_m, 0, 1)`` with ``error`` the calibrated
+expected distance of a completed point to the true surface
+(:class:`completion.uncertainty.ErrorModel`).
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ class ScanMaps:
         shape: (H, W) cells (rows along -y, columns along +x).
         z_ref_m: reference height (m, world z) the depths are measured down from.
         depth_scale_m: depth (m) mapped to the top of the uint8 range.
-        uncertainty_scale_m: spread (m) mapped to the top of the range.
+        uncertainty_scale_m: expected error (m) mapped to the top of the range.
     """
 
     def __init__(self, region_m: np.ndarray, shape: tuple[int, int], z_ref_m: float,
@@ -105,13 +107,14 @@ class ScanMaps:
         """Redraw the observed-surface map from all (N, 3) observed world points."""
         self.maps[1] = self._depth_map(points_m)
 
-    def set_completion(self, points_m: np.ndarray, spread_m: np.ndarray) -> None:
+    def set_completion(self, points_m: np.ndarray, uncertainty_m: np.ndarray) -> None:
         """Redraw the completion maps from (M, 3) completed world points and their
-        (M,) spread (m)."""
+        (M,) uncertainty (m: the expected error of each point)."""
         pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
-        spread = np.asarray(spread_m, dtype=np.float64).reshape(-1)
+        spread = np.asarray(uncertainty_m, dtype=np.float64).reshape(-1)
         if spread.shape[0] != pts.shape[0]:
-            raise ValueError(f"spread_m has {spread.shape[0]} values for {len(pts)} points")
+            raise ValueError(f"uncertainty_m has {spread.shape[0]} values for {len(pts)} "
+                             f"points")
         self.maps[2] = self._depth_map(pts)
         worst = self._splat_max(pts[:, :2], spread)
         self.maps[3] = self._encode(np.where(np.isfinite(worst), worst, np.nan),

@@ -59,8 +59,8 @@ def vector(env) -> np.ndarray:
     lim = cfg.force_limit_n
     counts = [est.levels[lv].n_points / cfg.n_surface_points if lv in est.levels else 0.0
               for lv in LUMBAR]
-    spread = [est.levels[lv].uncertainty_mm / cfg.spread_scale_mm if lv in est.levels else 1.0
-              for lv in LUMBAR]
+    spread = [est.levels[lv].uncertainty_mm / cfg.uncertainty_scale_mm if lv in est.levels
+              else 1.0 for lv in LUMBAR]
     f_mean, f_max, _ = (0.0 if not np.isfinite(v) else v for v in env.last_force)
     region = env.patient.region_m
     vec = np.array([*normalized_xy(env.xy, region),
@@ -75,17 +75,20 @@ def vector(env) -> np.ndarray:
 
 def level_info(env) -> dict[str, dict]:
     """Per level: ``seen`` (bool), ``quality`` (float), ``n_points`` (int),
-    ``uncertainty_mm`` and the metrics of :data:`LEVEL_METRICS` (float, NaN while unseen;
+    ``uncertainty_mm`` (the calibrated expected RMS error), ``spread_mm`` (the network's
+    raw posterior spread) and the metrics of :data:`LEVEL_METRICS` (float, NaN while unseen;
     ``emd`` and ``emd_mm`` NaN until the episode has ended)."""
     cfg, out = env.config, {}
     for lv in LUMBAR:
         est, m = env.estimate.levels.get(lv), env.scores.get(lv)
         row = {"seen": False, "quality": 0.0, "n_points": 0, "uncertainty_mm": NAN,
+               "spread_mm": NAN,
                **dict.fromkeys(LEVEL_METRICS, NAN)}
         if est is not None and m is not None:
             row.update(seen=True, n_points=int(est.n_points),
                        quality=level_quality(m, cfg.reward_metric, cfg.cd_scale_mm),
                        uncertainty_mm=float(est.uncertainty_mm),
+                       spread_mm=float(est.spread_mm),
                        **{k: NAN if m.get(k) is None else float(m[k]) for k in LEVEL_METRICS})
         out[lv] = row
     return out
