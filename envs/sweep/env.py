@@ -105,7 +105,7 @@ class LumbarSweepEnv(gym.Env):
       | 0       | coverage of the back  | 255 where an image plane passed                |
       | 1       | observed bone surface | depth below the start contact, 1..255 over 12 cm; 0 none |
       | 2       | completed shape       | same encoding                                  |
-      | 3       | completion uncertainty| expected error of the completed points, 1..255 over 10 mm |
+      | 3       | completion uncertainty| expected point error, 1..255 over 10 mm        |
 
     - ``"vector"``: ``Box(-1, 1, (22,), float32)`` (fields in
       :data:`envs.sweep.observation.VECTOR_FIELDS`):
@@ -165,7 +165,8 @@ class LumbarSweepEnv(gym.Env):
     ``levels`` (per level: ``cd``, ``emd``, ``f1`` in the paper's units, ``cd_mm``,
     ``emd_mm``, ``f1_mm``, ``quality``, ``n_points``, ``uncertainty_mm`` (the calibrated
     expected RMS Chamfer error of the completion, :mod:`completion.uncertainty`),
-    ``spread_mm`` (the network's raw posterior spread), ``seen``; metrics NaN while unseen; ``emd`` and ``emd_mm``, an exact matching and the
+    ``spread_mm`` (the network's raw posterior spread), ``seen``; metrics NaN while unseen;
+    ``emd`` and ``emd_mm``, an exact matching and the
     costliest figure, NaN until the episode has ended), ``quality``, ``reward_quality``,
     ``reward_path``, ``path_m``, ``path_left_m``, ``path_budget_m``, ``scan_time_s``
     (simulated time of the motion along the segments, s), ``step_path_m``, ``steps``,
@@ -226,7 +227,7 @@ class LumbarSweepEnv(gym.Env):
     | ``segmenter`` | object | ``BoneSegmenter.pretrained()`` | ``predict(images) -> masks`` |
     | ``level_classifier`` | object | ``LevelClassifier.pretrained()`` | ``predict(points)`` |
     | ``completer`` | Completer | ``ShapeCompleter.pretrained()`` | :mod:`completion.completer` |
-    | ``error_model`` | ErrorModel | ``ErrorModel.pretrained()`` | calibrated uncertainty (:mod:`completion.uncertainty`); False: the raw spread |
+    | ``error_model`` | ErrorModel | ``ErrorModel.pretrained()`` | False: the raw spread |
     | ``config`` | SweepConfig | None | all settings at once (instead of keywords) |
     | ``device`` | str | "cpu" | torch device of simulator and networks |
     | ``render_mode`` | str | None | "rgb_array" or "rgb_array_list", see Rendering |
@@ -240,7 +241,7 @@ class LumbarSweepEnv(gym.Env):
     | ``tilt_min_budget_m`` | float | 0.012 | path a fan needs left, else skipped (m) |
     | ``settle_glide_m`` | float | 0.002 | glide that makes contact on reset (m) |
     | ``depth_scale_m`` | float | 0.12 | depth at the top of the depth maps (m) |
-    | ``uncertainty_scale_mm`` | float | 10.0 | expected error at the top of the uncertainty map and vector (mm) |
+    | ``uncertainty_scale_mm`` | float | 10.0 | top of the uncertainty map and vector (mm) |
 
     ## Rendering
     A frame (:func:`envs.sweep.render.render_frame`) shows the latest B-mode with the
