@@ -1,7 +1,6 @@
 """Ray scale-out on a local 2-CPU cluster started inside the tests: evaluation episodes as
 tasks (rows equal to the local run's, failures reported), PPO rollouts from env actors
-(a killed actor is replaced and training keeps its step count; ``--resume`` is the
-local one, tested in test_agents)."""
+(a killed actor is replaced, training keeps its step count and resumes on the cluster)."""
 
 from __future__ import annotations
 
@@ -62,7 +61,8 @@ def test_failed_episodes_are_retried_then_reported_by_patient_and_policy(cluster
 def test_training_on_ray_replaces_a_killed_actor_and_keeps_the_step_count(cluster, tmp_path,
                                                                          monkeypatch):
     """Two env actors; one is killed during a rollout: its episodes end there as
-    truncated, Ray restarts it with fresh envs, and training reaches its step count."""
+    truncated, Ray restarts it with fresh envs, and training reaches its step count; a
+    resume from the checkpoint continues it."""
     step_wait, seen = RayVecEnv.step_wait, {"calls": 0, "after_kill": None}
 
     def killing_step_wait(self):
@@ -76,14 +76,19 @@ def test_training_on_ray_replaces_a_killed_actor_and_keeps_the_step_count(cluste
 
     monkeypatch.setattr(RayVecEnv, "step_wait", killing_step_wait)
     out = tmp_path / "run"
-    assert train_main(["--ray", "auto", "--n-envs", "2", "--workers", "2", "--n-steps", "8",
-                       "--batch-size", "8", "--n-epochs", "1", "--total-timesteps", "32",
-                       "--eval-every", "100000", "--eval-patients", "1", "--eval-perception",
-                       "oracle", "--checkpoint-every", "16", "--no-final-eval",
-                       "--no-progress-bar", "--out", str(out)]) == 0
+    common = ["--ray", "auto", "--n-envs", "2", "--workers", "2", "--n-steps", "8",
+              "--batch-size", "8", "--n-epochs", "1", "--eval-every", "100000",
+              "--eval-patients", "1", "--eval-perception", "oracle", "--checkpoint-every",
+              "16", "--no-final-eval", "--no-progress-bar", "--out", str(out)]
+    assert train_main(["--total-timesteps", "32", *common]) == 0
     obs, rewards, dones, infos = seen["after_kill"]
     assert dones[1] and infos[1]["worker_restarted"] and infos[1]["TimeLimit.truncated"]
     assert set(infos[1]["terminal_observation"]) == {"maps", "vector"}
     assert np.isfinite(rewards).all() and "worker_restarted" not in infos[0]
-    meta = json.loads((out / "checkpoints" / "last.json").read_text())
+    last = out / "checkpoints" / "last.zip"
+    meta = json.loads(last.with_suffix(".json").read_text())
     assert meta["num_timesteps"] == 32  # the step count goes on through the restart
+    # and a resume on the cluster continues from the checkpoint
+    assert train_main(["--total-timesteps", "48", "--resume", str(last), *common]) == 0
+    assert json.loads(last.with_suffix(".json").read_text())["num_timesteps"] == 48
+    assert len(list(out.glob("monitor_*.monitor.csv"))) == 2
