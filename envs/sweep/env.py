@@ -260,7 +260,13 @@ class LumbarSweepEnv(gym.Env):
     (:class:`envs.sweep.menu.LumbarSweepMenuEnv`, ``Discrete(8)``) and their Oracle
     variants ``RoboUS/LumbarSweepOracle-v1`` and ``RoboUS/LumbarSweepMenuOracle-v1``
     (``perception="oracle"``); each has ``max_episode_steps=50`` and a vector entry
-    point (:mod:`envs.sweep.vector`).
+    point (:mod:`envs.sweep.vector`). With stable-baselines3 and nothing else::
+
+        import gymnasium as gym, envs
+        from stable_baselines3 import PPO, SAC
+        PPO("MultiInputPolicy", gym.make("RoboUS/LumbarSweepMenu-v1"), n_steps=256).learn(2000)
+        SAC("MultiInputPolicy", gym.make("RoboUS/LumbarSweep-v1"), buffer_size=10_000).learn(2000)
+        PPO("MultiInputPolicy", gym.make("RoboUS/LumbarSweepOracle-v1"), n_steps=256).learn(2000)
 
     ## Example
     >>> import gymnasium as gym, envs
