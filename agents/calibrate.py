@@ -35,8 +35,8 @@ from scipy.stats import spearmanr
 from completion.uncertainty import (
     ERROR_MODEL_FILE,
     ErrorModel,
+    describe,
     level_features,
-    observed_distance_mm,
     point_features,
 )
 from envs.core.io import (
@@ -87,20 +87,16 @@ def scan_records(seed: int, policy: str) -> dict[str, np.ndarray]:
         _, _, term, trunc, info = env.step(action)
         done, t = term or trunc, t + 1
         for name, lv in env.estimate.levels.items():
-            d_obs = observed_distance_mm(lv.partial_m, lv.completion_m)
-            spread = lv.spread_m * 1e3
+            g = describe(lv.partial_m, lv.completion_m, lv.spread_m)
             stage = 2 if done else (1 if t == 2 else 0)  # 2 final, 1 after step 2, 0 other
-            lv_rows.append([seed, POLICIES.index(policy), t, stage, float(lv.spread_m.mean()
-                            * 1e3), env.scores[name]["cd_mm"],
-                            *level_features(lv.partial_m, lv.completion_m, d_obs, spread,
-                                            lv.n_points, name)])
+            lv_rows.append([seed, POLICIES.index(policy), t, stage, lv.spread_mm,
+                            env.scores[name]["cd_mm"], *level_features(g, lv.n_points, name)])
             if stage:
                 err = env.patient.truth_tree[name].query(lv.completion_m)[0] * 1e3
                 pick = rng.choice(len(err), min(POINTS_PER_LEVEL, len(err)), replace=False)
-                x = point_features(lv.partial_m, lv.completion_m, d_obs, spread,
-                                   lv.n_points)[pick]
-                pt_rows += [[seed, stage, spread[i], err[i], *xi] for i, xi in zip(pick, x,
-                                                                                  strict=True)]
+                x = point_features(g, lv.n_points)[pick]
+                pt_rows += [[seed, stage, g["spread_mm"][i], err[i], *xi]
+                            for i, xi in zip(pick, x, strict=True)]
     return {"levels": np.array(lv_rows, dtype=np.float64),
             "points": np.array(pt_rows, dtype=np.float64)}
 

@@ -40,7 +40,7 @@ from stable_baselines3 import PPO
 
 from agents.ray_cluster import connect
 from agents.ray_eval import evaluate_on_ray
-from agents.rollout import METRICS, finite_stats, run_episode
+from agents.rollout import METRICS, finite_stats, named_episode, run_episode
 from agents.scripted import PROTOCOLS, FanFirst
 from agents.segments import MenuPolicy, env_scale_of
 from completion.refine import finetune_patient
@@ -72,11 +72,8 @@ def _display_path(path: Path) -> str:
         return str(path)
 
 
-def load_policy(path: Path | str):
-    """``(policy, meta)``: the stable-baselines3 PPO at ``path`` and its sidecar JSON
-    (``<path>.json``: env settings, start protocol and action set of its training). A
-    policy trained on the segment menu (``meta["actions"] == "menu"``) comes wrapped in
-    :class:`agents.segments.MenuPolicy`, so that it drives the env's own actions.
+def policy_meta(path: Path | str) -> dict[str, Any]:
+    """The sidecar JSON of the PPO checkpoint at ``path`` ({} without one).
 
     Raises:
         FileNotFoundError: naming the file and the command that makes it.
@@ -87,7 +84,19 @@ def load_policy(path: Path | str):
                                 f"(it writes runs/ppo/best.zip; `--ship` copies it to "
                                 f"{POLICY_FILE})")
     meta_path = path.with_suffix(".json")
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+    return json.loads(meta_path.read_text()) if meta_path.is_file() else {}
+
+
+def load_policy(path: Path | str):
+    """``(policy, meta)``: the stable-baselines3 PPO at ``path`` and its sidecar JSON
+    (``<path>.json``: env settings, start protocol and action set of its training). A
+    policy trained on the segment menu (``meta["actions"] == "menu"``) comes wrapped in
+    :class:`agents.segments.MenuPolicy`, so that it drives the env's own actions.
+
+    Raises:
+        FileNotFoundError: naming the file and the command that makes it.
+    """
+    meta = policy_meta(path)
     model = PPO.load(path, device="cpu")
     if meta.get("actions") == "menu":
         return MenuPolicy(model, *env_scale_of(meta.get("env_kwargs", {}))), meta
@@ -110,10 +119,8 @@ def evaluate(env, policies: dict[str, Any], patients: list[str], seed: int = 0,
     rows = []
     for i, key in enumerate(patients):
         for name, pol in policies.items():
-            t0 = time.perf_counter()
-            row = run_episode(env, pol, patient=key, seed=seed, start_protocol=start_protocol)
-            row["policy"] = name
-            row["wall_s"] = time.perf_counter() - t0
+            row = named_episode(env, pol, name, patient=key, seed=seed,
+                                start_protocol=start_protocol)
             rows.append(row)
             if progress:
                 print(f"[{i + 1}/{len(patients)}] {key} {NAMES.get(name, name):8s} "
@@ -239,12 +246,16 @@ def build_eval(source, perception: str, env_kwargs: dict, protocols: tuple[str, 
     (:class:`agents.scripted.FanFirst`, with ``fan_reference``). A Ray worker calls it
     once per evaluation (:mod:`agents.ray_eval`)."""
     env = make_env(source, perception, env_kwargs, **(stages or {}))
-    policies: dict[str, Any] = {p: p for p in protocols}
-    if policy_path is not None:
-        policies["ppo"] = load_policy(policy_path)[0]
-    if fan_reference:
-        policies["linear_fan"] = FanFirst(env)
-    return env, policies
+    makers = {"ppo": lambda: load_policy(policy_path)[0], "linear_fan": lambda: FanFirst(env)}
+    return env, {n: makers[n]() if n in makers else n
+                 for n in policy_names(protocols, policy_path, fan_reference)}
+
+
+def policy_names(protocols: tuple[str, ...], policy_path: str | None,
+                 fan_reference: bool) -> list[str]:
+    """The names of :func:`build_eval`'s policies, in table order."""
+    return [*protocols, *(["ppo"] if policy_path is not None else []),
+            *(["linear_fan"] if fan_reference else [])]
 
 
 def run_rows(args, source, protocols: tuple[str, ...], env_kwargs: dict, start: str,
@@ -255,8 +266,7 @@ def run_rows(args, source, protocols: tuple[str, ...], env_kwargs: dict, start: 
     build = partial(build_eval, source, args.perception, env_kwargs, protocols, policy_path,
                     fan_reference)
     if args.ray:
-        names = [*protocols, *(["ppo"] if policy_path else []),
-                 *(["linear_fan"] if fan_reference else [])]
+        names = policy_names(protocols, policy_path, fan_reference)
         return None, names, evaluate_on_ray(build, source.keys(), names, args.seed, start)
     env, policies = build(stages=stages)
     return env, list(policies), evaluate(env, policies, source.keys(), args.seed, start)
@@ -380,7 +390,7 @@ def main(argv: list[str] | None = None) -> dict:
     policy_path = None if str(args.policy).lower() == "none" else str(args.policy)
     if policy_path is not None:
         try:
-            meta = load_policy(policy_path)[1]
+            meta = policy_meta(policy_path)
         except FileNotFoundError as exc:
             parser.error(str(exc))
     env_kwargs = meta.get("env_kwargs", {})

@@ -14,7 +14,6 @@ run's bit for bit (``tests/test_ray.py``).
 from __future__ import annotations
 
 import hashlib
-import time
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -22,7 +21,7 @@ import cloudpickle
 import torch
 
 from agents.ray_cluster import require_ray
-from agents.rollout import run_episode
+from agents.rollout import named_episode
 
 #: ``build()`` results of this worker process, by the build's hash (one evaluation).
 _BUILT: dict[str, tuple[Any, dict[str, Any]]] = {}
@@ -47,12 +46,8 @@ def _episode(key: str, build: Callable, patient: str, name: str, seed: int,
         _BUILT.clear()  # a worker serves one evaluation at a time
         _BUILT[key] = build()
     env, policies = _BUILT[key]
-    t0 = time.perf_counter()
-    row = run_episode(env, policies[name], patient=patient, seed=seed,
-                      start_protocol=start_protocol)
-    row["policy"] = name
-    row["wall_s"] = time.perf_counter() - t0
-    return row
+    return named_episode(env, policies[name], name, patient=patient, seed=seed,
+                         start_protocol=start_protocol)
 
 
 def evaluate_on_ray(build: Callable[[], tuple[Any, dict[str, Any]]], patients: Sequence[str],

@@ -10,6 +10,7 @@ enters the means).
 
 from __future__ import annotations
 
+import time
 from typing import Any, Protocol
 
 import numpy as np
@@ -87,4 +88,15 @@ def run_episode(env, policy: str | Policy, *, patient: str | None = None, seed: 
         t += 1
     row = summarise(info)
     row.update(policy=policy if scripted else "ppo", seed=int(seed))
+    return row
+
+
+def named_episode(env, policy: str | Policy, name: str, *, patient: str, seed: int,
+                  start_protocol: str) -> dict[str, Any]:
+    """:func:`run_episode` as a row of the evaluation tables: ``policy`` set to ``name``
+    and ``wall_s`` the episode's wall time (s)."""
+    t0 = time.perf_counter()
+    row = run_episode(env, policy, patient=patient, seed=seed, start_protocol=start_protocol)
+    row["policy"] = name
+    row["wall_s"] = time.perf_counter() - t0
     return row

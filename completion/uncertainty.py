@@ -18,7 +18,8 @@ over the training patients: point AUROC 0.725 against 0.711, final-scan level Sp
 scaled so that predicted / actual averages 1 on them; the fitted weights ship in
 ``weights/uncertainty.json`` with their scores in the manifest.
 
-Features (:func:`level_features`, :func:`point_features`), world metres in:
+Features (:func:`level_features`, :func:`point_features` of :func:`describe`), world
+metres in:
 ``d_obs`` the distance (mm) from a completed point to the nearest point of the level's
 partial cloud, ``spread`` the posterior spread (mm), ``n`` the level's own observed
 points.
@@ -55,43 +56,47 @@ def observed_distance_mm(partial_m: np.ndarray, completion_m: np.ndarray) -> np.
     return d * 1e3
 
 
-def _geometry(partial_m: np.ndarray, completion_m: np.ndarray) -> dict[str, np.ndarray]:
-    """Where each completed point lies against the observed cloud (mm, world axes):
-    below its deepest point, above its highest, lateral and cranial of its centre."""
+def describe(partial_m: np.ndarray, completion_m: np.ndarray, spread_m: np.ndarray
+             ) -> dict[str, np.ndarray]:
+    """What the features are made of, per completed point (mm, world axes): ``d_obs``
+    (distance to the nearest partial point), ``spread_mm`` (posterior spread), ``below``
+    the partial's deepest point, ``above`` its highest, ``lateral`` and ``cranial`` of its
+    centre; and the partial's ``extent`` (3,)."""
     p = np.asarray(partial_m, dtype=np.float64)
     c = np.asarray(completion_m, dtype=np.float64)
     centre = np.median(p, axis=0)
-    return {"below": np.maximum(p[:, 2].min() - c[:, 2], 0.0) * 1e3,
+    return {"d_obs": observed_distance_mm(p, c),
+            "spread_mm": np.asarray(spread_m, dtype=np.float64) * 1e3,
+            "below": np.maximum(p[:, 2].min() - c[:, 2], 0.0) * 1e3,
             "above": np.maximum(c[:, 2] - p[:, 2].max(), 0.0) * 1e3,
             "lateral": np.abs(c[:, 0] - centre[0]) * 1e3,
             "cranial": (c[:, 1] - centre[1]) * 1e3,
             "extent": (p.max(axis=0) - p.min(axis=0)) * 1e3}
 
 
-def level_features(partial_m: np.ndarray, completion_m: np.ndarray, d_obs_mm: np.ndarray,
-                   spread_mm: np.ndarray, n_points: int, level: str) -> np.ndarray:
-    """(len(LEVEL_FEATURES),) features of one completed level."""
+def level_features(g: dict[str, np.ndarray], n_points: int, level: str) -> np.ndarray:
+    """(len(LEVEL_FEATURES),) features of one completed level (``g`` from
+    :func:`describe`)."""
     if level not in LUMBAR:
         raise ValueError(f"level must be one of {LUMBAR}, got {level!r}")
-    g = _geometry(partial_m, completion_m)
+    d_obs = g["d_obs"]
     onehot = [float(level == lv) for lv in LUMBAR[1:]]
-    return np.array([1.0, np.log1p(n_points), float(np.mean(np.log1p(d_obs_mm))),
-                     float(np.mean(d_obs_mm > FAR_MM)), float(np.percentile(d_obs_mm, 90)),
-                     float(np.log1p(np.mean(spread_mm))), float(np.mean(g["below"] > 5.0)),
+    return np.array([1.0, np.log1p(n_points), float(np.mean(np.log1p(d_obs))),
+                     float(np.mean(d_obs > FAR_MM)), float(np.percentile(d_obs, 90)),
+                     float(np.log1p(np.mean(g["spread_mm"]))), float(np.mean(g["below"] > 5.0)),
                      *np.log1p(g["extent"]), *onehot])
 
 
-def point_features(partial_m: np.ndarray, completion_m: np.ndarray, d_obs_mm: np.ndarray,
-                   spread_mm: np.ndarray, n_points: int) -> np.ndarray:
-    """(n_out, len(POINT_FEATURES)) features of each completed point."""
-    g = _geometry(partial_m, completion_m)
-    d = np.log1p(np.asarray(d_obs_mm, dtype=np.float64))
+def point_features(g: dict[str, np.ndarray], n_points: int) -> np.ndarray:
+    """(n_out, len(POINT_FEATURES)) features of each completed point (``g`` from
+    :func:`describe`)."""
+    d = np.log1p(g["d_obs"])
     n = len(d)
-    return np.stack([np.ones(n), d, np.log1p(np.asarray(spread_mm, dtype=np.float64)),
+    return np.stack([np.ones(n), d, np.log1p(g["spread_mm"]),
                      np.full(n, np.log1p(n_points)), np.full(n, d.mean()),
                      np.log1p(g["below"]), np.log1p(g["above"]), g["lateral"] / 10.0,
                      g["cranial"] / 10.0, np.abs(g["cranial"]) / 10.0,
-                     (np.asarray(d_obs_mm) > FAR_MM).astype(np.float64)], axis=1)
+                     (g["d_obs"] > FAR_MM).astype(np.float64)], axis=1)
 
 
 def quadratic(x: np.ndarray) -> np.ndarray:
@@ -161,12 +166,9 @@ class ErrorModel:
                 n_points: int, level: str) -> tuple[float, np.ndarray]:
         """(expected RMS error of the level mm, (n_out,) expected error per point mm)
         of one completed level (world metres in)."""
-        d_obs = observed_distance_mm(partial_m, completion_m)
-        spread = np.asarray(spread_m, dtype=np.float64) * 1e3
-        lv = float(self.level_error_mm(level_features(partial_m, completion_m, d_obs, spread,
-                                                      n_points, level)))
-        return lv, self.point_error_mm(point_features(partial_m, completion_m, d_obs, spread,
-                                                      n_points))
+        g = describe(partial_m, completion_m, spread_m)
+        return (float(self.level_error_mm(level_features(g, n_points, level))),
+                self.point_error_mm(point_features(g, n_points)))
 
     # ------------------------------------------------------------------ fit
     @classmethod

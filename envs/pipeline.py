@@ -246,9 +246,7 @@ class ScanPipeline:
             # The true masks need no pixels, so only the last frame gets them
             # (what a viewer shows); pixels never change the masks.
             with self.timings.timed("bmode"):
-                last_image = simulate_bmode(self.phantom, last_pose, self.probe,
-                                            seed=self.config.speckle_seed,
-                                            device=self.config.device).images[0]
+                last_image = self.preview(last_pose)[0][0]
         return Frames(len(T_all), T_all, last_image.copy())
 
     def preview(self, T_world_probe: np.ndarray

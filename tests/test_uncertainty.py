@@ -13,6 +13,7 @@ from completion.uncertainty import (
     LEVEL_FEATURES,
     POINT_FEATURES,
     ErrorModel,
+    describe,
     level_features,
     n_weights,
     observed_distance_mm,
@@ -38,16 +39,16 @@ def test_observed_distance_is_the_brute_force_nearest_distance():
 
 def test_features_have_their_documented_lengths_and_read_the_geometry():
     partial, completion = _clouds()
-    d = observed_distance_mm(partial, completion)
-    lv = level_features(partial, completion, d, np.zeros(len(d)), 150, "L3")
-    pt = point_features(partial, completion, d, np.zeros(len(d)), 150)
+    g = describe(partial, completion, np.zeros(len(completion)))
+    lv = level_features(g, 150, "L3")
+    pt = point_features(g, 150)
     assert lv.shape == (len(LEVEL_FEATURES),) and pt.shape == (200, len(POINT_FEATURES))
     assert lv[LEVEL_FEATURES.index("is_L3")] == 1 and lv[LEVEL_FEATURES.index("is_L2")] == 0
     # the points copied from the partial are observed; the others mostly are not
     i = POINT_FEATURES.index("log_d_obs")
     assert pt[:100, i].max() < 0.2 < np.median(pt[100:, i])
     with pytest.raises(ValueError, match="level"):
-        level_features(partial, completion, d, np.zeros(len(d)), 150, "T12")
+        level_features(g, 150, "T12")
 
 
 def test_fit_recovers_a_law_in_the_quadratic_features_and_scales_to_a_ratio_of_one():

@@ -318,6 +318,7 @@ class LumbarSweepEnv(gym.Env):
         self.patient: Patient | None = None
         self.robot: RobotSim | None = None  # this env's robot over the patient (reset)
         self.pipeline: ScanPipeline | None = None
+        self.outer_step_limit: int | None = None  # an outer TimeLimit's, found at reset
 
     def __getattr__(self, name: str):
         """The settings read as attributes (``env.max_steps`` is ``env.config.max_steps``)."""
@@ -343,7 +344,7 @@ class LumbarSweepEnv(gym.Env):
     def step_limit(self) -> int:
         """The episode's step budget: ``max_steps``, or the smaller ``max_episode_steps``
         of an outer TimeLimit found at reset (:mod:`envs.sweep.limits`)."""
-        outer = self.__dict__.get("outer_step_limit")
+        outer = self.outer_step_limit
         return self.config.max_steps if outer is None else min(self.config.max_steps, outer)
 
     @property
