@@ -40,10 +40,6 @@ narrow for the widest status). At the defaults (S = 256, map 96 x 48) the frame 
 294 x 1056. It depends on the config only (render_size, map_shape, max_steps,
 path_budget_m), never on the episode: :func:`frame_shape` gives it and
 :func:`frame_boxes` where each panel lies.
-
-:func:`bmode_panel` and :func:`scene_panel` called without a view draw the env's
-latest state (``env.last_image``, ``env.last_qpos``; the B-mode black before the first
-frame), as the two-panel ``env.render()`` did.
 """
 
 from __future__ import annotations
@@ -224,20 +220,12 @@ def bmode_overlay(env, image: np.ndarray, T_world_image: np.ndarray) -> np.ndarr
     return rgb
 
 
-def bmode_panel(env, size: int, view: RenderView | None = None) -> np.ndarray:
-    """(size, size, 3) uint8: the frame of ``view`` with the shapes in its plane.
-
-    Without ``view``, the env's last frame, black before the first one (the panel
-    ``env.render()`` drew before :func:`render_frame`); with one, a gray "no frame
-    yet" panel while ``view.image`` is None."""
-    if view is None:
-        image, T = env.last_image, env.last_T_world_image
-        if image is None:
-            image = np.zeros(env.probe.image_shape, np.uint8)
-    else:
-        image, T = view.image, view.T_world_image
-        if image is None:
-            return _placeholder(size, "no frame yet")
+def bmode_panel(env, size: int, view: RenderView) -> np.ndarray:
+    """(size, size, 3) uint8: the frame of ``view`` with the shapes in its plane; a gray
+    "no frame yet" panel while ``view.image`` is None."""
+    image, T = view.image, view.T_world_image
+    if image is None:
+        return _placeholder(size, "no frame yet")
     rgb = (bmode_overlay(env, image, T) if T is not None
            else np.repeat(np.asarray(image, np.uint8)[..., None], 3, axis=2))
     return np.ascontiguousarray(_resize_nearest(rgb, size))
@@ -352,11 +340,10 @@ def _region_outline(env) -> np.ndarray:
     return np.column_stack([xy, np.asarray(z, np.float64) + 2e-3])
 
 
-def scene_panel(env, size: int, view: RenderView | None = None) -> np.ndarray:
-    """(size, size, 3) uint8: the robot at the posture of ``view`` (default: the env's
-    last) over the translucent skin, with the completed vertebrae and the scan region's
-    outline, seen by :func:`scene_camera`."""
-    view = RenderView.from_env(env) if view is None else view
+def scene_panel(env, size: int, view: RenderView) -> np.ndarray:
+    """(size, size, 3) uint8: the robot at the posture of ``view`` over the translucent
+    skin, with the completed vertebrae and the scan region's outline, seen by
+    :func:`scene_camera`."""
     scene = _scene(env, size)
     scene.pose(view.qpos)
     arm = scene.data.xpos[1:].copy()  # every body but the world
