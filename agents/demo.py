@@ -45,7 +45,6 @@ from agents.navigation import (
     target_point,
     transfer_landmarks,
 )
-from agents.record import ScanRecording, verify_rrd
 from agents.render3d import (
     COMPLETION_RGBA,
     PARTIAL_RGBA,
@@ -54,12 +53,14 @@ from agents.render3d import (
     qualitative_figure,
 )
 from agents.replay import ScanRecord, overlay_echo_distances_m, physical_probe_poses, replay
+from agents.rerun_scan import ScanRecording
 from agents.scripted import linear, operator_points
 from completion.model import ShapeCompleter
 from envs.core.io import WeightsError, atomic_path, write_json_atomic, write_text_atomic
 from envs.core.labels import LUMBAR
 from envs.pipeline import PipelineConfig, ScanPipeline
 from envs.render.overlay import Overlay, cloud_to_mesh, echo_distances_m
+from envs.render.rerun_log import verify_rrd
 from envs.render.robot_video import write_video
 from envs.world.anatomy import sample_spine
 from envs.world.patients import GelPhantom, SyntheticPatients

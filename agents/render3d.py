@@ -23,26 +23,13 @@ import mujoco  # noqa: E402
 
 from envs.core.io import save_figure  # noqa: E402
 from envs.core.labels import LUMBAR  # noqa: E402
-from envs.render.scene import Camera, RobotScene  # noqa: E402
+from envs.render.scene import Camera, RobotScene, fan_outline_m  # noqa: E402
 
 PARTIAL_RGBA = (0.90, 0.15, 0.15, 1.0)
 COMPLETION_RGBA = (0.15, 0.35, 0.95, 1.0)
 TRUTH_RGBA = (0.15, 0.80, 0.25, 0.45)  # translucent: the completion shows through
 PLANE_RGBA = (1.0, 0.9, 0.1, 1.0)
 SKIN_ALPHA = 0.15
-
-
-def fan_outline_m(T_world_probe: np.ndarray, probe, n_arc: int = 24) -> np.ndarray:
-    """(K, 3) world metres of the fan's outline (array arc, a side, deep arc, side)."""
-    T = np.asarray(T_world_probe, dtype=np.float64)
-    lines = np.linspace(0, probe.n_lines - 1, n_arc)
-    deep = probe.n_samples - 1
-    loop = np.concatenate([
-        probe.polar_to_probe(lines, np.zeros(n_arc)),
-        probe.polar_to_probe(lines[::-1], np.full(n_arc, deep)),
-    ])
-    loop = np.concatenate([loop, loop[:1]])
-    return loop @ T[:3, :3].T + T[:3, 3]
 
 
 class SceneRenderer:

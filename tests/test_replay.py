@@ -6,16 +6,12 @@ import numpy as np
 import pytest
 import trimesh
 
-from agents.record import ScanRecording, verify_rrd
-from agents.render3d import (
-    COMPLETION_RGBA,
-    TRUTH_RGBA,
-    SceneRenderer,
-    fan_outline_m,
-    qualitative_figure,
-)
+from agents.render3d import COMPLETION_RGBA, TRUTH_RGBA, SceneRenderer, qualitative_figure
 from agents.replay import ScanRecord, overlay_echo_distances_m, replay
+from agents.rerun_scan import ScanRecording
+from envs.render.rerun_log import verify_rrd
 from envs.render.robot_video import write_video
+from envs.render.scene import fan_outline_m
 from envs.world.robot import RobotSim, Trajectory
 from envs.world.ultrasound import CurvilinearProbe
 

@@ -35,6 +35,19 @@ class Camera:
     elevation: float
 
 
+def fan_outline_m(T_world_probe: np.ndarray, probe, n_arc: int = 24) -> np.ndarray:
+    """(K, 3) world metres of the fan's outline (array arc, a side, deep arc, side)."""
+    T = np.asarray(T_world_probe, dtype=np.float64)
+    lines = np.linspace(0, probe.n_lines - 1, n_arc)
+    deep = probe.n_samples - 1
+    loop = np.concatenate([
+        probe.polar_to_probe(lines, np.zeros(n_arc)),
+        probe.polar_to_probe(lines[::-1], np.full(n_arc, deep)),
+    ])
+    loop = np.concatenate([loop, loop[:1]])
+    return loop @ T[:3, :3].T + T[:3, 3]
+
+
 #: A cloud of spheres: points (N, 3) world m, radius (m), RGBA in [0, 1].
 Spheres = tuple[np.ndarray, float, tuple]
 #: A polyline: points (K, 3) world m, RGBA in [0, 1], line width (px).
