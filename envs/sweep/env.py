@@ -23,6 +23,7 @@ from envs.sweep import observation
 from envs.sweep.actions import check_action, trajectory_to_actions
 from envs.sweep.components import load_components, load_error_model
 from envs.sweep.config import SweepConfig
+from envs.sweep.frame_log import FrameLog
 from envs.sweep.limits import outer_step_limit
 from envs.sweep.maps import CHANNELS, ScanMaps
 from envs.sweep.observation import VECTOR_FIELDS
@@ -319,6 +320,8 @@ class LumbarSweepEnv(gym.Env):
         self.robot: RobotSim | None = None  # this env's robot over the patient (reset)
         self.pipeline: ScanPipeline | None = None
         self.outer_step_limit: int | None = None  # an outer TimeLimit's, found at reset
+        self.keep_frames = False  # True: each step's frames in self.step_frames (recorders)
+        self.step_frames: FrameLog | None = None
 
     def __getattr__(self, name: str):
         """The settings read as attributes (``env.max_steps`` is ``env.config.max_steps``)."""
@@ -401,6 +404,7 @@ class LumbarSweepEnv(gym.Env):
         self._views: list[RenderView] = []  # views of the last step, for render()
         self._new_views = self._rendered = False
         self._capture(sweep, 1)
+        self._new_frame_log()
         self.timings.zero()
         return observation_dict(self), observation.info(self, 0.0, 0.0, 0.0, 0)
 
@@ -447,6 +451,7 @@ class LumbarSweepEnv(gym.Env):
         a = check_action(action)
         self.steps += 1
         self._new_views = True  # the step's first sweep replaces the views
+        self._new_frame_log()
         step_path, frames, reason = self._act(a)
         if frames:
             self._observe_shapes(self.pipeline.update(self.np_random))
@@ -622,6 +627,8 @@ class LumbarSweepEnv(gym.Env):
         sel = sel[sweep.in_contact[sel]]
         if len(sel) == 0:
             return 0
+        if self.step_frames is not None:
+            self._log_frames(sweep, sel, "sweep" if along is None else "tilt")
         got = self.pipeline.add_frames(sweep.T_world_probe[sel])
         if got.n == 0:
             return 0
@@ -630,6 +637,18 @@ class LumbarSweepEnv(gym.Env):
             self.maps.add_coverage(foot[..., :2].reshape(-1, 2))
         self.last_image, self.last_T_world_image = got.last_image, got.T_world_image[-1].copy()
         return got.n
+
+    def _new_frame_log(self) -> None:
+        self.step_frames = FrameLog(self.probe.image_shape) if self.keep_frames else None
+
+    def _log_frames(self, sweep, sel: np.ndarray, motion: str) -> None:
+        """Keep the frames ``sel`` of ``sweep`` in :attr:`step_frames`, their B-mode
+        simulated again for display (the pipeline's own results are untouched)."""
+        images, T_image, contact = self.pipeline.preview(sweep.T_world_probe[sel])
+        t0 = self.scan_time_s - float(sweep.times_s[-1])  # the sweep's time is counted
+        self.step_frames.append(images, sweep.T_world_probe[sel], T_image,
+                                sweep.forces[sel], t0 + sweep.times_s[sel], sweep.qpos[sel],
+                                contact, motion)
 
     # ------------------------------------------------------------------ helpers
     def scripted_actions(self, protocol: str | None = None, stop: bool = True) -> np.ndarray:
