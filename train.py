@@ -1,29 +1,24 @@
 """Train the PPO scanning agent on LumbarSweepEnv, then evaluate it.
 
-Read top to bottom: the configuration (one dataclass, every field a CLI flag), then
-the run. The machinery lives in ``agents/``.
+Read top to bottom: the configuration (one dataclass, every field a CLI flag and a key
+of the run folder's ``config.toml``), then the run. The machinery lives in ``agents/``.
 
     python train.py                      # the default run (finishes on a 2-core CPU)
     python train.py --total-timesteps 20000 --n-envs 2 --seed 1
     python train.py --resume runs/ppo/checkpoints/last.zip
     python train.py --ray auto --n-envs 16 --workers 16   # env workers on a Ray cluster
+    python train.py --config runs/ppo/config.toml          # repeat a run (flags override)
 """
 
 from __future__ import annotations
 
-import argparse
-import dataclasses
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from agents.run_config import INTERNAL, opt, parse
 from agents.scripted import PROTOCOLS
 from agents.training import run_training
-
-
-def opt(default, help: str):
-    """A config field with its CLI help text."""
-    return field(default=default, metadata={"help": help})
 
 
 @dataclass
@@ -64,30 +59,15 @@ class TrainConfig:
     ship: bool = opt(False, "copy the best policy to weights/ppo_sweep.zip (+ manifest)")
     progress_bar: bool = opt(True, "show stable-baselines3's progress bar")
     verbose: bool = opt(True, "print each held-out evaluation")
-    argv: tuple = field(default=(), metadata={"help": "the command line (set by parse_config)"})
+    argv: tuple = field(default=(), metadata={"help": "the command line (set by parse_config)",
+                                              INTERNAL: True})
 
 
 def parse_config(argv: list[str] | None = None) -> TrainConfig:
-    """Build a :class:`TrainConfig` from the command line."""
-    parser = argparse.ArgumentParser(
-        description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
-    )
-    for f in dataclasses.fields(TrainConfig):
-        if f.name == "argv":
-            continue
-        flag = "--" + f.name.replace("_", "-")
-        default = f.default
-        if f.type in ("bool", bool):  # annotations are strings (future import)
-            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=default,
-                                help=f.metadata["help"])
-        elif f.name in ("out", "resume"):
-            parser.add_argument(flag, type=Path, default=default, help=f.metadata["help"])
-        else:
-            parser.add_argument(flag, type=type(default), default=default,
-                                help=f.metadata["help"])
-    args = parser.parse_args(argv)
-    cfg = TrainConfig(**vars(args), argv=tuple(sys.argv[1:] if argv is None else argv))
+    """A :class:`TrainConfig` from the defaults, ``--config FILE`` (TOML, e.g. a run
+    folder's ``config.toml``) and the flags on the command line, in that order."""
+    cfg, parser = parse(TrainConfig, argv, __doc__.split("\n\n")[0],
+                        {"argv": tuple(sys.argv[1:] if argv is None else argv)})
     for name in ("perception", "eval_perception"):
         if getattr(cfg, name) not in ("oracle", "learned"):
             parser.error(f"--{name.replace('_', '-')} must be 'oracle' or 'learned', "

@@ -3,6 +3,7 @@ write the paper's tables.
 
     python -m agents.evaluate                        # 20 held-out patients + the gel phantom
     python -m agents.evaluate --patients 4 --policy runs/ppo/best.zip --out results/quick
+    python -m agents.evaluate --config results/quick/config.toml   # the same again
 
 Every policy runs on the same patients with the same reset seed, through the learned
 perception chain (U-Net, PointNet, completion network) unless ``--perception oracle``.
@@ -23,12 +24,12 @@ completion uses 0-1199, PPO trains on :data:`TRAIN_SEEDS`).
 
 from __future__ import annotations
 
-import argparse
 import csv
 import io
 import json
 import sys
 import time
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,7 @@ from stable_baselines3 import PPO
 from agents.ray_cluster import connect
 from agents.ray_eval import evaluate_on_ray
 from agents.rollout import METRICS, finite_stats, named_episode, run_episode
+from agents.run_config import opt, parse, write_config
 from agents.scripted import PROTOCOLS, FanFirst
 from agents.segments import MenuPolicy, env_scale_of
 from completion.refine import finetune_patient
@@ -306,29 +308,26 @@ def table_ii(n_patients: int, perception: str, seed: int, env_kwargs: dict | Non
     return text, rows
 
 
-def _parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    parser.add_argument("--policy", type=Path, default=POLICY_FILE,
-                        help="PPO checkpoint (.zip); 'none' evaluates the protocols only")
-    parser.add_argument("--protocols", default=",".join(PROTOCOLS),
-                        help="comma-separated scripted protocols")
-    parser.add_argument("--patients", type=int, default=20, help="held-out synthetic patients")
-    parser.add_argument("--perception", default="learned", choices=("learned", "oracle"))
-    parser.add_argument("--phantom", action=argparse.BooleanOptionalAction, default=True,
-                        help="also scan the gel phantom (Table I)")
-    parser.add_argument("--refine-patients", type=int, default=3,
-                        help="held-out patients of Table II (0: skip)")
-    parser.add_argument("--fan-reference", action=argparse.BooleanOptionalAction,
-                        default=True, help="also run Linear with a cranial fan first "
-                        "(agents.scripted.FanFirst), a reference beside the paper's protocols")
-    parser.add_argument("--seed", type=int, default=0, help="reset seed of every episode")
-    parser.add_argument("--ray", default=None, metavar="ADDRESS",
-                        help="run every (patient, policy) episode as a Ray task on the "
-                        "cluster at ADDRESS ('auto', 'local' or HOST:PORT; "
-                        "agents.ray_cluster); Table II stays in this process")
-    parser.add_argument("--out", type=Path, default=Path("results/agents"))
-    return parser
+@dataclass
+class EvalConfig:
+    """The settings of an evaluation; each field is a ``--kebab-case`` flag and a key of
+    the output folder's ``config.toml``."""
+
+    policy: Path = opt(POLICY_FILE, "PPO checkpoint (.zip); 'none' evaluates the protocols only")
+    protocols: str = opt(",".join(PROTOCOLS), "comma-separated scripted protocols")
+    patients: int = opt(20, "held-out synthetic patients")
+    perception: str = opt("learned", "'learned' (U-Net, PointNet, completion) or 'oracle'",
+                          choices=("learned", "oracle"))
+    phantom: bool = opt(True, "also scan the gel phantom (Table I)")
+    refine_patients: int = opt(3, "held-out patients of Table II (0: skip)")
+    fan_reference: bool = opt(True, "also run Linear with a cranial fan first "
+                                    "(agents.scripted.FanFirst), a reference beside the "
+                                    "paper's protocols")
+    seed: int = opt(0, "reset seed of every episode")
+    ray: str | None = opt(None, "run every (patient, policy) episode as a Ray task on the "
+                                "cluster at this address ('auto', 'local' or HOST:PORT; "
+                                "agents.ray_cluster); Table II stays in this process")
+    out: Path = opt(Path("results/agents"), "output folder")
 
 
 def _ppo_sections(rows: list[dict], policies, best: str | None, report: dict) -> list[str]:
@@ -375,8 +374,9 @@ def _extra_tables(args, protocols, env, env_kwargs: dict, report: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = _parser()
-    args = parser.parse_args(argv)
+    args, parser = parse(EvalConfig, argv, __doc__.split("\n\n")[0])
+    if args.perception not in ("learned", "oracle"):
+        parser.error(f"--perception must be 'learned' or 'oracle', got {args.perception!r}")
     try:
         protocols = check_protocols(args.protocols.split(","))
     except ValueError as exc:
@@ -411,6 +411,7 @@ def main(argv: list[str] | None = None) -> dict:
           metric_table(rows, names, "Completion quality (paper units), mean over patients"),
           "### Scans", "", scan_table(rows, names), *_ppo_sections(rows, policies, best, report)]
     args.out.mkdir(parents=True, exist_ok=True)
+    write_config(args, args.out / "config.toml", "python -m agents.evaluate")
     write_csv(rows, args.out / "agents.csv")
     bar_chart(rows, names, args.out / "agents.png")
     _extra_tables(args, protocols, env, env_kwargs, report)

@@ -48,6 +48,7 @@ from agents.features import SweepFeatures
 from agents.ray_cluster import connect
 from agents.ray_vec_env import RayVecEnv
 from agents.rollout import finite_stats, run_episode
+from agents.run_config import write_config
 from agents.segments import MenuPolicy, SegmentActions
 from agents.vec_env import SB3VecEnv
 from envs.core.io import atomic_path, save_figure, update_manifest, write_json_atomic
@@ -356,6 +357,7 @@ def run_training(cfg) -> dict:
     t_start = time.perf_counter()
     cfg.out.mkdir(parents=True, exist_ok=True)
     cfg = _resume_actions(cfg)
+    write_config(cfg, cfg.out / "config.toml", "python train.py")
     torch.set_num_threads(max(1, cfg.torch_threads))
     env_kwargs, meta = _run_meta(cfg)
     model, venv = _model_and_env(cfg, env_kwargs)
