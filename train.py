@@ -51,6 +51,9 @@ class TrainConfig:
     n_epochs: int = opt(20, "PPO epochs per rollout")
     gamma: float = opt(0.95, "discount factor")
     ent_coef: float = opt(0.05, "entropy bonus")
+    record_every: int = opt(0, "timesteps between rerun recordings of one validation episode "
+                               "(recordings/step_<n>.rrd, agents' deterministic policy); "
+                               "0: none")
     checkpoint_every: int = opt(512, "timesteps between checkpoints (checkpoints/last.zip)")
     torch_threads: int = opt(1, "torch threads of the learner process")
     out: Path = opt(Path("runs/ppo"), "run folder: checkpoints, TensorBoard logs, curve, table")
@@ -80,6 +83,8 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         parser.error(f"--start-protocol must be one of {PROTOCOLS}, got {cfg.start_protocol!r}")
     if cfg.resume is not None and not cfg.resume.is_file():
         parser.error(f"--resume: no checkpoint at {cfg.resume}")
+    if cfg.record_every < 0:
+        parser.error(f"--record-every must be >= 0, got {cfg.record_every}")
     if not 0 <= cfg.protocol_budget <= 10:
         parser.error(f"--protocol-budget must be in [0, 10], got {cfg.protocol_budget}")
     for name in ("total_timesteps", "n_envs", "workers", "n_steps", "batch_size", "n_epochs",

@@ -18,7 +18,11 @@ evaluations is kept. Written under ``cfg.out``:
   protocol, step, scores), which ``--resume`` and ``agents.evaluate`` read;
 - ``tb/`` (TensorBoard), ``monitor.csv`` (training episodes), ``eval.csv``;
 - ``curve.png`` (training return and held-out CD against steps) and ``eval_table.md``
-  (the protocols and the final policy on the held-out patients).
+  (the protocols and the final policy on the held-out patients);
+- ``config.toml``: the run's settings (``python train.py --config RUN/config.toml``
+  repeats the run);
+- ``recordings/step_<n>.rrd`` with ``cfg.record_every``: one validation episode of the
+  policy every that many steps, recorded by :class:`envs.sweep.rerun_recorder.RerunRecorder`.
 
 Resuming (``--resume checkpoints/last.zip``) reloads the policy, optimiser and step
 count, and trains on to ``cfg.total_timesteps``.
@@ -52,6 +56,7 @@ from agents.run_config import write_config
 from agents.segments import MenuPolicy, SegmentActions
 from agents.vec_env import SB3VecEnv
 from envs.core.io import atomic_path, save_figure, update_manifest, write_json_atomic
+from envs.sweep.rerun_recorder import RerunRecorder
 from envs.sweep.vector import ProcessVectorEnv
 from envs.world.patients import CACHE_SIZE, SyntheticPatients
 
@@ -166,10 +171,7 @@ class HeldOutEval(BaseCallback):
         if self.env is None:
             self.env = make_env(self.source, cfg.eval_perception, self.env_kwargs)
         t0 = time.perf_counter()
-        policy = self.model
-        if cfg.actions == "menu":
-            policy = MenuPolicy(self.model, self.env.unwrapped.max_step_m,
-                                self.env.unwrapped.max_tilt_rad)
+        policy = eval_policy(self.model, self.env, cfg.actions)
         rows = [run_episode(self.env, policy, patient=k, seed=cfg.seed,
                             start_protocol=cfg.start_protocol) for k in self.source.keys()]
         # NaN only when no scan saw any level
@@ -202,8 +204,53 @@ class HeldOutEval(BaseCallback):
                     + "\n")
 
 
-def _callbacks(cfg, env_kwargs: dict, meta: dict) -> tuple[Checkpoint, HeldOutEval]:
-    return Checkpoint(cfg, meta), HeldOutEval(cfg, env_kwargs, meta)
+class RecordEpisodes(BaseCallback):
+    """Every ``cfg.record_every`` steps, one episode of the deterministic policy on the
+    first validation patient recorded with :class:`envs.sweep.rerun_recorder.RerunRecorder`
+    to ``recordings/step_<n>.rrd`` (the evaluation perception)."""
+
+    def __init__(self, cfg, env_kwargs: dict) -> None:
+        super().__init__()
+        self.cfg, self.env_kwargs = cfg, env_kwargs
+        self.source = SyntheticPatients([VAL_SEED0])
+        self.last = 0
+
+    def _on_training_start(self) -> None:
+        self.last = self.num_timesteps
+        self.record()
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps - self.last >= self.cfg.record_every:
+            self.last = self.num_timesteps
+            self.record()
+        return True
+
+    def record(self) -> Path:
+        cfg = self.cfg
+        path = cfg.out / "recordings" / f"step_{self.num_timesteps:09d}.rrd"
+        env = RerunRecorder(make_env(self.source, cfg.eval_perception, self.env_kwargs), path)
+        try:
+            run_episode(env, eval_policy(self.model, env, cfg.actions),
+                        patient=self.source.keys()[0], seed=cfg.seed,
+                        start_protocol=cfg.start_protocol)
+        finally:
+            env.close()
+        return path
+
+
+def eval_policy(model, env, actions: str):
+    """The trained ``model`` as a policy of the sweep env ``env`` (menu indices mapped to
+    env actions when ``actions == "menu"``)."""
+    if actions != "menu":
+        return model
+    return MenuPolicy(model, env.unwrapped.max_step_m, env.unwrapped.max_tilt_rad)
+
+
+def _callbacks(cfg, env_kwargs: dict, meta: dict) -> list[BaseCallback]:
+    out = [Checkpoint(cfg, meta), HeldOutEval(cfg, env_kwargs, meta)]
+    if cfg.record_every > 0:
+        out.append(RecordEpisodes(cfg, env_kwargs))
+    return out
 
 
 def plot_curve(out: Path, perception: str = "oracle") -> Path | None:
@@ -336,10 +383,11 @@ def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> HeldOutEval:
     """Train to ``cfg.total_timesteps``, save ``last.zip`` and evaluate the final policy
     (unless just evaluated); closes ``venv``. Returns the evaluation callback."""
     remaining = cfg.total_timesteps - model.num_timesteps
-    ckpt, held_out = _callbacks(cfg, env_kwargs, meta)
+    callbacks = _callbacks(cfg, env_kwargs, meta)
+    held_out = callbacks[1]
     try:
         if remaining > 0:
-            model.learn(remaining, callback=[ckpt, held_out], progress_bar=cfg.progress_bar,
+            model.learn(remaining, callback=callbacks, progress_bar=cfg.progress_bar,
                         reset_num_timesteps=cfg.resume is None, tb_log_name="ppo")
         _atomic_save(model, cfg.out / "checkpoints" / "last.zip",
                      {**meta, "num_timesteps": int(model.num_timesteps)})

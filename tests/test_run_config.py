@@ -12,6 +12,7 @@ import pytest
 import train
 from agents import evaluate as ev
 from agents.run_config import opt, parse, read_config, to_toml, write_config
+from envs.render.rerun_log import read_rrd
 
 
 @dataclass
@@ -84,7 +85,7 @@ def test_train_config_file_repeats_a_run(tmp_path, one_torch_thread):
                        "--batch-size", "8", "--n-epochs", "1", "--eval-every", "8",
                        "--eval-patients", "1", "--eval-perception", "oracle",
                        "--no-progress-bar", "--no-final-eval", "--seed", "3",
-                       "--out", str(first)]) == 0
+                       "--record-every", "16", "--out", str(first)]) == 0
     config = first / "config.toml"
     assert 'eval_perception = "oracle"' in config.read_text()
     second = tmp_path / "b"
@@ -94,6 +95,11 @@ def test_train_config_file_repeats_a_run(tmp_path, one_torch_thread):
     ma = (first / "monitor_000000000.monitor.csv").read_text().splitlines()[2:]
     mb = (second / "monitor_000000000.monitor.csv").read_text().splitlines()[2:]
     assert [r.split(",")[:2] for r in ma] == [r.split(",")[:2] for r in mb]  # reward, length
+    # --record-every: a validation episode recorded at the start and at step 16
+    rrds = sorted(p.name for p in (second / "recordings").glob("*.rrd"))
+    assert rrds == ["step_000000000.rrd", "step_000000016.rrd"]
+    data = read_rrd(second / "recordings" / rrds[-1])
+    assert len(data["/force"]) and "/reward/total" in data
 
 
 @pytest.mark.slow

@@ -8,7 +8,8 @@ entities of a scan in one layout (world frame of DESIGN.md, metres; the viewer's
 is +z): ``world/probe`` (Transform3D) with ``world/probe/fan`` the image plane's
 outline, ``bmode/image``, ``force`` (N), ``world/truth/<level>`` meshes,
 ``world/partial`` and ``world/completion/<level>`` clouds. :func:`verify_rrd` loads a
-file back with ``rerun rrd verify`` and ``rerun rrd print``.
+file back with ``rerun rrd verify`` and ``rerun rrd print``;
+:func:`read_rrd` reads its chunks back as Arrow batches.
 
 rerun-sdk is optional (the ``viz`` extra): importing this module does not import it.
 """
@@ -85,6 +86,22 @@ class RerunFile:
         """The B-mode image (H, W) uint8 at the current time."""
         self.rec.log("bmode/image", rr().Image(np.asarray(image)))
 
+    def log_image_plane(self, image: np.ndarray, T_world_image: np.ndarray,
+                        entity: str = "world/image_plane") -> None:
+        """The B-mode (H, W) uint8 as a texture on its image plane in 3D: a quad whose
+        corners are the image corners mapped by ``T_world_image`` (pixel -> world m)."""
+        img = np.asarray(image, dtype=np.uint8)
+        h, w = img.shape[:2]
+        T = np.asarray(T_world_image, dtype=np.float64)
+        px = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
+        corners = px @ T[:3, :2].T + T[:3, 3]
+        rgb = np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
+        self.rec.log(entity, rr().Mesh3D(
+            vertex_positions=corners.astype(np.float32),
+            triangle_indices=np.array([[0, 1, 2], [0, 2, 3]], np.uint32),
+            vertex_texcoords=np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32),
+            albedo_texture=rgb))
+
     def log_scalar(self, entity: str, value: float) -> None:
         self.rec.log(entity, rr().Scalars(float(value)))
 
@@ -118,6 +135,21 @@ class RerunFile:
             self.path.chmod(0o644)
         self.closed = True
         return self.path
+
+
+def read_rrd(path: Path | str) -> dict[str, list]:
+    """Load ``path`` back with rerun's own chunk reader: ``{entity path: [pyarrow
+    RecordBatch, ...]}`` (one batch per chunk, in file order; timelines and components
+    are columns, e.g. ``"frame"`` and ``"Scalars:scalars"``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"no .rrd file at {path}")
+    from rerun.chunk import RrdReader  # optional: rerun-sdk (viz extra)
+
+    out: dict[str, list] = {}
+    for chunk in RrdReader(path).stream().to_chunks():
+        out.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    return out
 
 
 def rerun_cli() -> str:
