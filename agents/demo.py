@@ -7,8 +7,10 @@ On the default gel phantom (:class:`envs.world.patients.GelPhantom`) the robot s
 paper's Linear protocol from the operator's two points; the frames are segmented,
 compounded, turned into surface points, split into levels and each level is
 completed. The robot then repeats the trajectory while the completed vertebrae are
-drawn on the live B-mode (one colour per level) and shown in 3D (partial red,
-completion blue, truth green); finally it brings the probe to ten clinical targets
+drawn on the live B-mode (one colour per level) and shown in 3D
+(:class:`envs.render.spine_view.SpineView`: the completed vertebrae as surfaces in the
+level colours, the true ones translucent, the observed points red, the image plane
+carrying the live B-mode); finally it brings the probe to ten clinical targets
 whose positions come from the completed shapes (atlas landmarks) and reports how far
 each true target is from the image centre line.
 
@@ -45,13 +47,7 @@ from agents.navigation import (
     target_point,
     transfer_landmarks,
 )
-from agents.render3d import (
-    COMPLETION_RGBA,
-    PARTIAL_RGBA,
-    TRUTH_RGBA,
-    SceneRenderer,
-    qualitative_figure,
-)
+from agents.render3d import qualitative_figure
 from agents.replay import ScanRecord, overlay_echo_distances_m, physical_probe_poses, replay
 from agents.rerun_scan import ScanRecording
 from agents.scripted import linear, operator_points
@@ -62,6 +58,7 @@ from envs.pipeline import PipelineConfig, ScanPipeline
 from envs.render.overlay import Overlay, cloud_to_mesh, echo_distances_m
 from envs.render.rerun_log import verify_rrd
 from envs.render.robot_video import write_video
+from envs.render.spine_view import SpineView
 from envs.world.anatomy import sample_spine
 from envs.world.patients import GelPhantom, SyntheticPatients
 from envs.world.ultrasound import CurvilinearProbe
@@ -75,6 +72,8 @@ PERCEPTIONS = ("learned", "oracle")
 #: source draws them: held-out patients start at 300000).
 ATLAS_SEEDS = (7, *range(1001, 1025))
 PANEL_PX = 360
+#: Size (width, height) of the 3D view beside the live frame.
+VIEW_PX = (480, 360)
 
 
 @dataclass
@@ -253,7 +252,7 @@ def _upscale(rgb: np.ndarray, size: int) -> np.ndarray:
 
 
 def run_demo(out: Path, completion: str = "network", perception: str = "learned",
-             spawn: bool = False, render_every: int = 8) -> dict:
+             spawn: bool = False, render_every: int = 1) -> dict:
     """The demo on the gel phantom; returns the summary written to ``summary.json``."""
     out.mkdir(parents=True, exist_ok=True)
     summary: dict = {"patient": "gel phantom (GelPhantom seed 0)", "protocol": "linear",
@@ -270,22 +269,23 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
           f"{rec.completion_source}")
     probe = CurvilinearProbe()
     print("replay with overlay ...")
-    result = _replay_with_overlay(patient, rec, probe, summary)
+    shapes = overlay_shapes(rec, patient)
+    result = _replay_with_overlay(patient, rec, probe, summary, shapes)
     print("3D view and video ...")
-    _write_views(out, patient, rec, result, probe, render_every)
+    _write_views(out, patient, rec, result, probe, render_every, shapes)
     print("navigation to 10 targets ...")
     nav = _navigate_targets(out, patient, rec, result, summary)
     print("rerun recording ...")
-    _write_rerun(out, patient, rec, result, probe, nav, spawn)
+    _write_rerun(out, patient, rec, result, probe, nav, spawn, shapes)
     summary["files"] = sorted(p.name for p in out.iterdir() if not p.name.startswith("."))
     write_json_atomic(out / "summary.json", summary)
     return summary
 
 
-def _replay_with_overlay(patient, rec, probe, summary: dict):
-    """Replay the scan with the shapes drawn on the live frames; the timings and the
-    overlay's distances to the true bone echoes go into ``summary``."""
-    overlay = Overlay(overlay_shapes(rec, patient), fan_mask=probe.fan_mask)
+def _replay_with_overlay(patient, rec, probe, summary: dict, shapes: dict):
+    """Replay the scan with ``shapes`` (level -> mesh) drawn on the live frames; the
+    timings and the overlay's distances to the true bone echoes go into ``summary``."""
+    overlay = Overlay(shapes, fan_mask=probe.fan_mask)
     result = replay(patient.robot, patient.phantom, rec, overlay, probe)
     tm = result.timings_s
     d_shape = overlay_echo_distances_m(result.frames, probe)
@@ -305,28 +305,35 @@ def _replay_with_overlay(patient, rec, probe, summary: dict):
     return result
 
 
-def _write_views(out: Path, patient, rec, result, probe, render_every: int) -> None:
-    """``replay.mp4`` (live frame beside the 3D view), ``view3d.png``, ``overlay_*.png``,
-    ``video_frame.png`` and ``qualitative.png``."""
+def _write_views(out: Path, patient, rec, result, probe, render_every: int,
+                 shapes: dict) -> None:
+    """``replay.mp4`` (live frame beside the 3D view of :class:`envs.render.spine_view.
+    SpineView`: the completed vertebrae as surfaces, the true ones translucent, the
+    observed points, the image plane with the live B-mode), ``view3d.png``,
+    ``overlay_*.png``, ``video_frame.png`` and ``qualitative.png``."""
     caption = f"completion: {rec.completion_source}"
-    clouds_static = [(np.concatenate(list(patient.truth_m.values())), TRUTH_RGBA)]
-    if rec.shapes and not rec.completion_source.startswith("truth"):
-        clouds_static.append((np.concatenate(list(rec.shapes.values())), COMPLETION_RGBA))
-    if rec.partial:
-        clouds_static.append((np.concatenate(list(rec.partial.values())), PARTIAL_RGBA))
+    truth = None
+    if not rec.completion_source.startswith("truth"):
+        truth = {lv: m for lv, m in patient.spine.meshes.items() if lv in LUMBAR}
+    partial = (np.concatenate([p for p in rec.partial.values() if len(p)])
+               if rec.partial else None)
+    stiffness = patient.robot.tissue_stiffness_n_m
     video, view = [], None
-    with SceneRenderer(patient.robot, PANEL_PX, PANEL_PX) as sr:
+    with SpineView(patient.robot, probe, completed=shapes, truth=truth,
+                   width=VIEW_PX[0], height=VIEW_PX[1]) as sv:
+        def draw(f):
+            return sv.render(f.qpos, f.T_world_probe, f.image if f.in_contact else None,
+                             partial, f.force_n / stiffness)
+
         for f in result.frames:
             if view is None or f.index % max(1, render_every) == 0:
-                view = sr.render(f.qpos, clouds_static, f.T_world_probe, probe,
-                                 f.force_n / patient.robot.tissue_stiffness_n_m)
+                view = draw(f)
             video.append(np.concatenate([_upscale(f.rgb, PANEL_PX), view], axis=1))
         bar = _label(np.zeros((24, video[0].shape[1], 3), np.uint8), caption)
         video = [np.concatenate([bar, v], axis=0) for v in video]
         write_video(video, out / "replay.mp4", fps=rec.frame_rate_hz)
         mid = result.frames[len(result.frames) // 2]
-        _write_png(out / "view3d.png", sr.render(mid.qpos, clouds_static, mid.T_world_probe,
-                                                 probe))
+        _write_png(out / "view3d.png", draw(mid))
     for k, f in enumerate(result.frames[len(result.frames) // 5:: len(result.frames) // 5][:4]):
         _write_png(out / f"overlay_{k}.png", _label(_upscale(f.rgb, 512), caption))
     _write_png(out / "video_frame.png", video[len(video) // 2])
@@ -352,13 +359,14 @@ def _navigate_targets(out: Path, patient, rec, result, summary: dict) -> list:
     return nav
 
 
-def _write_rerun(out: Path, patient, rec, result, probe, nav: list, spawn: bool) -> None:
+def _write_rerun(out: Path, patient, rec, result, probe, nav: list, spawn: bool,
+                 shapes: dict) -> None:
     """``scan.rrd``: the scene, every replayed frame and the navigation, checked by
     loading it back."""
     rr_rec = ScanRecording(out / "scan.rrd", spawn=spawn)
     rr_rec.log_scene(patient.spine.meshes, rec.partial,
                      {} if rec.completion_source.startswith("truth") else rec.shapes,
-                     rec.completion_source)
+                     rec.completion_source, completion_meshes=shapes)
     for f in result.frames:
         rr_rec.log_frame(f, probe)
     for i, r in enumerate(nav):
@@ -413,7 +421,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--spawn", action="store_true", help="open the rerun viewer live")
     p.add_argument("--patients", type=str, default=None, metavar="SEED,SEED",
                    help="held-out synthetic patients instead of the gel phantom")
-    p.add_argument("--render-every", type=int, default=8, help="3D view every N frames")
+    p.add_argument("--render-every", type=int, default=1, help="3D view every N frames")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (one is fastest for single frames on few cores)")
     args = p.parse_args(argv)

@@ -6,7 +6,8 @@ Entity layout (:mod:`envs.render.rerun_log`, world frame of DESIGN.md, metres), 
 - ``world/truth/<level>``: true meshes (static, green, translucent);
   ``world/completion/<level>``: completed clouds (static, blue) and, when given,
   ``world/completion_mesh/<level>``: their surfaces in the level colours;
-- ``world/contours``: the overlay contours back in 3D;
+- ``world/contours``: the overlay contours back in 3D; ``world/image_plane``: the live
+  B-mode as a texture on its plane;
 - ``bmode/contours/<level>``: 2D contour segments on the B-mode;
 - ``navigation/<target>``: probe centre line and targets.
 
@@ -64,6 +65,7 @@ class ScanRecording(RerunFile):
         self.rec.set_time("time", duration=float(frame.time_s))
         self.log_probe(frame.T_world_probe, probe)
         self.log_bmode(frame.image)
+        self.log_image_plane(frame.image, frame.T_world_image)
         Ti = np.asarray(frame.T_world_image)
         strips3d, colors3d = [], []
         for lv, c in frame.contours.items():

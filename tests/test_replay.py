@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import trimesh
 
-from agents.render3d import COMPLETION_RGBA, TRUTH_RGBA, SceneRenderer, qualitative_figure
+from agents.render3d import qualitative_figure
 from agents.replay import ScanRecord, overlay_echo_distances_m, replay
 from agents.rerun_scan import ScanRecording
 from envs.render.rerun_log import verify_rrd
 from envs.render.robot_video import write_video
 from envs.render.scene import fan_outline_m
+from envs.render.spine_view import SpineView
 from envs.world.robot import RobotSim, Trajectory
 from envs.world.ultrasound import CurvilinearProbe
 
@@ -62,18 +63,29 @@ def test_replay_rejects_bad_input(scene):
 
 
 @pytest.mark.slow
-def test_scene_renderer_draws_clouds_and_plane(scene):
+def test_spine_view_draws_surfaces_points_and_the_live_image(scene):
     sim, _, mesh, _, result = scene
-    f = result.frames[0]
+    f = result.frames[len(result.frames) // 2]
     pts = trimesh.sample.sample_surface(mesh, 400, seed=0)[0]
-    with SceneRenderer(sim, 96, 96, max_points=200, point_radius_m=0.004) as sr:
-        bare = sr.render(f.qpos)
-        drawn = sr.render(f.qpos, [(pts, TRUTH_RGBA), (pts + [0, 0, 0.01], COMPLETION_RGBA)],
-                          f.T_world_probe, PROBE)
-        with pytest.raises(ValueError, match="qpos"):
-            sr.render(np.zeros(3))
-    assert bare.shape == (96, 96, 3) and bare.dtype == np.uint8
-    assert np.abs(drawn.astype(int) - bare).sum() > 0
+    with SpineView(sim, PROBE, completed={"L3": mesh}, truth={"L3": mesh}, width=160,
+                   height=120) as sv:
+        dark = sv.render(f.qpos, f.T_world_probe, np.zeros(PROBE.image_shape, np.uint8))
+        bright = sv.render(f.qpos, f.T_world_probe, np.full(PROBE.image_shape, 255, np.uint8))
+        dotted = sv.render(f.qpos, f.T_world_probe, None, pts + [0, 0, 0.02])
+        with pytest.raises(ValueError, match="image must be"):
+            sv.render(f.qpos, f.T_world_probe, np.zeros((3, 3), np.uint8))
+        with pytest.raises(ValueError, match="T_world_probe"):
+            sv.render(f.qpos, np.eye(3), None)
+    assert dark.shape == (120, 160, 3) and dark.dtype == np.uint8
+    # the image plane carries the texture: a white image brightens the fan's pixels
+    changed = np.abs(bright.astype(int) - dark).sum(axis=2) > 30
+    assert changed.sum() > 100
+    # the completed L3 in its level colour (yellow: red and green high, blue low)
+    r, g, b = (bright[..., i].astype(int) for i in range(3))
+    assert ((r > 120) & (g > 110) & (b < 0.6 * g)).sum() > 50
+    assert np.abs(dotted.astype(int) - dark).sum() > 0  # the points are drawn
+    with pytest.raises(ValueError, match="completed surfaces"):
+        SpineView(sim, PROBE)
     loop = fan_outline_m(f.T_world_probe, PROBE)
     assert np.allclose(loop[0], loop[-1]) and loop.shape[1] == 3
 

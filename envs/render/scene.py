@@ -4,7 +4,7 @@
 camera. :meth:`RobotScene.render` puts the arm at a posture and draws the scene with
 extra spheres and polylines (world metres), e.g. point clouds, paths and the image
 plane. The robot videos (:mod:`envs.render.robot_video`), the sweep env's 3D panel
-(:mod:`envs.sweep.render`) and the demo's 3D view (:class:`agents.render3d.SceneRenderer`)
+(:mod:`envs.sweep.render`) and the spine view (:class:`envs.render.spine_view.SpineView`)
 all draw through it. Headless machines need ``MUJOCO_GL=egl`` (``import envs`` sets it
 when there is no display).
 

@@ -337,6 +337,7 @@ class RobotSim:
                              tissue_damping_ns_m=self._tissue[1], contact_solref=solref,
                              contact_solimp=solimp, friction=friction)
         model = mujoco.MjModel.from_xml_string(xml)
+        self.model_xml = xml  # the MJCF of the model (views add their geoms to it)
         # Row 0 of an hfield is at -y and column 0 at -x, as in the height map.
         model.hfield_data[:] = ((h - zmin) / zrange).ravel()
         return model, mujoco.MjData(model)
