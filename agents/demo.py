@@ -73,7 +73,7 @@ PERCEPTIONS = ("learned", "oracle")
 ATLAS_SEEDS = (7, *range(1001, 1025))
 PANEL_PX = 360
 #: Size (width, height) of the 3D view beside the live frame.
-VIEW_PX = (480, 360)
+VIEW_PX = (488, 360)  # beside the 360 px frame: 848 x 384 video (16 px blocks)
 
 
 @dataclass
@@ -252,7 +252,7 @@ def _upscale(rgb: np.ndarray, size: int) -> np.ndarray:
 
 
 def run_demo(out: Path, completion: str = "network", perception: str = "learned",
-             spawn: bool = False, render_every: int = 1) -> dict:
+             spawn: bool = False, render_every: int = 1, truth_3d: bool = False) -> dict:
     """The demo on the gel phantom; returns the summary written to ``summary.json``."""
     out.mkdir(parents=True, exist_ok=True)
     summary: dict = {"patient": "gel phantom (GelPhantom seed 0)", "protocol": "linear",
@@ -272,7 +272,7 @@ def run_demo(out: Path, completion: str = "network", perception: str = "learned"
     shapes = overlay_shapes(rec, patient)
     result = _replay_with_overlay(patient, rec, probe, summary, shapes)
     print("3D view and video ...")
-    _write_views(out, patient, rec, result, probe, render_every, shapes)
+    _write_views(out, patient, rec, result, probe, render_every, shapes, truth_3d)
     print("navigation to 10 targets ...")
     nav = _navigate_targets(out, patient, rec, result, summary)
     print("rerun recording ...")
@@ -306,24 +306,24 @@ def _replay_with_overlay(patient, rec, probe, summary: dict, shapes: dict):
 
 
 def _write_views(out: Path, patient, rec, result, probe, render_every: int,
-                 shapes: dict) -> None:
+                 shapes: dict, truth_3d: bool = False) -> None:
     """``replay.mp4`` (live frame beside the 3D view of :class:`envs.render.spine_view.
-    SpineView`: the completed vertebrae as surfaces, the true ones translucent, the
-    observed points, the image plane with the live B-mode), ``view3d.png``,
+    SpineView`: the completed vertebrae as surfaces, with ``truth_3d`` the true ones
+    translucent, the observed points, the image plane with the live B-mode), ``view3d.png``,
     ``overlay_*.png``, ``video_frame.png`` and ``qualitative.png``."""
     caption = f"completion: {rec.completion_source}"
     truth = None
-    if not rec.completion_source.startswith("truth"):
+    if truth_3d and not rec.completion_source.startswith("truth"):
         truth = {lv: m for lv, m in patient.spine.meshes.items() if lv in LUMBAR}
     partial = (np.concatenate([p for p in rec.partial.values() if len(p)])
                if rec.partial else None)
     stiffness = patient.robot.tissue_stiffness_n_m
     video, view = [], None
-    with SpineView(patient.robot, probe, completed=shapes, truth=truth,
+    with SpineView(patient.robot, probe, completed=shapes, truth=truth, partial_m=partial,
                    width=VIEW_PX[0], height=VIEW_PX[1]) as sv:
         def draw(f):
             return sv.render(f.qpos, f.T_world_probe, f.image if f.in_contact else None,
-                             partial, f.force_n / stiffness)
+                             compression_m=f.force_n / stiffness)
 
         for f in result.frames:
             if view is None or f.index % max(1, render_every) == 0:
@@ -422,6 +422,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--patients", type=str, default=None, metavar="SEED,SEED",
                    help="held-out synthetic patients instead of the gel phantom")
     p.add_argument("--render-every", type=int, default=1, help="3D view every N frames")
+    p.add_argument("--truth-3d", action="store_true",
+                   help="also draw the true vertebrae, translucent, in the 3D view")
     p.add_argument("--threads", type=int, default=1,
                    help="torch CPU threads (one is fastest for single frames on few cores)")
     args = p.parse_args(argv)
@@ -434,7 +436,7 @@ def main(argv: list[str] | None = None) -> int:
             summary = run_patients(args.out, seeds, args.completion, args.perception)
         else:
             summary = run_demo(args.out, args.completion, args.perception, args.spawn,
-                               args.render_every)
+                               args.render_every, args.truth_3d)
     except WeightsError as exc:
         print(f"error: a trained network is not available ({exc}).\n"
               "Train it with the command above; for the completion, `--completion truth` "

@@ -10,19 +10,62 @@ second (robot + B-mode + overlay, median over runs), the time per frame of each
 stage, and the overlay's time per frame for meshes and for completed point clouds
 (section points). Also the median distance of the true bone echo from the drawn
 contours, a check that the timed overlay is the right one.
+
+With the 3D view (:class:`envs.render.spine_view.SpineView` at the demo's 480 x 360,
+drawn for every frame: the five lumbar levels meshed from their surface clouds as
+completed shapes would be, the true meshes translucent, 4000 observed points, the live
+B-mode on the image plane): the replay's frames per second with the view and the
+view's time per frame. MuJoCo draws through whatever OpenGL ``MUJOCO_GL`` selects
+(``egl`` here: software rasterising on a CPU-only machine).
 """
 
 from __future__ import annotations
 
+import os
+import time
+
 import numpy as np
 import torch
 
+from agents.demo import VIEW_PX
 from agents.replay import ScanRecord, overlay_echo_distances_m, replay
 from benchmarks._common import median_time, parse_args, write_report
-from envs.render.overlay import Overlay
+from envs.render.overlay import Overlay, cloud_to_mesh
+from envs.render.spine_view import SpineView
 from envs.world.patients import GelPhantom
 from envs.world.robot import Trajectory
 from envs.world.ultrasound import CurvilinearProbe
+
+
+def _with_spine_view(patient, record, overlay, probe, repeats: int) -> dict:
+    """The replay with the 3D view drawn for every frame (median over ``repeats``)."""
+    shapes = {lv: cloud_to_mesh(p) for lv, p in patient.truth_m.items()}
+    truth = {lv: m for lv, m in patient.spine.meshes.items() if lv in shapes}
+    rng = np.random.default_rng(0)
+    pts = np.concatenate(list(patient.truth_m.values()))
+    partial = pts[rng.choice(len(pts), 4000, replace=False)]
+    k = patient.robot.tissue_stiffness_n_m
+    w, h = VIEW_PX
+    with SpineView(patient.robot, probe, completed=shapes, truth=truth, partial_m=partial,
+                   width=w, height=h) as sv:
+        view_s = []
+
+        def draw(f):
+            t0 = time.perf_counter()
+            sv.render(f.qpos, f.T_world_probe, f.image if f.in_contact else None,
+                      compression_m=f.force_n / k)
+            view_s.append(time.perf_counter() - t0)
+
+        fps = []
+        for _ in range(max(1, repeats)):
+            fps.append(replay(patient.robot, patient.phantom, record, overlay, probe,
+                              keep_frames=False, on_frame=draw).timings_s["frames_per_s"])
+        faces = int(sum(sv.model.mesh_facenum))
+    return {"spine_view_size": [w, h],
+            "spine_view_faces": faces,
+            "replay_with_spine_view_frames_per_s": float(np.median(fps)),
+            "spine_view_ms_per_frame": 1e3 * float(np.median(view_s)),
+            "mujoco_gl": os.environ.get("MUJOCO_GL", "")}
 
 
 def main() -> None:
@@ -54,6 +97,7 @@ def main() -> None:
     cloud_s = median_time(lambda: [cloud_overlay.draw(f.image, f.T_world_image)
                                    for f in frames], repeats=args.repeats)
     d = overlay_echo_distances_m(frames, probe)
+    view = _with_spine_view(patient, record, overlay, probe, args.repeats)
     figures = {
         "phantom": "GelPhantom seed 0 (1 mm voxels), L2-L4 spinous tips, 20 mm/s",
         "image_shape": list(probe.image_shape),
@@ -67,6 +111,7 @@ def main() -> None:
         "overlay_ms_per_frame_clouds_5_levels": 1e3 * cloud_s / n,
         "overlay_echo_distance_mm_median": float(np.median(d) * 1e3),
         "overlay_echo_points": int(len(d)),
+        **view,
     }
     path = write_report("replay", figures, args.out)
     print(path)

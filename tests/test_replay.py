@@ -71,7 +71,7 @@ def test_spine_view_draws_surfaces_points_and_the_live_image(scene):
                    height=120) as sv:
         dark = sv.render(f.qpos, f.T_world_probe, np.zeros(PROBE.image_shape, np.uint8))
         bright = sv.render(f.qpos, f.T_world_probe, np.full(PROBE.image_shape, 255, np.uint8))
-        dotted = sv.render(f.qpos, f.T_world_probe, None, pts + [0, 0, 0.02])
+        dotted = sv.render(f.qpos, f.T_world_probe, None, points_m=pts + [0, 0, 0.02])
         with pytest.raises(ValueError, match="image must be"):
             sv.render(f.qpos, f.T_world_probe, np.zeros((3, 3), np.uint8))
         with pytest.raises(ValueError, match="T_world_probe"):
@@ -84,6 +84,11 @@ def test_spine_view_draws_surfaces_points_and_the_live_image(scene):
     r, g, b = (bright[..., i].astype(int) for i in range(3))
     assert ((r > 120) & (g > 110) & (b < 0.6 * g)).sum() > 50
     assert np.abs(dotted.astype(int) - dark).sum() > 0  # the points are drawn
+    with SpineView(sim, PROBE, completed={"L3": mesh}, partial_m=pts + [0, 0, 0.02],
+                   width=160, height=120) as sv:
+        baked = sv.render(f.qpos, f.T_world_probe, np.zeros(PROBE.image_shape, np.uint8))
+    r, g, b = (baked[..., i].astype(int) for i in range(3))
+    assert ((r > 150) & (g < 80) & (b < 80)).sum() > 20  # the red observed points
     with pytest.raises(ValueError, match="completed surfaces"):
         SpineView(sim, PROBE)
     loop = fan_outline_m(f.T_world_probe, PROBE)

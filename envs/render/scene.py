@@ -76,6 +76,9 @@ class RobotScene:
         self.renderer = mujoco.Renderer(model, int(height), int(width), max_geom=int(max_geom))
         self.camera = mujoco.MjvCamera()
         self.set_camera(camera)
+        #: Scene render flags set on every frame (e.g. ``{mujoco.mjtRndFlag.mjRND_SKYBOX:
+        #: False}``); empty: MuJoCo's defaults.
+        self.render_flags: dict = {}
 
     def set_camera(self, camera: Camera) -> None:
         self.camera.lookat[:] = camera.lookat
@@ -126,6 +129,7 @@ class RobotScene:
     def _update_scene(self, skin_alpha: float | None) -> None:
         if skin_alpha is None:
             self.renderer.update_scene(self.data, self.camera)
+            self._set_flags()
             return
         skin = self.model.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD
         alpha = self.model.geom_rgba[skin, 3].copy()
@@ -134,6 +138,11 @@ class RobotScene:
             self.renderer.update_scene(self.data, self.camera)
         finally:
             self.model.geom_rgba[skin, 3] = alpha
+        self._set_flags()
+
+    def _set_flags(self) -> None:
+        for flag, on in self.render_flags.items():
+            self.renderer.scene.flags[flag] = int(bool(on))
 
     def _next_geom(self):
         """The scene's next free geom (None when the scene is full)."""

@@ -26,12 +26,22 @@ from envs.render.scene import Camera, RobotScene
 
 #: Opacity of the true meshes, the skin and the robot's links.
 TRUTH_ALPHA, SKIN_ALPHA, ROBOT_ALPHA = 0.22, 0.18, 0.22
+PARTIAL_RGBA = (0.9, 0.15, 0.15, 1.0)
+SKIN_RGBA = (0.93, 0.75, 0.65, SKIN_ALPHA)
 _ROBOT_RGB = (0.92, 0.92, 0.95)
 _FAN_LINES, _FAN_SAMPLES = 33, 17  # vertices of the image-plane fan mesh
 
 
 def _rgba(level: str, alpha: float = 1.0) -> list[float]:
     return [c / 255.0 for c in LEVEL_COLORS.get(level, (220, 220, 220))] + [float(alpha)]
+
+
+def _grid_faces(rows: int, cols: int) -> np.ndarray:
+    """(2 (rows-1) (cols-1), 3) triangles of a row-major grid of vertices."""
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    return np.concatenate([np.c_[a, b, c], np.c_[a, c, d]])
 
 
 def _fan_mesh(probe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -45,10 +55,7 @@ def _fan_mesh(probe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     T_image_probe = np.linalg.inv(probe.T_probe_image)
     px = np.c_[verts, np.ones(len(verts))] @ T_image_probe.T  # (col, row, ~0, 1)
     uv = np.c_[(px[:, 0] + 0.5) / w, (px[:, 1] + 0.5) / h].clip(0.0, 1.0)
-    idx = np.arange(_FAN_LINES * _FAN_SAMPLES).reshape(_FAN_LINES, _FAN_SAMPLES)
-    a, b = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel()
-    c, d = idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    faces = np.concatenate([np.c_[a, b, c], np.c_[a, c, d]])
+    faces = _grid_faces(_FAN_LINES, _FAN_SAMPLES)
     # both sides visible: the plane is seen from either side
     faces = np.concatenate([faces, faces[:, ::-1]])
     return verts, faces, uv
@@ -61,6 +68,47 @@ def display_mesh(mesh, max_faces: int):
     if len(mesh.faces) <= max_faces:
         return mesh
     return mesh.simplify_quadric_decimation(face_count=int(max_faces))
+
+
+def points_mesh(points_m: np.ndarray, radius_m: float):
+    """One mesh of small octahedra (8 faces each) centred on ``points_m`` (N, 3): a
+    point cloud drawn in one call instead of one tessellated sphere per point."""
+    import trimesh
+
+    pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+    corner = radius_m * np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0],
+                                  [0, 0, 1], [0, 0, -1]], dtype=np.float64)
+    tri = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4],
+                    [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]])
+    verts = (pts[:, None, :] + corner[None]).reshape(-1, 3)
+    faces = (tri[None] + 6 * np.arange(len(pts))[:, None, None]).reshape(-1, 3)
+    return trimesh.Trimesh(verts, faces, process=False)
+
+
+def skin_mesh(model: mujoco.MjModel, stride: int = 2):
+    """The top surface of ``model``'s height field (the skin) as a mesh in world metres,
+    every ``stride``-th row and column; None without a height field. Drawn translucent
+    instead of the height field, which a renderer draws with its sides and floor: the
+    same look for a third of the blended pixels."""
+    import trimesh
+
+    ids = np.flatnonzero(model.geom_type == mujoco.mjtGeom.mjGEOM_HFIELD)
+    if len(ids) == 0:
+        return None
+    g = int(ids[0])
+    h = int(model.geom_dataid[g])
+    nrow, ncol = int(model.hfield_nrow[h]), int(model.hfield_ncol[h])
+    rx, ry, rz, _ = model.hfield_size[h]
+    adr = int(model.hfield_adr[h])
+    z = model.hfield_data[adr:adr + nrow * ncol].reshape(nrow, ncol)[::stride, ::stride]
+    ys = np.linspace(-ry, ry, nrow)[::stride]  # row 0 at -y
+    xs = np.linspace(-rx, rx, ncol)[::stride]
+    X, Y = np.meshgrid(xs, ys)
+    local = np.c_[X.ravel(), Y.ravel(), rz * z.ravel()]
+    R = np.zeros(9)
+    mujoco.mju_quat2Mat(R, model.geom_quat[g])
+    verts = local @ R.reshape(3, 3).T + model.geom_pos[g]
+    return trimesh.Trimesh(verts, _grid_faces(*z.shape), process=False)
 
 
 def _add_mesh(spec, name: str, mesh, rgba, body=None) -> None:
@@ -82,7 +130,7 @@ def default_camera(shapes: dict) -> Camera:
     lo, hi = pts.min(0), pts.max(0)
     centre = 0.5 * (lo + hi)
     extent = float(np.max(hi - lo))
-    return Camera(lookat=tuple(centre), distance=max(1.8 * extent, 0.12), azimuth=215.0,
+    return Camera(lookat=tuple(centre), distance=max(1.35 * extent, 0.1), azimuth=215.0,
                   elevation=-35.0)
 
 
@@ -96,9 +144,12 @@ class SpineView:
         completed: level -> completed surface (trimesh, world m), drawn opaque in the
             level colours.
         truth: level -> true mesh, drawn translucent in the level colours (None: none).
+        partial_m: (N, 3) observed points (world m), drawn red; fixed for the view's
+            life (points that change go to :meth:`render`).
         width, height: image size (pixels).
         camera: the orbit camera; default :func:`default_camera` of the shapes.
-        max_points: spheres drawn for the partial points (evenly subsampled).
+        max_points: points drawn of ``partial_m`` (evenly subsampled).
+        point_radius_m: their size (m).
         max_faces: faces per drawn mesh (finer meshes are decimated, :func:`display_mesh`).
         shadows, multisample: shadow maps and multisample anti-aliasing (samples per
             pixel; 0 none). Both off by default: on a CPU's software OpenGL they cost
@@ -106,9 +157,10 @@ class SpineView:
     """
 
     def __init__(self, sim, probe, completed: dict | None = None, truth: dict | None = None,
-                 width: int = 640, height: int = 480, camera: Camera | None = None,
-                 max_points: int = 1500, max_faces: int = 4000, shadows: bool = False,
-                 multisample: int = 0) -> None:
+                 partial_m: np.ndarray | None = None, width: int = 640, height: int = 480,
+                 camera: Camera | None = None, max_points: int = 4000,
+                 point_radius_m: float = 0.0008, max_faces: int = 3000,
+                 shadows: bool = False, multisample: int = 0) -> None:
         completed, truth = dict(completed or {}), dict(truth or {})
         if not completed and not truth:
             raise ValueError("give completed surfaces, true meshes or both to draw")
@@ -126,6 +178,13 @@ class SpineView:
         for lv, mesh in truth.items():
             _add_mesh(spec, f"truth_{lv}", display_mesh(mesh, max_faces),
                       _rgba(lv, TRUTH_ALPHA))
+        if partial_m is not None and len(partial_m) and int(max_points) > 0:
+            pts = np.asarray(partial_m, dtype=np.float64).reshape(-1, 3)
+            pts = pts[::max(1, int(np.ceil(len(pts) / int(max_points))))]
+            _add_mesh(spec, "partial", points_mesh(pts, float(point_radius_m)), PARTIAL_RGBA)
+        skin = skin_mesh(sim.model)
+        if skin is not None:
+            _add_mesh(spec, "skin", skin, SKIN_RGBA)
         self._add_image_plane(spec)
         model = spec.compile()
         model.hfield_data[:] = sim.model.hfield_data
@@ -136,9 +195,12 @@ class SpineView:
         self.plane_tex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "bmode")
         self.scene = RobotScene(model, int(width), int(height),
                                 camera or default_camera(completed or truth),
-                                max_geom=int(max_points) + model.ngeom + 200)
+                                max_geom=model.ngeom + 2000)
+        # The sky box and the floor's reflection add nothing to the anatomy and cost a
+        # software renderer a fifth of the frame.
+        self.scene.render_flags = {mujoco.mjtRndFlag.mjRND_SKYBOX: False,
+                                   mujoco.mjtRndFlag.mjRND_REFLECTION: False}
         self.model, self.data = self.scene.model, self.scene.data
-        self.max_points = int(max_points)
         self._mocap = int(model.body_mocapid[model.body("image_plane").id])
 
     def _add_image_plane(self, spec) -> None:
@@ -163,14 +225,16 @@ class SpineView:
 
     @staticmethod
     def _lighten(model: mujoco.MjModel) -> None:
-        """The skin (height field) translucent; the arm, the probe's housing and the
-        pedestal light and translucent (the probe's face stays as it is)."""
+        """The height field hidden (:func:`skin_mesh` draws the skin); the arm, the
+        probe's housing and the pedestal light and translucent (the probe's face stays
+        as it is)."""
         for i in range(model.ngeom):
             name = model.geom(i).name
             if model.geom_type[i] == mujoco.mjtGeom.mjGEOM_HFIELD:
                 model.geom_matid[i] = -1
-                model.geom_rgba[i] = (0.93, 0.75, 0.65, SKIN_ALPHA)
-            elif (model.geom_group[i] == 1 and name != "probe_face") or name == "pedestal":
+                model.geom_rgba[i, 3] = 0.0  # a geom of zero alpha is not drawn
+            elif name == "pedestal" or (model.geom_bodyid[i] != 0 and name != "probe_face"
+                                        and model.geom_group[i] in (0, 1)):
                 model.geom_rgba[i] = (*_ROBOT_RGB, ROBOT_ALPHA)
 
     def close(self) -> None:
@@ -200,12 +264,13 @@ class SpineView:
         mujoco.mjr_uploadTexture(self.model, renderer._mjr_context, self.plane_tex)
 
     def render(self, qpos: np.ndarray, T_world_probe: np.ndarray, image: np.ndarray | None,
-               partial_m: np.ndarray | None = None, compression_m: float = 0.0,
-               partial_rgba=(0.9, 0.15, 0.15, 1.0), point_radius_m: float = 0.0009
-               ) -> np.ndarray:
+               points_m: np.ndarray | None = None, compression_m: float = 0.0,
+               points_rgba=PARTIAL_RGBA, point_radius_m: float = 0.0009,
+               max_points: int = 500) -> np.ndarray:
         """(height, width, 3) uint8: the arm at ``qpos`` (7,) rad, the image plane at
-        ``T_world_probe`` (4, 4) world with ``image`` on it, ``partial_m`` (N, 3) world m
-        as small spheres."""
+        ``T_world_probe`` (4, 4) world with ``image`` on it, and ``points_m`` (N, 3) world
+        m that change from frame to frame as spheres (at most ``max_points``; each costs
+        a tessellated sphere, so the static cloud belongs in the constructor)."""
         T = np.asarray(T_world_probe, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError(f"T_world_probe must be a finite (4, 4) pose, got {T.shape}")
@@ -215,8 +280,8 @@ class SpineView:
         self.data.mocap_pos[self._mocap] = T[:3, 3]
         self.data.mocap_quat[self._mocap] = quat
         spheres = []
-        if partial_m is not None and len(partial_m) and self.max_points:
-            pts = np.asarray(partial_m, dtype=np.float64).reshape(-1, 3)
-            step = max(1, int(np.ceil(len(pts) / self.max_points)))
-            spheres.append((pts[::step], point_radius_m, partial_rgba))
+        if points_m is not None and len(points_m) and max_points > 0:
+            pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+            step = max(1, int(np.ceil(len(pts) / max_points)))
+            spheres.append((pts[::step], point_radius_m, points_rgba))
         return self.scene.render(qpos, compression_m=compression_m, spheres=spheres)
