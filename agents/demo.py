@@ -55,7 +55,8 @@ from completion.model import ShapeCompleter
 from envs.core.io import WeightsError, atomic_path, write_json_atomic, write_text_atomic
 from envs.core.labels import LUMBAR
 from envs.pipeline import PipelineConfig, ScanPipeline
-from envs.render.overlay import Overlay, cloud_to_mesh, echo_distances_m
+from envs.render.cloud_mesh import mesh_cloud
+from envs.render.overlay import Overlay, echo_distances_m
 from envs.render.rerun_log import verify_rrd
 from envs.render.robot_video import write_video
 from envs.render.spine_view import SpineView
@@ -162,7 +163,7 @@ def overlay_shapes(record, patient) -> dict:
     truth, else closed surfaces through the completed clouds."""
     if record.completion_source.startswith("truth"):
         return {lv: patient.spine.meshes[lv] for lv in record.shapes}
-    return {lv: cloud_to_mesh(p) for lv, p in record.shapes.items()}
+    return {lv: mesh_cloud(p) for lv, p in record.shapes.items()}
 
 
 def plan_targets(record, patient, targets) -> list[tuple[str, np.ndarray, np.ndarray]]:

@@ -30,7 +30,8 @@ import torch
 from agents.demo import VIEW_PX
 from agents.replay import ScanRecord, overlay_echo_distances_m, replay
 from benchmarks._common import median_time, parse_args, write_report
-from envs.render.overlay import Overlay, cloud_to_mesh
+from envs.render.cloud_mesh import mesh_cloud
+from envs.render.overlay import Overlay
 from envs.render.spine_view import SpineView
 from envs.world.patients import GelPhantom
 from envs.world.robot import Trajectory
@@ -39,7 +40,7 @@ from envs.world.ultrasound import CurvilinearProbe
 
 def _with_spine_view(patient, record, overlay, probe, repeats: int) -> dict:
     """The replay with the 3D view drawn for every frame (median over ``repeats``)."""
-    shapes = {lv: cloud_to_mesh(p) for lv, p in patient.truth_m.items()}
+    shapes = {lv: mesh_cloud(p) for lv, p in patient.truth_m.items()}
     truth = {lv: m for lv, m in patient.spine.meshes.items() if lv in shapes}
     rng = np.random.default_rng(0)
     pts = np.concatenate(list(patient.truth_m.values()))

@@ -11,7 +11,6 @@ from envs.render.overlay import (
     Overlay,
     PlaneSlicer,
     cloud_section,
-    cloud_to_mesh,
     contour_points,
     densify,
     echo_distances_m,
@@ -143,13 +142,3 @@ def test_echo_pixels_and_distances():
     with pytest.raises(ValueError, match="bone_depth_m"):
         echo_pixels(np.zeros(3), PROBE)
 
-
-def test_cloud_to_mesh_closes_a_sampled_surface():
-    mesh = sphere([0.0, 0.0, 0.1], 0.015)
-    pts = trimesh.sample.sample_surface_even(mesh, 3000, seed=0)[0]
-    out = cloud_to_mesh(pts)
-    assert out.is_watertight
-    r = np.linalg.norm(out.vertices - [0.0, 0.0, 0.1], axis=1)
-    assert abs(np.median(r) - 0.015) < 1.0e-3
-    with pytest.raises(ValueError, match="points_m"):
-        cloud_to_mesh(np.zeros((3, 3)))

@@ -16,10 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import trimesh
-from scipy import ndimage
 from scipy.spatial import cKDTree
-from skimage.measure import marching_cubes
 
 #: RGB colour per level (L1..L5 distinct hues, sacrum grey, T12 / L6 muted).
 LEVEL_COLORS: dict[str, tuple[int, int, int]] = {
@@ -327,37 +324,3 @@ def echo_distances_m(contours: dict[str, np.ndarray], bone_depth_m: np.ndarray, 
         return np.full(len(echo), np.inf)
     return cKDTree(pts).query(echo)[0] * probe.pixel_size_m
 
-
-def cloud_to_mesh(points_m: np.ndarray, spacing_m: float = 1.0e-3, closing_m: float = 3.0e-3):
-    """A closed surface (trimesh, world metres) through a completed point cloud, so its
-    cut through the image plane is a contour rather than scattered dots.
-
-    The points are voxelised at ``spacing_m``, the shell is closed by a morphological
-    closing of radius ``closing_m`` (about the cloud's point spacing), its inside filled
-    and the result meshed by marching cubes. Features thinner than the point spacing
-    are lost; the surface lies within about a voxel of the points.
-
-    Raises:
-        ValueError: fewer than 16 points, non-finite values or a bad spacing.
-    """
-    pts = np.asarray(points_m, dtype=np.float64)
-    if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 16 or not np.isfinite(pts).all():
-        raise ValueError(f"points_m must be finite (N >= 16, 3) world metres, got {pts.shape}")
-    if not (np.isfinite(spacing_m) and 0 < spacing_m and np.isfinite(closing_m)
-            and closing_m >= 0):
-        raise ValueError(f"spacing_m must be > 0 and closing_m >= 0, got {spacing_m}, "
-                         f"{closing_m}")
-    r = int(np.ceil(closing_m / spacing_m))
-    pad = r + 3
-    lo = pts.min(0) - pad * spacing_m
-    idx = np.rint((pts - lo) / spacing_m).astype(np.int64)
-    occ = np.zeros(idx.max(0) + pad + 1, dtype=bool)
-    occ[idx[:, 0], idx[:, 1], idx[:, 2]] = True
-    ball = np.linalg.norm(np.mgrid[-r:r + 1, -r:r + 1, -r:r + 1], axis=0) <= r + 0.5
-    solid = ndimage.binary_fill_holes(ndimage.binary_dilation(occ, ball))
-    solid = ndimage.binary_erosion(solid, ball)
-    if solid.sum() < 8:  # the shell did not close: keep the closed band itself
-        solid = ndimage.binary_closing(occ, ball)
-    field_ = ndimage.gaussian_filter(solid.astype(np.float32), 0.7)
-    verts, faces, _, _ = marching_cubes(field_, 0.5)
-    return trimesh.Trimesh(verts * spacing_m + lo, faces, process=False)

@@ -8,7 +8,7 @@ on its image plane (``world/image_plane``), the axial force (``force``, N). Per 
 (timeline ``step``, a count over the recording): the compounded surface points
 (``world/partial``, coloured by level), the completed vertebrae as surfaces in their
 level colours (``world/completion/<level>``, meshed by
-:func:`envs.render.overlay.cloud_to_mesh`, only the levels the step completed again),
+:func:`envs.render.cloud_mesh.mesh_cloud`, only the levels the step completed again),
 the reward and its terms (``reward/*``), the total quality and each level's CD and F1
 (``metrics/<level>/*``). Per episode: the patient's true vertebra meshes, translucent
 (``world/truth/<level>``), and a text line (``episode``: patient, protocol, seed; at
@@ -29,7 +29,8 @@ import gymnasium as gym
 import numpy as np
 
 from envs.core.labels import LUMBAR
-from envs.render.overlay import LEVEL_COLORS, cloud_to_mesh
+from envs.render.cloud_mesh import mesh_cloud
+from envs.render.overlay import LEVEL_COLORS
 from envs.render.rerun_log import RerunFile, rr
 
 _OTHER = (170, 170, 170)
@@ -132,7 +133,7 @@ class RerunRecorder(gym.Wrapper):
         meshes = {}
         for name in est.changed:
             try:
-                meshes[name] = cloud_to_mesh(est.levels[name].completion_m)
+                meshes[name] = mesh_cloud(est.levels[name].completion_m)
             except ValueError:  # too few points to mesh: keep the level's last surface
                 continue
         self.file.log_meshes("world/completion", meshes)
