@@ -11,11 +11,12 @@ stage, and the overlay's time per frame for meshes and for completed point cloud
 (section points). Also the median distance of the true bone echo from the drawn
 contours, a check that the timed overlay is the right one.
 
-With the 3D view (:class:`envs.render.spine_view.SpineView` at the demo's 480 x 360,
-drawn for every frame: the five lumbar levels meshed from their surface clouds as
-completed shapes would be, the true meshes translucent, 4000 observed points, the live
-B-mode on the image plane): the replay's frames per second with the view and the
-view's time per frame. MuJoCo draws through whatever OpenGL ``MUJOCO_GL`` selects
+With the 3D view (:class:`envs.render.spine_view.SpineView` at the demo's 488 x 360,
+drawn for every frame: the five lumbar levels meshed from their surface clouds by
+:func:`envs.render.cloud_mesh.mesh_cloud` as completed shapes are, 4000 observed
+points, the live B-mode on the image plane; as the demo draws it, and again with the
+true meshes translucent): the replay's frames per second with the view and the view's
+time per frame. MuJoCo draws through whatever OpenGL ``MUJOCO_GL`` selects
 (``egl`` here: software rasterising on a CPU-only machine).
 """
 
@@ -38,10 +39,12 @@ from envs.world.robot import Trajectory
 from envs.world.ultrasound import CurvilinearProbe
 
 
-def _with_spine_view(patient, record, overlay, probe, repeats: int) -> dict:
-    """The replay with the 3D view drawn for every frame (median over ``repeats``)."""
-    shapes = {lv: mesh_cloud(p) for lv, p in patient.truth_m.items()}
-    truth = {lv: m for lv, m in patient.spine.meshes.items() if lv in shapes}
+def _with_spine_view(patient, record, overlay, probe, repeats: int, shapes: dict,
+                     with_truth: bool) -> dict:
+    """The replay with the 3D view drawn for every frame (median over ``repeats``);
+    ``with_truth``: the true meshes drawn too, translucent."""
+    truth = ({lv: m for lv, m in patient.spine.meshes.items() if lv in shapes}
+             if with_truth else None)
     rng = np.random.default_rng(0)
     pts = np.concatenate(list(patient.truth_m.values()))
     partial = pts[rng.choice(len(pts), 4000, replace=False)]
@@ -62,11 +65,10 @@ def _with_spine_view(patient, record, overlay, probe, repeats: int) -> dict:
             fps.append(replay(patient.robot, patient.phantom, record, overlay, probe,
                               keep_frames=False, on_frame=draw).timings_s["frames_per_s"])
         faces = int(sum(sv.model.mesh_facenum))
-    return {"spine_view_size": [w, h],
-            "spine_view_faces": faces,
-            "replay_with_spine_view_frames_per_s": float(np.median(fps)),
-            "spine_view_ms_per_frame": 1e3 * float(np.median(view_s)),
-            "mujoco_gl": os.environ.get("MUJOCO_GL", "")}
+    tag = "_with_truth" if with_truth else ""
+    return {f"spine_view_faces{tag}": faces,
+            f"replay_with_spine_view{tag}_frames_per_s": float(np.median(fps)),
+            f"spine_view{tag}_ms_per_frame": 1e3 * float(np.median(view_s))}
 
 
 def main() -> None:
@@ -98,7 +100,11 @@ def main() -> None:
     cloud_s = median_time(lambda: [cloud_overlay.draw(f.image, f.T_world_image)
                                    for f in frames], repeats=args.repeats)
     d = overlay_echo_distances_m(frames, probe)
-    view = _with_spine_view(patient, record, overlay, probe, args.repeats)
+    shapes = {lv: mesh_cloud(p) for lv, p in patient.truth_m.items()}
+    view = {"spine_view_size": list(VIEW_PX), "mujoco_gl": os.environ.get("MUJOCO_GL", "")}
+    for with_truth in (False, True):
+        view.update(_with_spine_view(patient, record, overlay, probe, args.repeats, shapes,
+                                     with_truth))
     figures = {
         "phantom": "GelPhantom seed 0 (1 mm voxels), L2-L4 spinous tips, 20 mm/s",
         "image_shape": list(probe.image_shape),
