@@ -12,6 +12,7 @@ of the run folder's ``config.toml``), then the run. The machinery lives in ``age
 
 from __future__ import annotations
 
+import importlib.util
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -85,6 +86,8 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         parser.error(f"--resume: no checkpoint at {cfg.resume}")
     if cfg.record_every < 0:
         parser.error(f"--record-every must be >= 0, got {cfg.record_every}")
+    if cfg.record_every > 0 and importlib.util.find_spec("rerun") is None:
+        parser.error("--record-every needs rerun-sdk: pip install 'robous[viz]'")
     if not 0 <= cfg.protocol_budget <= 10:
         parser.error(f"--protocol-budget must be in [0, 10], got {cfg.protocol_budget}")
     for name in ("total_timesteps", "n_envs", "workers", "n_steps", "batch_size", "n_epochs",

@@ -364,15 +364,16 @@ def _write_rerun(out: Path, patient, rec, result, probe, nav: list, spawn: bool,
                  shapes: dict) -> None:
     """``scan.rrd``: the scene, every replayed frame and the navigation, checked by
     loading it back."""
-    rr_rec = ScanRecording(out / "scan.rrd", spawn=spawn)
-    rr_rec.log_scene(patient.spine.meshes, rec.partial,
-                     {} if rec.completion_source.startswith("truth") else rec.shapes,
-                     rec.completion_source, completion_meshes=shapes)
-    for f in result.frames:
-        rr_rec.log_frame(f, probe)
-    for i, r in enumerate(nav):
-        rr_rec.log_navigation(r, i)
-    rrd = rr_rec.close()
+    truth_record = rec.completion_source.startswith("truth")
+    with ScanRecording(out / "scan.rrd", spawn=spawn) as rr_rec:
+        rr_rec.log_scene(patient.spine.meshes, rec.partial, {} if truth_record else rec.shapes,
+                         rec.completion_source,
+                         completion_meshes={} if truth_record else shapes)
+        for f in result.frames:
+            rr_rec.log_frame(f, probe)
+        for i, r in enumerate(nav):
+            rr_rec.log_navigation(r, i)
+    rrd = rr_rec.path
     verify_rrd(rrd)
 
 

@@ -48,6 +48,12 @@ rad, times in s. Per frame (``FRAME_FEATURES``):
 - ``action`` float32 (5): ``dx, dy, orientation, stop, tilt``, the env action of the step
   that acquired the frame, clipped to [-1, 1] as the env acts on it
   (:class:`envs.sweep.env.LumbarSweepEnv`'s Action Space).
+- ``action.next`` float32 (5) and ``step.decision`` bool: the policy decides an action
+  only between steps, from the observation after a step's last frame. ``action`` is the
+  command being executed while the frame was acquired; ``action.next`` is the action
+  decided after the frame's step (the next step's; the step's own on the episode's last
+  step), and ``step.decision`` marks the frame it was decided from (each step's last).
+  For behaviour cloning, learn ``action.next`` on the ``step.decision`` frames.
 - ``step_index`` int64: the env step (1 = first step after reset).
 - the step's figures, repeated on each of its frames: ``step.reward``,
   ``step.reward_quality``, ``step.reward_path``, ``step.quality`` (Q after the step),
@@ -139,6 +145,8 @@ def frame_features(image_shape: tuple[int, int]) -> dict[str, dict]:
         "observation.in_contact": vec(["in_contact"], "bool"),
         "observation.fan": vec(["fan"], "bool"),
         "action": vec(ACTION_NAMES),
+        "action.next": vec(ACTION_NAMES),
+        "step.decision": vec(["decision"], "bool"),
         "step_index": vec(["step_index"], "int64"),
         "step.reward": vec(["reward"]),
         **{k: vec([v]) for k, v in STEP_FIGURES.items()},
@@ -243,6 +251,11 @@ def episode_frames(ep: RecordedEpisode) -> dict[str, np.ndarray]:
         cols["observation.in_contact"].append(fl.in_contact)
         cols["observation.fan"].append(fl.motion == "tilt")
         cols["action"].append(np.repeat(action[None], n, axis=0))
+        nxt_action = ep.steps[step].action if step < len(ep.steps) else action
+        cols["action.next"].append(np.repeat(np.asarray(nxt_action)[None], n, axis=0))
+        decision = np.zeros(n, bool)
+        decision[-1] = True
+        cols["step.decision"].append(decision)
         cols["step_index"].append(np.full(n, step))
         cols["step.reward"].append(np.full(n, reward))
         for feat, key in STEP_FIGURES.items():

@@ -65,7 +65,7 @@ class ScanRecording(RerunFile):
         self.rec.set_time("time", duration=float(frame.time_s))
         self.log_probe(frame.T_world_probe, probe)
         self.log_bmode(frame.image)
-        self.log_image_plane(frame.image, frame.T_world_image)
+        self.log_image_plane(frame.image, frame.T_world_probe, probe)
         Ti = np.asarray(frame.T_world_image)
         strips3d, colors3d = [], []
         for lv, c in frame.contours.items():

@@ -20,7 +20,7 @@ evaluations is kept. Written under ``cfg.out``:
 - ``curve.png`` (training return and held-out CD against steps) and ``eval_table.md``
   (the protocols and the final policy on the held-out patients);
 - ``config.toml``: the run's settings (``python train.py --config RUN/config.toml``
-  repeats the run);
+  repeats the run; a resume writes ``config_resume.toml`` and leaves it as it is);
 - ``recordings/step_<n>.rrd`` with ``cfg.record_every``: one validation episode of the
   policy every that many steps, recorded by :class:`envs.sweep.rerun_recorder.RerunRecorder`.
 
@@ -30,9 +30,11 @@ count, and trains on to ``cfg.total_timesteps``.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
+import random
 import shutil
 import time
 from functools import partial
@@ -167,6 +169,10 @@ class HeldOutEval(BaseCallback):
         return True
 
     def run(self) -> dict:
+        with isolated_rng():
+            return self._run()
+
+    def _run(self) -> dict:
         cfg = self.cfg
         if self.env is None:
             self.env = make_env(self.source, cfg.eval_perception, self.env_kwargs)
@@ -228,14 +234,30 @@ class RecordEpisodes(BaseCallback):
     def record(self) -> Path:
         cfg = self.cfg
         path = cfg.out / "recordings" / f"step_{self.num_timesteps:09d}.rrd"
-        env = RerunRecorder(make_env(self.source, cfg.eval_perception, self.env_kwargs), path)
-        try:
-            run_episode(env, eval_policy(self.model, env, cfg.actions),
-                        patient=self.source.keys()[0], seed=cfg.seed,
-                        start_protocol=cfg.start_protocol)
-        finally:
-            env.close()
+        with isolated_rng():
+            env = RerunRecorder(make_env(self.source, cfg.eval_perception, self.env_kwargs),
+                                path)
+            try:
+                run_episode(env, eval_policy(self.model, env, cfg.actions),
+                            patient=self.source.keys()[0], seed=cfg.seed,
+                            start_protocol=cfg.start_protocol)
+            finally:
+                env.close()
         return path
+
+
+@contextlib.contextmanager
+def isolated_rng():
+    """Run evaluations and recordings without touching the global random states that
+    training draws from (torch's, numpy's, Python's): their episodes may sample (e.g.
+    completion draws), and a run must not depend on how often it is evaluated."""
+    np_state, py_state = np.random.get_state(), random.getstate()  # noqa: NPY002 (SB3 seeds it)
+    with torch.random.fork_rng(devices=[]):
+        try:
+            yield
+        finally:
+            np.random.set_state(np_state)  # noqa: NPY002
+            random.setstate(py_state)
 
 
 def eval_policy(model, env, actions: str):
@@ -405,7 +427,10 @@ def run_training(cfg) -> dict:
     t_start = time.perf_counter()
     cfg.out.mkdir(parents=True, exist_ok=True)
     cfg = _resume_actions(cfg)
-    write_config(cfg, cfg.out / "config.toml", "python train.py")
+    # A resume keeps the run's own config.toml (its repeat trains from scratch) and
+    # writes what the resume was run with beside it.
+    name = "config.toml" if cfg.resume is None else "config_resume.toml"
+    write_config(cfg, cfg.out / name, "python train.py")
     torch.set_num_threads(max(1, cfg.torch_threads))
     env_kwargs, meta = _run_meta(cfg)
     model, venv = _model_and_env(cfg, env_kwargs)

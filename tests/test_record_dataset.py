@@ -112,6 +112,14 @@ def test_tiny_export_reads_back_as_the_episode(tmp_path, capsys):
     np.testing.assert_array_equal(ds.column("step_index"), steps)
     actions = np.concatenate([np.repeat(s.action[None], len(s.frames), 0) for s in ep.steps])
     np.testing.assert_array_equal(ds.column("action"), actions)
+    # the action decided after each step, and the frame it was decided from
+    nxt = [ep.steps[i + 1].action if i + 1 < len(ep.steps) else s.action
+           for i, s in enumerate(ep.steps)]
+    np.testing.assert_array_equal(ds.column("action.next"), np.concatenate(
+        [np.repeat(a[None], len(s.frames), 0) for a, s in zip(nxt, ep.steps, strict=True)]))
+    decision = ds.column("step.decision").astype(bool)
+    assert decision.sum() == len(logs) and decision[-1]
+    assert np.all(np.diff(ds.column("step_index"))[decision[:-1]] > 0)
     step_actions = np.asarray([s.action for s in ep.steps])  # as the env acted on them
     assert np.all(step_actions[:, 3] < 0.8)  # the Linear scan's segments (no stop yet)
     # Rewards: next.reward on each step's last frame, summing to the return.

@@ -78,8 +78,9 @@ def _rows(path: Path) -> list[dict]:
 
 @pytest.mark.slow
 def test_train_config_file_repeats_a_run(tmp_path, one_torch_thread):
-    """A short oracle run writes config.toml; ``--config`` with only another ``--out``
-    gives the same held-out evaluations and the same training episodes."""
+    """A short oracle run writes config.toml; ``--config`` with another ``--out`` (and no
+    recordings) gives the same held-out evaluations and the same training episodes: the
+    recordings of the first run changed nothing either."""
     first = tmp_path / "a"
     assert train.main(["--total-timesteps", "16", "--n-envs", "1", "--n-steps", "8",
                        "--batch-size", "8", "--n-epochs", "1", "--eval-every", "8",
@@ -89,16 +90,18 @@ def test_train_config_file_repeats_a_run(tmp_path, one_torch_thread):
     config = first / "config.toml"
     assert 'eval_perception = "oracle"' in config.read_text()
     second = tmp_path / "b"
-    assert train.main(["--config", str(config), "--out", str(second)]) == 0
+    assert train.main(["--config", str(config), "--out", str(second),
+                       "--record-every", "0"]) == 0
+    assert not (second / "recordings").exists()
     a, b = _rows(first / "eval.csv"), _rows(second / "eval.csv")
     assert len(a) >= 2 and a == b
     ma = (first / "monitor_000000000.monitor.csv").read_text().splitlines()[2:]
     mb = (second / "monitor_000000000.monitor.csv").read_text().splitlines()[2:]
     assert [r.split(",")[:2] for r in ma] == [r.split(",")[:2] for r in mb]  # reward, length
     # --record-every: a validation episode recorded at the start and at step 16
-    rrds = sorted(p.name for p in (second / "recordings").glob("*.rrd"))
+    rrds = sorted(p.name for p in (first / "recordings").glob("*.rrd"))
     assert rrds == ["step_000000000.rrd", "step_000000016.rrd"]
-    data = read_rrd(second / "recordings" / rrds[-1])
+    data = read_rrd(first / "recordings" / rrds[-1])
     assert len(data["/force"]) and "/reward/total" in data
 
 

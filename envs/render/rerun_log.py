@@ -16,6 +16,7 @@ rerun-sdk is optional (the ``viz`` extra): importing this module does not import
 
 from __future__ import annotations
 
+import functools
 import shutil
 import subprocess
 import sys
@@ -24,7 +25,14 @@ from pathlib import Path
 import numpy as np
 
 from envs.render.overlay import LEVEL_COLORS
-from envs.render.scene import fan_outline_m
+from envs.render.scene import fan_mesh, fan_outline_m
+
+
+@functools.lru_cache(maxsize=8)
+def _fan(probe):
+    """:func:`envs.render.scene.fan_mesh` of ``probe`` (a frozen, hashable dataclass)."""
+    return fan_mesh(probe)
+
 
 GREEN, RED, BLUE, YELLOW = (40, 200, 60), (230, 40, 40), (40, 90, 240), (250, 230, 30)
 
@@ -86,21 +94,19 @@ class RerunFile:
         """The B-mode image (H, W) uint8 at the current time."""
         self.rec.log("bmode/image", rr().Image(np.asarray(image)))
 
-    def log_image_plane(self, image: np.ndarray, T_world_image: np.ndarray,
+    def log_image_plane(self, image: np.ndarray, T_world_probe: np.ndarray, probe,
                         entity: str = "world/image_plane") -> None:
-        """The B-mode (H, W) uint8 as a texture on its image plane in 3D: a quad whose
-        corners are the image corners mapped by ``T_world_image`` (pixel -> world m)."""
+        """The B-mode (H, W) uint8 as a texture on its image plane in 3D: the fan mesh of
+        :func:`envs.render.scene.fan_mesh` at the probe pose ``T_world_probe`` (4, 4)."""
         img = np.asarray(image, dtype=np.uint8)
-        h, w = img.shape[:2]
-        T = np.asarray(T_world_image, dtype=np.float64)
-        px = np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]])
-        corners = px @ T[:3, :2].T + T[:3, 3]
-        rgb = np.repeat(img[..., None], 3, axis=2) if img.ndim == 2 else img
+        if img.shape != tuple(probe.image_shape):
+            raise ValueError(f"image must be {tuple(probe.image_shape)}, got {img.shape}")
+        verts, faces, uv = _fan(probe)
+        T = np.asarray(T_world_probe, dtype=np.float64)
         self.rec.log(entity, rr().Mesh3D(
-            vertex_positions=corners.astype(np.float32),
-            triangle_indices=np.array([[0, 1, 2], [0, 2, 3]], np.uint32),
-            vertex_texcoords=np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float32),
-            albedo_texture=rgb))
+            vertex_positions=(verts @ T[:3, :3].T + T[:3, 3]).astype(np.float32),
+            triangle_indices=faces.astype(np.uint32), vertex_texcoords=uv.astype(np.float32),
+            albedo_texture=np.repeat(img[..., None], 3, axis=2)))
 
     def log_scalar(self, entity: str, value: float) -> None:
         self.rec.log(entity, rr().Scalars(float(value)))
@@ -123,6 +129,24 @@ class RerunFile:
         """A cloud (N, 3) world m."""
         pts = np.asarray(points, dtype=np.float32).reshape(-1, 3)
         self.rec.log(entity, rr().Points3D(pts, colors=color, radii=radius_m), static=static)
+
+    def __enter__(self) -> RerunFile:
+        return self
+
+    def __exit__(self, exc_type, *exc) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    def abort(self) -> None:
+        """Stop recording and delete the unfinished file (nothing half-written stays)."""
+        if self.closed:
+            return
+        self.rec.disconnect()
+        if self._tmp is not None:
+            self._tmp.unlink(missing_ok=True)
+        self.closed = True
 
     def close(self) -> Path | None:
         """Flush, finish the file and rename it into place; returns the .rrd path."""

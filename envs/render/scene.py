@@ -48,6 +48,36 @@ def fan_outline_m(T_world_probe: np.ndarray, probe, n_arc: int = 24) -> np.ndarr
     return loop @ T[:3, :3].T + T[:3, 3]
 
 
+_FAN_LINES, _FAN_SAMPLES = 33, 17  # vertices of the image-plane fan mesh
+
+
+def grid_faces(rows: int, cols: int) -> np.ndarray:
+    """(2 (rows-1) (cols-1), 3) triangles of a row-major grid of vertices."""
+    idx = np.arange(rows * cols).reshape(rows, cols)
+    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
+    c, d = idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
+    return np.concatenate([np.c_[a, b, c], np.c_[a, c, d]])
+
+
+def fan_mesh(probe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices (V, 3) probe-frame m, faces (F, 3), texcoords (V, 2)) of the image
+    plane's fan: a grid over its lines and depths, each vertex's texture coordinate the
+    scan-converted image's (pixel centres at (col + 0.5) / W, (row + 0.5) / H); the
+    faces twice, once per side."""
+    lines = np.linspace(0.0, probe.n_lines - 1, _FAN_LINES)
+    samples = np.linspace(0.0, probe.n_samples - 1, _FAN_SAMPLES)
+    L, S = np.meshgrid(lines, samples, indexing="ij")
+    verts = probe.polar_to_probe(L.ravel(), S.ravel())
+    h, w = probe.image_shape
+    T_image_probe = np.linalg.inv(probe.T_probe_image)
+    px = np.c_[verts, np.ones(len(verts))] @ T_image_probe.T  # (col, row, ~0, 1)
+    uv = np.c_[(px[:, 0] + 0.5) / w, (px[:, 1] + 0.5) / h].clip(0.0, 1.0)
+    faces = grid_faces(_FAN_LINES, _FAN_SAMPLES)
+    # both sides visible: the plane is seen from either side
+    faces = np.concatenate([faces, faces[:, ::-1]])
+    return verts, faces, uv
+
+
 #: A cloud of spheres: points (N, 3) world m, radius (m), RGBA in [0, 1].
 Spheres = tuple[np.ndarray, float, tuple]
 #: A polyline: points (K, 3) world m, RGBA in [0, 1], line width (px).

@@ -22,43 +22,17 @@ import mujoco
 import numpy as np
 
 from envs.render.overlay import LEVEL_COLORS
-from envs.render.scene import Camera, RobotScene
+from envs.render.scene import Camera, RobotScene, fan_mesh, grid_faces
 
 #: Opacity of the true meshes, the skin and the robot's links.
 TRUTH_ALPHA, SKIN_ALPHA, ROBOT_ALPHA = 0.22, 0.18, 0.22
 PARTIAL_RGBA = (0.9, 0.15, 0.15, 1.0)
 SKIN_RGBA = (0.93, 0.75, 0.65, SKIN_ALPHA)
 _ROBOT_RGB = (0.92, 0.92, 0.95)
-_FAN_LINES, _FAN_SAMPLES = 33, 17  # vertices of the image-plane fan mesh
 
 
 def _rgba(level: str, alpha: float = 1.0) -> list[float]:
     return [c / 255.0 for c in LEVEL_COLORS.get(level, (220, 220, 220))] + [float(alpha)]
-
-
-def _grid_faces(rows: int, cols: int) -> np.ndarray:
-    """(2 (rows-1) (cols-1), 3) triangles of a row-major grid of vertices."""
-    idx = np.arange(rows * cols).reshape(rows, cols)
-    a, b = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel()
-    c, d = idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
-    return np.concatenate([np.c_[a, b, c], np.c_[a, c, d]])
-
-
-def _fan_mesh(probe) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(vertices (V, 3) probe-frame m, faces (F, 3), texcoords (V, 2)) of the image
-    plane's fan: a grid over its lines and depths, textured by the scan-converted image."""
-    lines = np.linspace(0.0, probe.n_lines - 1, _FAN_LINES)
-    samples = np.linspace(0.0, probe.n_samples - 1, _FAN_SAMPLES)
-    L, S = np.meshgrid(lines, samples, indexing="ij")
-    verts = probe.polar_to_probe(L.ravel(), S.ravel())
-    h, w = probe.image_shape
-    T_image_probe = np.linalg.inv(probe.T_probe_image)
-    px = np.c_[verts, np.ones(len(verts))] @ T_image_probe.T  # (col, row, ~0, 1)
-    uv = np.c_[(px[:, 0] + 0.5) / w, (px[:, 1] + 0.5) / h].clip(0.0, 1.0)
-    faces = _grid_faces(_FAN_LINES, _FAN_SAMPLES)
-    # both sides visible: the plane is seen from either side
-    faces = np.concatenate([faces, faces[:, ::-1]])
-    return verts, faces, uv
 
 
 def display_mesh(mesh, max_faces: int):
@@ -108,7 +82,7 @@ def skin_mesh(model: mujoco.MjModel, stride: int = 2):
     R = np.zeros(9)
     mujoco.mju_quat2Mat(R, model.geom_quat[g])
     verts = local @ R.reshape(3, 3).T + model.geom_pos[g]
-    return trimesh.Trimesh(verts, _grid_faces(*z.shape), process=False)
+    return trimesh.Trimesh(verts, grid_faces(*z.shape), process=False)
 
 
 def _add_mesh(spec, name: str, mesh, rgba, body=None) -> None:
@@ -211,7 +185,7 @@ class SpineView:
         mat = spec.add_material(name="bmode")
         mat.textures[mujoco.mjtTextureRole.mjTEXROLE_RGB] = "bmode"
         mat.emission = 1.0  # the image is shown as it is, not shaded
-        verts, faces, uv = _fan_mesh(self.probe)
+        verts, faces, uv = fan_mesh(self.probe)
         m = spec.add_mesh(name="image_plane")
         m.uservert = verts.ravel().tolist()
         m.userface = faces.astype(np.int32).ravel().tolist()
@@ -259,9 +233,14 @@ class SpineView:
         adr = int(self.model.tex_adr[self.plane_tex])
         self.model.tex_data[adr:adr + rgb.size] = rgb.ravel()
         renderer = self.scene.renderer
-        # the texture lives on the GPU side of the renderer's context: upload it there
-        renderer._gl_context.make_current()
-        mujoco.mjr_uploadTexture(self.model, renderer._mjr_context, self.plane_tex)
+        # The texture lives in the renderer's OpenGL context: upload it there (the
+        # context is not public API of mujoco.Renderer; fail clearly if it moves).
+        gl, mjr = (getattr(renderer, n, None) for n in ("_gl_context", "_mjr_context"))
+        if gl is None or mjr is None:
+            raise RuntimeError(f"mujoco {mujoco.__version__}: mujoco.Renderer has no "
+                               f"_gl_context / _mjr_context to upload the B-mode texture")
+        gl.make_current()
+        mujoco.mjr_uploadTexture(self.model, mjr, self.plane_tex)
 
     def render(self, qpos: np.ndarray, T_world_probe: np.ndarray, image: np.ndarray | None,
                points_m: np.ndarray | None = None, compression_m: float = 0.0,
