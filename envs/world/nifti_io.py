@@ -23,7 +23,12 @@ from envs.world.anatomy import Spine, clean_mesh
 
 #: RAS (mm) -> world axes: x = R (right), y = S (cranial), z = -A (posterior); det +1
 M_WORLD_RAS = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
-KEPT = ("L1", "L2", "L3", "L4", "L5", "S")
+#: Levels meshed from a label volume, cranial first: every VerSe vertebra label of the
+#: lumbar region (T12 and a lumbarised L6 are bone of the phantom too).
+KEPT = ("T12", "L1", "L2", "L3", "L4", "L5", "L6", "S")
+#: First word of the ``descrip`` header field of files written by
+#: :func:`write_label_nifti` whose affine is already this project's world (the table).
+ROBOUS_TAG = "robous-world"
 
 
 def read_label_volume(path) -> tuple[np.ndarray, np.ndarray]:
@@ -59,8 +64,28 @@ def read_label_volume(path) -> tuple[np.ndarray, np.ndarray]:
     return data, affine
 
 
+def read_robous_header(path) -> dict[str, str]:
+    """The ``key=value`` fields that :func:`write_label_nifti` left in the ``descrip``
+    header of ``path`` (e.g. ``{"tissue_seed": "3", "kind": "patient"}``); {} for a
+    file that RoboUS did not write (its affine is a scanner's, not the table's)."""
+    import nibabel as nib
+
+    if not Path(path).exists():
+        raise ValueError(f"NIfTI file not found: {path}")
+    try:
+        raw = nib.load(str(path)).header["descrip"]
+    except Exception as exc:  # noqa: BLE001 - any parse failure is a bad file
+        raise ValueError(f"cannot read {path} as NIfTI: {exc}") from exc
+    text = bytes(np.asarray(raw).tobytes()).split(b"\0", 1)[0].decode("ascii", "replace")
+    words = text.split()
+    if not words or words[0] != ROBOUS_TAG:
+        return {}
+    return dict(w.split("=", 1) for w in words[1:] if "=" in w)
+
+
 def spine_from_nifti(path, smooth_vox: float = 0.5):
-    """:class:`envs.world.anatomy.Spine` of L1-L5 and the sacrum of a VerSe label NIfTI.
+    """:class:`envs.world.anatomy.Spine` of the vertebrae (T12, L1-L5, L6) and the
+    sacrum of a VerSe label NIfTI.
 
     Each kept level is meshed by marching cubes on its (lightly smoothed) mask in
     voxel space and mapped to world metres through the affine and
@@ -106,14 +131,18 @@ def spine_from_nifti(path, smooth_vox: float = 0.5):
     return Spine(meshes=meshes, landmarks={}, seed=None, params=params)
 
 
-def write_label_nifti(path, labels: np.ndarray, origin_m, spacing_m: float) -> Path:
+def write_label_nifti(path, labels: np.ndarray, origin_m, spacing_m: float,
+                      fields: dict | None = None) -> Path:
     """Write a world-aligned uint8 label volume as NIfTI (RAS mm affine).
 
     ``origin_m``: world position (metres) of voxel (0, 0, 0); ``spacing_m``: isotropic
     voxel size (metres). Voxel axes i, j, k run along world x, y, z, i.e. R, S and
     posterior (the inverse of :data:`M_WORLD_RAS`, det +1), so
     :func:`spine_from_nifti` reads the same world coordinates back. ``.nii`` or
-    ``.nii.gz`` by the file name; written through a temporary file.
+    ``.nii.gz`` by the file name; written through a temporary file. ``fields``
+    (``key=value`` words, no spaces, 80 characters in all) go into the ``descrip``
+    header after :data:`ROBOUS_TAG`, which marks the affine as this project's world
+    (:func:`read_robous_header` reads them back).
     """
     import nibabel as nib
 
@@ -130,6 +159,13 @@ def write_label_nifti(path, labels: np.ndarray, origin_m, spacing_m: float) -> P
     img.header.set_xyzt_units("mm")
     img.set_qform(aff, code=1)
     img.set_sform(aff, code=1)
+    words = [ROBOUS_TAG, *(f"{k}={v}" for k, v in (fields or {}).items())]
+    text = " ".join(words)
+    if any(" " in str(k) + str(v) or "=" in str(k) for k, v in (fields or {}).items()) \
+            or len(text) > 79:
+        raise ValueError(f"fields must be short key=value words without spaces (80 "
+                         f"characters in all), got {fields!r}")
+    img.header["descrip"] = text.encode("ascii")
     blob = img.to_bytes()
     if path.name.endswith(".gz"):
         blob = gzip.compress(blob, compresslevel=1, mtime=0)

@@ -26,9 +26,10 @@ from envs.core.geometry import sample_complete
 from envs.core.labels import LUMBAR
 from envs.world.anatomy import Spine, sample_spine
 from envs.world.level_truth import LevelOracle
-from envs.world.nifti_io import spine_from_nifti
+from envs.world.nifti_io import read_robous_header, spine_from_nifti
 from envs.world.phantom import Phantom
 from envs.world.robot import RobotSim
+from envs.world.spine_estimate import estimate_spine, with_estimates
 
 #: Built patients kept per process (each holds a label volume and a MuJoCo model).
 CACHE_SIZE = 8
@@ -122,29 +123,11 @@ def build_patient(phantom, key: str, half_x_m: float = REGION_HALF_X_M,
 
 
 def landmarks_from_meshes(meshes: dict) -> dict[str, np.ndarray]:
-    """Approximate operator landmarks of a spine known only by its meshes.
-
-    Per lumbar level: ``spinous_tip`` = the most posterior vertex within 1 cm of the
-    level's midline, ``tp_right`` / ``tp_left`` = the vertices of largest / smallest
-    world x (x points to the patient's right), ``body_center`` = the mesh centroid;
-    ``S/crest`` = the most posterior sacrum vertex.
-    """
-    out: dict[str, np.ndarray] = {}
-    for name, mesh in meshes.items():
-        v = np.asarray(mesh.vertices, dtype=np.float64)
-        if name == "S":
-            out["S/crest"] = v[np.argmax(v[:, 2])]
-            continue
-        if name not in LUMBAR and name != "T12":
-            continue
-        cx = float(np.median(v[:, 0]))
-        mid = v[np.abs(v[:, 0] - cx) < 0.01]
-        out[f"{name}/spinous_tip"] = (mid if len(mid) else v)[np.argmax((mid if len(mid)
-                                                                          else v)[:, 2])]
-        out[f"{name}/tp_right"] = v[np.argmax(v[:, 0])]
-        out[f"{name}/tp_left"] = v[np.argmin(v[:, 0])]
-        out[f"{name}/body_center"] = np.asarray(mesh.centroid, dtype=np.float64)
-    return out
+    """Operator landmarks of a spine known only by its meshes (world metres), under
+    the generator's names and definitions: :func:`envs.world.spine_estimate.estimate_spine`
+    (body centres from the endplates, spinous and transverse-process tips, lamina and
+    facet centres, ``S/top``, ``S/crest``)."""
+    return estimate_spine(meshes).landmarks
 
 
 def _cached(key: tuple, build) -> Patient:
@@ -248,13 +231,42 @@ class GelPhantom(SyntheticPatients):
                          mesh_spacing_m=mesh_spacing_m)
 
 
-def recentre(spine, l3_z_m: float = 0.115):
-    """A copy of ``spine`` translated so its L3 body centre is at (0, 0, ``l3_z_m``) m.
+#: Height (m) above the table of the most anterior point of the lumbar bodies of a
+#: recentred spine: the middle of the generator's draw (envs.world.anatomy, 65-90 mm).
+Z_ANTERIOR_M = 0.0775
+PLACEMENTS = ("auto", "recentre", "keep")
+
+
+def _anterior_z(spine) -> float:
+    """World z (m) of the most anterior point of the lumbar bodies: the anterior wall
+    centre of each body frame (as :func:`envs.world.anatomy.sample_spine` places a
+    spine), else the lowest lumbar vertex."""
+    frames, sizes = spine.params.get("frames", {}), spine.params.get("levels", {})
+    zs = []
+    for lv in LUMBAR:
+        if lv in frames and lv in sizes and "D" in sizes[lv]:
+            T = np.asarray(frames[lv])
+            zs.append(float((T[:3, 3] - T[:3, 2] * sizes[lv]["D"] * 0.5e-3)[2]))
+    if zs:
+        return min(zs)
+    return min(float(np.asarray(spine.meshes[lv].vertices)[:, 2].min())
+               for lv in LUMBAR if lv in spine.meshes)
+
+
+def recentre(spine, z_anterior_m: float = Z_ANTERIOR_M):
+    """A copy of ``spine`` translated so its L3 body centre is at x = y = 0 and the
+    most anterior point of its lumbar bodies ``z_anterior_m`` above the table, the way
+    :func:`envs.world.anatomy.sample_spine` places a sampled spine.
 
     Loaded spines come in their scanner's world; the robot's reach is set up around
-    the L3 body centre at the origin of the table.
+    the L3 body centre at the origin of the table. Meshes, landmarks and body frames
+    (``params["frames"]``) move together; ``params["recentre_shift_m"]`` holds the
+    (3,) shift (m).
     """
-    shift = np.array([0.0, 0.0, l3_z_m]) - _lumbar_center(spine)
+    if not (np.isfinite(z_anterior_m) and 0.0 < z_anterior_m < 0.5):
+        raise ValueError(f"z_anterior_m must be in (0, 0.5) m, got {z_anterior_m}")
+    c = _lumbar_center(spine)
+    shift = np.array([-c[0], -c[1], z_anterior_m - _anterior_z(spine)])
     meshes = {}
     for name, mesh in spine.meshes.items():
         m = mesh.copy()
@@ -262,27 +274,44 @@ def recentre(spine, l3_z_m: float = 0.115):
         meshes[name] = m
     landmarks = {k: np.asarray(v, dtype=np.float64) + shift for k, v in spine.landmarks.items()}
     params = {**spine.params, "recentre_shift_m": shift}
+    if "frames" in spine.params:
+        frames = {}
+        for name, T in spine.params["frames"].items():
+            T = np.array(T, dtype=np.float64)
+            T[:3, 3] += shift
+            frames[name] = T
+        params["frames"] = frames
     return Spine(meshes=meshes, landmarks=landmarks, seed=spine.seed, params=params)
 
 
 class NiftiPatients(PatientSource):
     """Patients from VerSe-style vertebra label NIfTI files.
 
-    The spine is moved so the L3 body centre is at the table's origin (see
-    :func:`recentre`); where the file gives no landmarks, the operator's ones are
-    estimated from the meshes (:func:`landmarks_from_meshes`). Soft tissue is built
-    around the bones as for a synthetic patient.
+    Every vertebra label (19 T12, 20-24 L1-L5, 25 L6) and the sacrum (26) are bone of
+    the phantom. The landmarks, body frames and body / canal sizes that a sampled spine
+    carries are estimated from the meshes (:mod:`envs.world.spine_estimate`), so the
+    soft tissue (discs, canal, ligaments, skin-to-lamina depth), the operator's points
+    and the scan region are built as for a synthetic patient.
 
     Args:
         paths: NIfTI files (``.nii`` / ``.nii.gz``).
         tissue: ``"patient"`` or ``"phantom"``.
         spacing_m: label-volume voxel size (m).
+        tissue_seed: seed of the soft-tissue draw (a non-negative integer); None: the
+            seed :meth:`envs.world.phantom.Phantom.to_nifti` recorded in the file (the
+            same soft tissue as the phantom written), else 0.
+        placement: ``"recentre"``: move the spine so its L3 body centre is at the
+            table's origin (:func:`recentre`, for a scanner's frame); ``"keep"``: use the
+            file's world as it is; ``"auto"`` (default): keep a file that
+            ``Phantom.to_nifti`` wrote (its affine is already the table's world),
+            recentre any other.
     """
 
     kind = "nifti"
 
     def __init__(self, paths: Sequence[str | Path], tissue: str = "patient",
-                 spacing_m: float = 1e-3) -> None:
+                 spacing_m: float = 1e-3, tissue_seed: int | None = None,
+                 placement: str = "auto") -> None:
         if isinstance(paths, (str, Path)):
             paths = [paths]
         self.paths = [Path(p) for p in paths]
@@ -294,21 +323,36 @@ class NiftiPatients(PatientSource):
         if tissue not in ("patient", "phantom"):
             raise ValueError(f"tissue must be 'patient' or 'phantom', got {tissue!r}")
         _check_spacing(spacing_m)
+        if tissue_seed is not None and (isinstance(tissue_seed, bool) or not isinstance(
+                tissue_seed, (int, np.integer)) or tissue_seed < 0):
+            raise ValueError(f"tissue_seed must be a non-negative integer or None, got "
+                             f"{tissue_seed!r}")
+        if placement not in PLACEMENTS:
+            raise ValueError(f"placement must be one of {PLACEMENTS}, got {placement!r}")
         self.tissue, self.spacing_m = tissue, float(spacing_m)
+        self.tissue_seed, self.placement = tissue_seed, placement
         self._keys = [str(p) for p in self.paths]
 
     def keys(self) -> list[str]:
         return self._keys
 
     def _cache_id(self) -> tuple:
-        return (self.tissue, self.spacing_m)
+        # the files' size and time too: a file written again is a new patient
+        stamps = tuple((str(p), p.stat().st_mtime_ns, p.stat().st_size) for p in self.paths
+                       if p.is_file())
+        return (self.tissue, self.spacing_m, self.tissue_seed, self.placement, stamps)
 
     def _build(self, key: str) -> Patient:
-        spine = recentre(spine_from_nifti(key))
-        if not spine.landmarks:
-            spine = Spine(meshes=spine.meshes, landmarks=landmarks_from_meshes(spine.meshes),
-                          seed=None, params=spine.params)
-        phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m, seed=0)
+        header = read_robous_header(key)
+        spine = with_estimates(spine_from_nifti(key))
+        if self.placement == "recentre" or (self.placement == "auto" and not header):
+            spine = recentre(spine)
+        seed = self.tissue_seed
+        if seed is None:
+            rec = header.get("tissue_seed", "")
+            seed = int(rec) if rec.isdigit() else 0
+        phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m,
+                                     seed=seed)
         phantom.kind = "nifti"
         phantom.meta["source"] = key
         return build_patient(phantom, Path(key).name)

@@ -34,8 +34,9 @@ import trimesh
 
 from envs.core.labels import BONE_LABELS
 from envs.world.anatomy import Spine, write_meshes
-from envs.world.nifti_io import spine_from_nifti, write_label_nifti
+from envs.world.nifti_io import read_robous_header, spine_from_nifti, write_label_nifti
 from envs.world.phantom_build import build_phantom, spine_from_meshes
+from envs.world.spine_estimate import with_estimates
 
 
 @dataclass
@@ -141,34 +142,48 @@ class Phantom:
         """Phantom around level meshes: ``{level: trimesh or mesh file path}``.
 
         Levels are ``"L1"``..``"L5"``, ``"S"`` (and ``"T12"``, ``"L6"``), world metres,
-        watertight. Soft tissue as in :meth:`from_spine` (no ligaments: there are no
-        landmarks; discs from estimated body frames).
+        watertight. The landmarks, body frames and body / canal sizes a sampled spine
+        carries are estimated from the meshes (:mod:`envs.world.spine_estimate`), so
+        discs, canal, ligaments and the skin-to-lamina depth are built as in
+        :meth:`from_spine`.
         """
         return cls.from_spine(spine_from_meshes(meshes), kind=kind, spacing_m=spacing_m,
                               seed=seed)
 
     @classmethod
     def from_nifti(cls, path, tissue: str = "patient", spacing_m: float = 0.5e-3,
-                   seed: int = 0) -> Phantom:
+                   seed: int | None = None) -> Phantom:
         """Phantom from a VerSe-style vertebra label NIfTI (19 T12, 20-24 L1-L5, 25 L6,
         26 sacrum; other labels ignored).
 
         The affine decides the world frame: NIfTI world is RAS millimetres, rotated
         (never mirrored) into this project's world (x = R, the patient's right;
-        y = S, cranial; z = -A, posterior; see :mod:`envs.world.nifti_io`). L1-L5 and
-        the sacrum are meshed (marching cubes) and soft tissue is built around them as
-        for a sampled spine (``tissue``: ``"patient"`` or ``"phantom"``); the result
-        has ``kind="nifti"``.
+        y = S, cranial; z = -A, posterior; see :mod:`envs.world.nifti_io`). Every
+        vertebra label and the sacrum are meshed (marching cubes) and bone in the
+        phantom; the landmarks and body frames are estimated from the meshes
+        (:mod:`envs.world.spine_estimate`) and soft tissue is built around them as for
+        a sampled spine (``tissue``: ``"patient"`` or ``"phantom"``); the result has
+        ``kind="nifti"``.
+
+        Args:
+            seed: seed of the soft-tissue draw; None: the one :meth:`to_nifti` recorded
+                in the file (the same tissue again), else 0.
+
+        A bone whose parts cannot be measured (a cut-off or unusual vertebra) gets
+        cruder estimates, listed in ``spine.params["estimate_notes"]``.
 
         Raises:
             ValueError: not a 3-D volume, non-integer labels, or no lumbar label
                 (the message lists the labels found).
         """
-        spine = spine_from_nifti(path)
+        spine = with_estimates(spine_from_nifti(path))
+        if seed is None:
+            rec = read_robous_header(path).get("tissue_seed", "")
+            seed = int(rec) if rec.isdigit() else 0
         ph = cls.from_spine(spine, kind=tissue, spacing_m=spacing_m, seed=seed)
         ph.kind = "nifti"
         ph.meta["source"] = str(path)
-        ph.meta["tissue"] = tissue
+        ph.meta["tissue_kind"] = tissue  # meta["tissue"] keeps the soft-tissue draw
         return ph
 
     # ------------------------------------------------------------------ writers
@@ -176,11 +191,18 @@ class Phantom:
         """Write the labels as a uint8 NIfTI with a RAS-millimetre affine (voxel axes
         along R, S and posterior: world x, y, z).
 
-        ``bones_only`` keeps only the vertebra labels (a VerSe-style mask)."""
+        ``bones_only`` keeps only the vertebra labels (a VerSe-style mask). The header's
+        ``descrip`` marks the affine as this project's world and records the phantom's
+        soft-tissue seed and kind, so :class:`envs.world.patients.NiftiPatients` and
+        :meth:`from_nifti` rebuild the same patient from a bones-only file."""
         labels = self.labels
         if bones_only:
             labels = np.where(np.isin(labels, list(BONE_LABELS)), labels, 0).astype(np.uint8)
-        write_label_nifti(path, labels, self.origin_m, self.spacing_m)
+        fields = {"kind": self.kind}
+        seed = self.meta.get("seed")
+        if seed is not None:
+            fields["tissue_seed"] = int(seed)
+        write_label_nifti(path, labels, self.origin_m, self.spacing_m, fields)
 
     def write_meshes(self, out_dir, fmt: str = "ply") -> dict:
         """Write the spine's per-level meshes (``<level>.ply`` / ``.stl``, metres)."""

@@ -25,6 +25,7 @@ from envs.world.soft_tissue import (
     frames_from_params,
     midline_envelope,
 )
+from envs.world.spine_estimate import with_estimates
 from envs.world.voxelize import voxelize
 
 KINDS = ("patient", "phantom")
@@ -32,7 +33,9 @@ SURFACE_GRID_M = 2e-3  #: node spacing of the back-surface height field
 
 
 def spine_from_meshes(meshes: dict):
-    """A :class:`envs.world.anatomy.Spine` (no landmarks) from ``{level: trimesh or path}``."""
+    """A :class:`envs.world.anatomy.Spine` from ``{level: trimesh or path}`` (world
+    metres), with the landmarks, body frames and sizes estimated from the meshes
+    (:func:`envs.world.spine_estimate.with_estimates`)."""
     if not isinstance(meshes, dict) or not meshes:
         raise ValueError(f"meshes must be a non-empty dict level -> mesh, got {type(meshes)}")
     known = set(L.LEVEL_LABELS)
@@ -51,7 +54,7 @@ def spine_from_meshes(meshes: dict):
         out[name] = m
     if not any(n in out for n in L.LUMBAR):
         raise ValueError(f"no lumbar level among {sorted(out)}")
-    return Spine(meshes=out, landmarks={}, seed=None, params={})
+    return with_estimates(Spine(meshes=out, landmarks={}, seed=None, params={}))
 
 
 def _tissue_draw(rng: np.random.Generator) -> dict:
@@ -68,7 +71,13 @@ def _crop(spine, spacing: float, half_width: float) -> tuple[np.ndarray, np.ndar
     """World box (lo, hi) of the volume before the top is known."""
     names = [n for n in spine.meshes if n != "S"]
     allv = np.concatenate([np.asarray(spine.meshes[n].vertices) for n in names])
-    xc = 0.0 if spine.seed is not None else float(np.median(allv[:, 0]))
+    if spine.seed is not None:
+        xc = 0.0  # a sampled spine has its L3 body centre at x = 0
+    else:
+        # a loaded spine: about its L3 body centre (else the bones' median), on the lattice
+        l3 = spine.landmarks.get("L3/body_center")
+        xc = float(l3[0]) if l3 is not None else float(np.median(allv[:, 0]))
+        xc = float(np.round(xc / spacing) * spacing)
     y_hi = allv[:, 1].max() + 15e-3
     if "S" in spine.meshes:
         top = spine.landmarks.get("S/top")
@@ -198,6 +207,12 @@ def _fill_soft_tissue(labels: np.ndarray, spine, kind: str, draw: dict, frames: 
     add_canal(labels, frames, canal_nodes(frames, spine.params), lo, h, L.CANAL)
     if spine.landmarks:
         add_ligaments(labels, spine.landmarks, lo, h, L.LIGAMENT)
+        if "L6/lamina_center" in spine.landmarks and "L5/lamina_center" in spine.landmarks:
+            # the L5-L6 interspace of a lumbarised L6 (add_ligaments joins T12..L5 only)
+            pair = {f"{dst}/{k}": spine.landmarks[f"{src}/{k}"]
+                    for src, dst in (("L5", "L4"), ("L6", "L5"))
+                    for k in ("lamina_center", "spinous_tip")}
+            add_ligaments(labels, pair, lo, h, L.LIGAMENT)
     k_skin = np.floor((top - draw["skin_m"] - lo[2]) / h).astype(np.int64)
     k_fat = np.floor((top - draw["skin_m"] - draw["fat_m"] - lo[2]) / h).astype(np.int64)
     fill_columns(labels, k_top, k_skin, k_fat, L.MUSCLE, 0)
