@@ -82,11 +82,11 @@ def test_train_config_file_repeats_a_run(tmp_path, one_torch_thread):
     recordings) gives the same held-out evaluations and the same training episodes: the
     recordings of the first run changed nothing either."""
     first = tmp_path / "a"
-    assert train.main(["--total-timesteps", "16", "--n-envs", "1", "--n-steps", "8",
-                       "--batch-size", "8", "--n-epochs", "1", "--eval-every", "8",
+    assert train.main(["--total-timesteps", "8", "--n-envs", "1", "--n-steps", "8",
+                       "--batch-size", "8", "--n-epochs", "1", "--eval-every", "4",
                        "--eval-patients", "1", "--eval-perception", "oracle",
                        "--no-progress-bar", "--no-final-eval", "--seed", "3",
-                       "--record-every", "16", "--out", str(first)]) == 0
+                       "--record-every", "8", "--out", str(first)]) == 0
     config = first / "config.toml"
     assert 'eval_perception = "oracle"' in config.read_text()
     second = tmp_path / "b"
@@ -98,9 +98,9 @@ def test_train_config_file_repeats_a_run(tmp_path, one_torch_thread):
     ma = (first / "monitor_000000000.monitor.csv").read_text().splitlines()[2:]
     mb = (second / "monitor_000000000.monitor.csv").read_text().splitlines()[2:]
     assert [r.split(",")[:2] for r in ma] == [r.split(",")[:2] for r in mb]  # reward, length
-    # --record-every: a validation episode recorded at the start and at step 16
+    # --record-every: a validation episode recorded at the start and at step 8
     rrds = sorted(p.name for p in (first / "recordings").glob("*.rrd"))
-    assert rrds == ["step_000000000.rrd", "step_000000016.rrd"]
+    assert rrds == ["step_000000000.rrd", "step_000000008.rrd"]
     data = read_rrd(first / "recordings" / rrds[-1])
     assert len(data["/force"]) and "/reward/total" in data
 
