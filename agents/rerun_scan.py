@@ -17,8 +17,6 @@ Timelines: ``frame`` (sequence) and ``time`` (seconds since the motion started).
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 
 from envs.render.overlay import LEVEL_COLORS
@@ -26,18 +24,9 @@ from envs.render.rerun_log import BLUE, GREEN, RED, YELLOW, RerunFile, rr
 
 
 class ScanRecording(RerunFile):
-    """Write a scan and its replay to an .rrd file (and optionally a spawned viewer).
-
-    Args:
-        path: output ``.rrd`` (written at :meth:`close` to a temporary name, then
-            renamed); None with ``spawn`` only streams live.
-        spawn: start the rerun viewer and stream to it as frames come.
-        application_id: rerun application id.
-    """
-
-    def __init__(self, path: Path | str | None, spawn: bool = False,
-                 application_id: str = "robous") -> None:
-        super().__init__(path, spawn=spawn, application_id=application_id)
+    """Write a scan and its replay to an .rrd file (and optionally a spawned viewer);
+    constructed as :class:`envs.render.rerun_log.RerunFile` (``path``, ``spawn``,
+    ``application_id``)."""
 
     # ------------------------------------------------------------------ static scene
     def log_scene(self, truth_meshes: dict | None = None, partial: dict | None = None,
