@@ -163,8 +163,8 @@ def test_mask_pixels_land_on_the_bone_surface_for_a_tilted_probe(plate):
 
 def test_tissue_table_override_changes_the_image(plate):
     quiet = {**TISSUES, lab.MUSCLE: replace(TISSUES[lab.MUSCLE], backscatter=0.0)}
-    base = simulate_bmode(plate, down()).images[0]
-    dark = simulate_bmode(plate, down(), tissues=quiet).images[0]
+    base = simulate_bmode(plate, down(), clutter_db=None).images[0]
+    dark = simulate_bmode(plate, down(), tissues=quiet, clutter_db=None).images[0]
     probe = CurvilinearProbe()
     muscle_px = probe.fan_mask.copy()
     muscle_px[:60] = False  # below skin and fat, above the plate
@@ -182,7 +182,7 @@ def test_bone_casts_a_shadow(plate):
     under = fan & (np.abs(x) < 0.01) & (depth > 0.050) & (depth < 0.09)
     above = fan & (np.abs(x) < 0.01) & (depth > 0.016) & (depth < 0.040)
     assert under.sum() > 500 and above.sum() > 500
-    assert img[under].mean() < 0.15 * img[above].mean()
+    assert img[under].mean() < 0.25 * img[above].mean()
 
 
 def test_muscle_envelope_is_rayleigh(muscle):
@@ -350,7 +350,8 @@ def test_line_hits_and_masks_match_a_line_by_line_reference():
     labels[3, :, :40] = lab.AIR  # a frame out of contact
     coupled, fb, fa = us._line_hits(tab, labels)
     in_contact = us._in_contact(torch.from_numpy(coupled).view(4, L), min_coupled).numpy()
-    masks, depth = us._bone_masks(tab, probe, (coupled, fb, fa), in_contact, nthick)
+    visible = np.random.default_rng(1).random(4 * L) < 0.8  # the echo-visibility gate
+    masks, depth = us._bone_masks(tab, probe, (coupled, fb, fa), in_contact, nthick, visible)
 
     ref_mask = np.zeros((4, L * S + 1), bool)
     ref_depth = np.full((4, L), np.nan, np.float32)
@@ -367,6 +368,8 @@ def test_line_hits_and_masks_match_a_line_by_line_reference():
             n_coupled += ok
             if bone < S and ok and bone < air:
                 ref_depth[b, ln] = tab.depths_np[bone]
+                if not visible[b * L + ln]:
+                    continue
                 for s in range(bone, bone + nthick):
                     ref_mask[b, ln * S + min(s, S - 1)] = True
         ref_contact[b] = np.float32(n_coupled / L) >= min_coupled
@@ -378,7 +381,7 @@ def test_line_hits_and_masks_match_a_line_by_line_reference():
     assert masks[:3].any()
     # The interface list of the pixel stages agrees on the coupling and the contact.
     t = torch.from_numpy(labels)
-    ifc = us._find_interfaces(us._Lines(None, None, None, None, None, t, t.int()), tab,
-                              min_coupled)
+    ifc = us._find_interfaces(us._Lines(None, None, None, None, None, t, t.int(), None),
+                              tab, min_coupled)
     np.testing.assert_array_equal(ifc.coupled.numpy(), coupled)
     np.testing.assert_array_equal(ifc.in_contact.numpy(), in_contact)

@@ -8,6 +8,15 @@ Backscatter amplitudes are relative to a perfect reflector (amplitude reflection
 coefficient 1). They set how bright each tissue's speckle is next to specular echoes:
 a soft tissue-bone interface reflects with amplitude ~0.6, muscle speckle sits about
 35-40 dB below it on a clinical display.
+
+Speeds of sound (m/s, 37 C) follow Duck, *Physical Properties of Tissue* (1990),
+tables 4.1-4.6, and Mast, ARLO 1 (2000) 37-42: skin 1615, fat 1450-1470 (1460 here),
+skeletal muscle 1580 (1547-1592), tendon / ligament 1650 (1630 here, flavum is less
+dense), intervertebral disc 1570 (annulus fibrosus, Duck's cartilage 1665 is hyaline),
+cerebrospinal fluid 1515, cortical bone 3500 (2800-4000); coupling and phantom gel
+1520 (gelatin / agar, Culjat et al., UMB 36 (2010) 861-873). The scanner forms its
+image assuming 1540 m/s (:data:`envs.world.us_probe.SPEED_OF_SOUND_M_S`), so slow fat
+puts what lies under it deeper than it is.
 """
 
 from __future__ import annotations
@@ -31,6 +40,7 @@ class Tissue:
             1 gives fully developed (Rayleigh) speckle, lower values a sparser,
             spottier texture.
         is_bone: True for vertebrae and sacrum (first-hit bone masks).
+        speed_m_s: speed of sound (m/s); sets the time of flight through the tissue.
     """
 
     impedance_mrayl: float
@@ -38,6 +48,7 @@ class Tissue:
     backscatter: float
     scatterer_density: float = 1.0
     is_bone: bool = False
+    speed_m_s: float = 1540.0
 
     def __post_init__(self) -> None:
         if not self.impedance_mrayl > 0:
@@ -47,24 +58,29 @@ class Tissue:
                 f"attenuation_db_cm_mhz must be >= 0, got {self.attenuation_db_cm_mhz}")
         if not self.backscatter >= 0:
             raise ValueError(f"backscatter must be >= 0, got {self.backscatter}")
+        if not 300.0 <= self.speed_m_s <= 5000.0:
+            raise ValueError(f"speed_m_s must be in [300, 5000], got {self.speed_m_s}")
         if not 0 < self.scatterer_density <= 1:
             raise ValueError(
                 f"scatterer_density must be in (0, 1], got {self.scatterer_density}")
 
 
-CORTICAL_BONE = Tissue(6.5, 15.0, 0.008, 1.0, is_bone=True)
-_MUSCLE = Tissue(1.65, 1.1, 0.0040, 1.0)
+CORTICAL_BONE = Tissue(6.5, 15.0, 0.008, 1.0, is_bone=True, speed_m_s=3500.0)
+_MUSCLE = Tissue(1.65, 1.1, 0.0040, 1.0, speed_m_s=1580.0)
 
 #: Label -> tissue. Air gets a large attenuation so nothing beyond an air gap is seen.
 TISSUES: dict[int, Tissue] = {
-    labels.AIR: Tissue(0.0004, 1000.0, 0.0),
-    labels.GEL: Tissue(1.48, 0.002, 0.0003, 0.5),  # water-like, a few scatterers
-    labels.SKIN: Tissue(1.85, 0.35, 0.0080, 1.0),
-    labels.FAT: Tissue(1.39, 0.7, 0.0030, 0.25),
+    # Air: the gap under a coupled face is gel, so its time of flight is the gel's.
+    labels.AIR: Tissue(0.0004, 1000.0, 0.0, speed_m_s=1520.0),
+    # Gel: water-like with added scatterers (a phantom's cellulose or graphite), so
+    # that a shadow under bone shows against it.
+    labels.GEL: Tissue(1.48, 0.002, 0.0014, 1.0, speed_m_s=1520.0),
+    labels.SKIN: Tissue(1.85, 0.35, 0.0080, 1.0, speed_m_s=1615.0),
+    labels.FAT: Tissue(1.39, 0.7, 0.0030, 0.25, speed_m_s=1460.0),
     labels.MUSCLE: _MUSCLE,
-    labels.DISC: Tissue(1.80, 1.0, 0.0030, 1.0),  # annulus: fibrocartilage
-    labels.CANAL: Tissue(1.52, 0.3, 0.0008, 0.3),
-    labels.LIGAMENT: Tissue(1.85, 1.5, 0.0060, 1.0),  # dense collagen, tendon-like
+    labels.DISC: Tissue(1.80, 1.0, 0.0030, 1.0, speed_m_s=1570.0),  # annulus
+    labels.CANAL: Tissue(1.52, 0.3, 0.0008, 0.3, speed_m_s=1515.0),  # CSF, dura
+    labels.LIGAMENT: Tissue(1.85, 1.5, 0.0060, 1.0, speed_m_s=1630.0),  # collagen
     **{lab: CORTICAL_BONE for lab in labels.BONE_LABELS},
 }
 
@@ -80,13 +96,15 @@ def tissue_for(label: int, table: dict[int, Tissue] | None = None) -> Tissue:
 
 def property_tables(table: dict[int, Tissue] | None = None) -> dict[str, np.ndarray]:
     """Per-label (256,) arrays: ``impedance_mrayl``, ``attenuation_db_cm_mhz``,
-    ``backscatter``, ``scatterer_density`` (float64) and ``is_bone`` (bool)."""
+    ``backscatter``, ``scatterer_density``, ``speed_m_s`` (float64) and ``is_bone``
+    (bool)."""
     tissues = [tissue_for(lab, table) for lab in range(256)]
     return {
         "impedance_mrayl": np.array([t.impedance_mrayl for t in tissues]),
         "attenuation_db_cm_mhz": np.array([t.attenuation_db_cm_mhz for t in tissues]),
         "backscatter": np.array([t.backscatter for t in tissues]),
         "scatterer_density": np.array([t.scatterer_density for t in tissues]),
+        "speed_m_s": np.array([t.speed_m_s for t in tissues]),
         "is_bone": np.array([t.is_bone for t in tissues]),
     }
 

@@ -9,29 +9,46 @@ The simulator (:func:`simulate_bmode`) marches every scan line of every frame th
 the label volume at once (one gather), looks the tissue properties up per sample, and
 builds the echo signal line by line:
 
+* time of flight: each tissue's speed of sound sets how long the pulse takes through
+  it, and the scanner shows an echo at the depth that time gives at 1540 m/s, so a
+  line's samples are taken at true positions that keep the displayed depth uniform
+  (slow fat puts what lies under it deeper);
 * specular reflection at each label interface from the impedance jump, weighted by
   cos^2 of the angle between the beam and the surface normal (normals from a Sobel
-  stencil on the impedance field, evaluated only at interfaces);
+  stencil on the impedance field, evaluated only at interfaces); each interface is
+  located to a fraction of a sample by bisection on the volume;
+* the elevation beam: besides the ray in the image plane, ``probe.elevation_rays - 1``
+  rays across it, each weighted by the slab of the pulse-echo elevation profile it
+  stands for, find their first bone; bone off the image plane echoes at its own depth
+  with its weight and shadows that part of the beam (partial shadows at bone edges);
 * round-trip transmission loss and frequency-dependent attenuation carried down the
   line (a cumulative sum in the log domain), so bone casts a real shadow, followed by
   time-gain compensation;
 * speckle from a world-fixed scatterer texture (:mod:`envs.world.speckle`);
-* an axial Gaussian pulse and a lateral beam whose width grows with depth, applied as
-  separable convolutions on the complex (I/Q) line data;
+* echoes formed with the analytic axial pulse at ``probe.rf_spacing_m`` or finer and
+  decimated (averaged) onto the line samples; speckle through the same pulse at the
+  line sampling (its statistics do not depend on where the samples fall);
+* the lateral beam, focused (its width shrinks to ``probe.focal_fwhm_m`` at
+  ``probe.focal_depth_m``), with a side-lobe pedestal around strong echoes, and each
+  interface's first reverberation between it and the face at twice its depth;
+* receiver noise (amplified by the TGC with depth) over a depth-independent clutter
+  floor (reverberation and off-axis scattering), so shadows are dark but not black;
 * envelope, log compression to a set dynamic range, bilinear scan conversion to the
   fan image, uint8.
 
-True bone masks mark the first bone surface each scan line reaches (1.5 mm thick by
-default), scan-converted like the image.
+True bone masks mark the first bone surface each scan line reaches in the image plane
+(1.5 mm thick by default), where its echo shows: the echo of that surface alone (its
+reflection, incidence and the round trip down to it) within ``mask_min_db`` of the
+display top; scan-converted like the image, at the depth the image shows it.
 
 Coupling: air between the face and the skin counts as gel up to the gap the curved
 face leaves on a flat skin (plus ``contact_tolerance_m``); a line with more air is
 uncoupled and dark, air further down blocks the line. A frame with fewer than
 ``min_coupled_fraction`` coupled lines is out of contact: black, empty mask, flagged.
 
-Simplifications: anatomy is sampled in the image plane only (the elevation beam
-width enters through the speckle texture, not as partial-volume blur of bone);
-labels are read by nearest voxel; no reverberation or refraction.
+Simplifications: labels are read by nearest voxel; soft-tissue interfaces and speckle
+come from the image plane (the speckle texture carries the elevation blur); no
+refraction, no diffuse scattering from the bone surface.
 The label volume is cached between calls by identity of ``phantom.labels``, so edit
 a phantom by building a new one, not in place.
 """
@@ -50,15 +67,25 @@ import torch.nn.functional as F
 from envs.core import labels as lab
 from envs.world.acoustics import Tissue, property_tables
 from envs.world.phantom import Phantom
+from envs.world.us_march import (
+    Volume,
+    first_bone,
+    incidence_cos,
+    march_shown,
+    refine_boundary,
+    prepared_volume,
+)
 from envs.world.speckle import (
     CELL_OFFSET,
     SpeckleTexture,
     elevation_alignment,
     noise_offsets,
     receiver_noise,
+    scatterer_iq,
 )
 from envs.world.us_probe import (
     FWHM_PER_SIGMA,
+    SPEED_OF_SOUND_M_S,
     TGC_PRESETS_DB_CM_MHZ,
     CurvilinearProbe,
     check_poses,
@@ -70,6 +97,9 @@ from envs.world.us_probe import (
 
 __all__ = ["BModeResult", "CurvilinearProbe", "env_probe", "line_points_world",
            "probe_pose_looking_down", "simulate_bmode"]
+
+#: Fractional-position bins of the decimated pulse table (1/128 sample: micrometres).
+PULSE_BINS = 128
 
 #: Amplitude at the top of the displayed dynamic range (a soft tissue-bone interface
 #: at normal incidence reflects with amplitude ~0.6 and saturates).
@@ -92,6 +122,10 @@ class BModeResult:
             TGC, before log compression), when asked for.
         envelope_lines: (N, n_lines, n_samples) float32 envelope on the scan lines,
             when asked for.
+        echo_rf_lines: (N, n_lines, n_samples * probe.rf_oversample) float32 the
+            specular echoes (with their reverberations) of each line at the RF
+            spacing, before the decimation onto the samples and before the lateral
+            beam: the axial pulse as formed, when asked for.
     """
 
     images: np.ndarray
@@ -101,39 +135,10 @@ class BModeResult:
     bone_depth_m: np.ndarray
     envelope: np.ndarray | None = None
     envelope_lines: np.ndarray | None = None
+    echo_rf_lines: np.ndarray | None = None
 
 
 # --- prepared inputs (cached: a sweep calls the simulator many times) -----------------
-class _Volume:
-    """The label volume flattened on a device.
-
-    Samples outside the volume take the label of the nearest face voxel: the tissue
-    at the volume's sides and bottom continues outward (a patient is wider and deeper
-    than the cropped volume), and above the skin that is air.
-    """
-
-    def __init__(self, phantom: Phantom, device: torch.device):
-        self.dims = phantom.labels.shape
-        self.flat = torch.from_numpy(np.ascontiguousarray(phantom.labels).reshape(-1)).to(device)
-        self.index_dtype = torch.int32 if phantom.labels.size < 2**31 else torch.int64
-        self.spacing_m = phantom.spacing_m
-        self.origin_m = phantom.origin_m.copy()
-
-
-_VOLUMES: list[tuple[weakref.ref, tuple, _Volume]] = []
-
-
-def _prepared_volume(phantom: Phantom, device: torch.device) -> _Volume:
-    key = (phantom.labels.shape, phantom.spacing_m, tuple(phantom.origin_m), str(device))
-    for ref, k, vol in _VOLUMES:
-        if ref() is phantom.labels and k == key:
-            return vol
-    vol = _Volume(phantom, device)
-    _VOLUMES.insert(0, (weakref.ref(phantom.labels), key, vol))
-    del _VOLUMES[2:]
-    return vol
-
-
 class _Tables:
     """Per-label property lookups and per-probe kernels on a device."""
 
@@ -159,6 +164,46 @@ class _Tables:
         self.threshold = torch.tensor(threshold, **f32)
         self.impedance = torch.tensor(t["impedance_mrayl"], **f32)
         self.is_bone = torch.tensor(t["is_bone"], device=device)
+        # Time of flight: displayed samples per true sample of each tissue.
+        self.slowness = torch.tensor(SPEED_OF_SOUND_M_S / t["speed_m_s"], **f32)
+        self.muscle_step = float(self.tgc_step - loss[lab.MUSCLE])
+        self.sample_index = torch.arange(probe.n_samples, device=device)
+        self.muscle_exp = torch.exp(self.muscle_step * self.sample_index.to(torch.float32))
+        # Enough true samples that the deepest displayed one is reached through fast
+        # tissue (bone's 3500 m/s beyond a shadow does not matter: clamped).
+        self.n_march = probe.n_samples + int(math.ceil(0.06 * probe.n_samples)) + 2
+        self.radii_march = torch.tensor(
+            probe.radius_m + probe.sample_spacing_m * np.arange(self.n_march), **f32)
+        # Elevation rays: offsets (m) and amplitude weights, the image plane first.
+        off, wts = probe.elevation_offsets_m
+        self.w0 = float(wts[0])
+        self.side_offsets = off[1:]
+        self.side_weights = torch.tensor(wts[1:], **f32)
+        # Echo formation at the RF spacing, decimated onto the samples: the pulse
+        # (peak 1) at q sub-positions per sample, averaged.
+        q = probe.rf_oversample
+        self.rf_q = q
+        self.pulse_sigma = probe.axial_sigma_m / probe.sample_spacing_m  # samples
+        self.pulse_half = int(math.ceil(3.0 * self.pulse_sigma + 0.5))
+        self.pulse_taps = torch.arange(-self.pulse_half, self.pulse_half + 2, **f32)
+        self.rf_sub = torch.tensor((np.arange(q) + 0.5) / q - 0.5, **f32)
+        # The decimated pulse by the echo's fractional position (PULSE_BINS bins):
+        # row f, tap j is the average over the sub-positions of the pulse at
+        # j - (f + 0.5) / PULSE_BINS from the echo.
+        taps = np.arange(-self.pulse_half, self.pulse_half + 2)
+        frac = (np.arange(PULSE_BINS) + 0.5) / PULSE_BINS
+        u = taps[None, :, None] - frac[:, None, None] + self.rf_sub.cpu().numpy()[None, None]
+        self.pulse_lut = torch.tensor(np.exp(-0.5 * (u / self.pulse_sigma) ** 2).mean(-1),
+                                      **f32)
+        self.bisect_steps = int(math.ceil(math.log2(2 * q)))
+        self.reverb = (0.0 if probe.reverberation_db is None
+                       else 10.0 ** (probe.reverberation_db / 20.0))
+        self.side_lobe = (0.0 if probe.side_lobe_db is None
+                          else 10.0 ** (probe.side_lobe_db / 20.0))
+        d_f = probe.focal_depth_m if probe.focal_depth_m is not None else 0.5 * probe.depth_m
+        arc_f = (probe.radius_m + d_f) * probe.line_spacing_rad
+        fwhm_f = float(FWHM_PER_SIGMA * probe.lateral_sigma_m(np.array([d_f]))[0])
+        self.side_lobe_half = max(1, int(round(4.0 * fwhm_f / arc_f)))
         self.depths = torch.tensor(probe.sample_depths_m, **f32)
         gap = np.floor(probe.max_air_gap_m / probe.sample_spacing_m)
         self.max_gap_samples = torch.tensor(gap, dtype=torch.int64, device=device)
@@ -199,7 +244,6 @@ class _Tables:
         self.depths_np = self.depths.cpu().numpy()
         self.max_gap_np = self.max_gap_samples.cpu().numpy()
         self.nearest_np = self.nearest.cpu().numpy()
-        self.sobel = torch.tensor(_SOBEL, **f32)
 
 
 _TABLES: dict[tuple, _Tables] = {}
@@ -217,18 +261,9 @@ def _tables(probe: CurvilinearProbe, tissues: dict[int, Tissue] | None,
     return _TABLES[key]
 
 
-# Sobel stencil over the 27 neighbours: derivative along one axis, smoothing [1, 2, 1]
-# along the other two. Row k of _OFFSETS goes with row k of _SOBEL.
 #: Echo amplitudes below this (80 dB under the display reference) are never visible,
 #: so their incidence angle is not worth a stencil.
 _VISIBLE_ECHO = 1e-4 * REFERENCE_AMPLITUDE
-
-_OFFSETS = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"),
-                    -1).reshape(-1, 3)
-_SMOOTH = np.array([1.0, 2.0, 1.0])
-_SOBEL = np.stack([_OFFSETS[:, a] * np.prod([_SMOOTH[_OFFSETS[:, b] + 1]
-                                             for b in range(3) if b != a], axis=0)
-                   for a in range(3)], axis=1)
 
 
 def _resolve_device(device: torch.device | str | None) -> torch.device:
@@ -244,7 +279,8 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
                    return_envelope: bool = False, bone_thickness_m: float = 1.5e-3,
                    min_coupled_fraction: float = 0.5,
                    tissues: dict[int, Tissue] | None = None,
-                   noise_db: float | None = -55.0,
+                   noise_db: float | None = -55.0, clutter_db: float | None = -58.0,
+                   mask_min_db: float = -30.0,
                    chunk_frames: int = 8, pixels: bool = True) -> BModeResult:
     """Simulate B-mode frames of ``phantom`` at one or many probe poses.
 
@@ -265,6 +301,13 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
         noise_db: receiver noise level (dB re the top of the display) at the deepest
             sample; the TGC scales it with depth, so it shows deep in shadows. The
             noise differs between poses and is fixed for a pose and seed. None: off.
+        clutter_db: level (dB re the top of the display) of a depth-independent
+            clutter floor under the receiver noise: diffuse reverberation and
+            off-axis scattering that keep shadows from reading as pure black. None: off.
+        mask_min_db: a line's first bone surface enters the true mask when its own
+            echo (reflection, incidence, round trip; before the display gain) is within
+            this many dB of the top of the display (-30: about 6 dB over muscle
+            speckle); fainter bone, e.g. struck at a grazing angle, is left out.
         chunk_frames: frames processed together (bounds memory, keeps caches warm).
         pixels: False skips the B-mode pixels (speckle, echoes, PSF, noise, log
             compression): ``images`` come back black while the masks, contact flags
@@ -280,8 +323,12 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
     T = check_poses(T_world_probe)
     _check_arguments(gain_db, dynamic_range_db, bone_thickness_m, noise_db,
                      min_coupled_fraction, chunk_frames, return_envelope, pixels)
+    for name, v in (("clutter_db", -100.0 if clutter_db is None else clutter_db),
+                    ("mask_min_db", mask_min_db)):
+        if not math.isfinite(v):
+            raise ValueError(f"{name} must be finite, got {v!r}")
     dev = _resolve_device(device)
-    vol = _prepared_volume(phantom, dev)
+    vol = prepared_volume(phantom, dev)
     tab = _tables(probe, tissues, dev)
     texture = SpeckleTexture(seed=int(seed),
                              elevation_sigma_m=probe.elevation_fwhm_m / FWHM_PER_SIGMA)
@@ -296,22 +343,27 @@ def simulate_bmode(phantom: Phantom, T_world_probe: np.ndarray,
     env_img = np.zeros((n, h, w), np.float32) if return_envelope else None
     env_lines = (np.zeros((n, probe.n_lines, probe.n_samples), np.float32)
                  if return_envelope else None)
+    rf_lines = (np.zeros((n, probe.n_lines, probe.n_samples * probe.rf_oversample),
+                         np.float32) if return_envelope else None)
+    mask_min = REFERENCE_AMPLITUDE * 10.0 ** (mask_min_db / 20.0)
     nthick = max(1, int(round(bone_thickness_m / probe.sample_spacing_m)))
-    noise_amp = (None if noise_db is None or not pixels
-                 else _noise_amplitude(probe, tab, noise_db, dev))
+    noise_amp = (None if (noise_db is None and clutter_db is None) or not pixels
+                 else _noise_amplitude(probe, tab, noise_db, clutter_db, dev))
     with torch.no_grad():
         for a in range(0, n, int(chunk_frames)):
             b = min(n, a + int(chunk_frames))
             out = _simulate_chunk(vol, probe, tab, texture, tex, T[a:b], gain_db,
                                   dynamic_range_db, return_envelope, nthick,
-                                  min_coupled_fraction, noise_amp, int(seed), pixels)
+                                  min_coupled_fraction, noise_amp, int(seed), pixels,
+                                  mask_min)
             masks[a:b], depth[a:b], contact[a:b] = out[1:4]
             if pixels:
                 images[a:b] = out[0]
             if return_envelope:
-                env_img[a:b], env_lines[a:b] = out[4], out[5]
+                env_img[a:b], env_lines[a:b], rf_lines[a:b] = out[4], out[5], out[6]
     T_world_image = T @ probe.T_probe_image
-    return BModeResult(images, masks, contact, T_world_image, depth, env_img, env_lines)
+    return BModeResult(images, masks, contact, T_world_image, depth, env_img, env_lines,
+                       rf_lines)
 
 
 def _resolve_probe(probe: CurvilinearProbe | None, kind: str) -> CurvilinearProbe:
@@ -347,30 +399,40 @@ def _check_arguments(gain_db: float, dynamic_range_db: float, bone_thickness_m: 
         raise ValueError("return_envelope needs pixels=True")
 
 
-def _noise_amplitude(probe: CurvilinearProbe, tab: _Tables, noise_db: float,
-                     dev: torch.device) -> torch.Tensor:
-    """(L * S,) float32 receiver-noise amplitude (linear, before the TGC) per line
-    sample: flat before the TGC, so that after it the noise reaches ``noise_db``
-    (dB re :data:`REFERENCE_AMPLITUDE`, the display top) at the deepest sample."""
+def _noise_amplitude(probe: CurvilinearProbe, tab: _Tables, noise_db: float | None,
+                     clutter_db: float | None, dev: torch.device) -> torch.Tensor:
+    """(L * S,) float32 noise amplitude (linear, as displayed) per line sample: the
+    receiver noise, flat before the TGC, so that after it it reaches ``noise_db`` (dB
+    re :data:`REFERENCE_AMPLITUDE`, the display top) at the deepest sample, added in
+    power to a clutter floor at ``clutter_db`` at every depth (None: either off)."""
     s_idx = torch.arange(probe.n_samples, dtype=torch.float32, device=dev)
-    return (REFERENCE_AMPLITUDE * 10.0 ** (noise_db / 20.0)
-            * torch.exp(tab.tgc_step * (s_idx - (probe.n_samples - 1)))).repeat(probe.n_lines)
+    power = torch.zeros_like(s_idx)
+    if noise_db is not None:
+        power += (REFERENCE_AMPLITUDE * 10.0 ** (noise_db / 20.0)
+                  * torch.exp(tab.tgc_step * (s_idx - (probe.n_samples - 1)))).square()
+    if clutter_db is not None:
+        power += (REFERENCE_AMPLITUDE * 10.0 ** (clutter_db / 20.0)) ** 2
+    return power.sqrt_().repeat(probe.n_lines)
 
 
 @dataclass
 class _Lines:
     """The scan lines of a chunk of B frames (L lines of S samples) marched through the
-    label volume: sample (b, l, s) lies at world ``A[b] + r[s] * U[b, l]``.
+    label volume. Sample (b, l, s) is shown at depth ``s * sample_spacing_m``; the
+    pulse reaches it at world ``A[b] + r[b, l, s] * U[b, l]`` (the time of flight
+    through each tissue sets ``r``).
 
     Attributes:
         A: (B, 3) float64 world centre of curvature of each frame (metres).
         U: (B, L, 3) float64 unit line directions (world).
-        r: (S,) float32 radius of each sample from the centre of curvature (metres).
+        r: (B, L, S) float32 true radius of each sample from the centre of curvature
+            (metres).
         Ai: (B, 3) float32 ``A`` in voxel coordinates, plus 0.5 so truncation rounds.
         Ui: (B, L, 3) float32 ``U`` in voxels per metre.
         labels: (B, L, S) uint8 label of each sample (nearest voxel).
-        labels_i: ``labels`` as int32, the index into the property tables (None when
-            only the masks are wanted).
+        labels_i: ``labels`` as int32, the index into the property tables.
+        shown: (B, L, n_march) float32 displayed sample position of each of the true
+            samples the march took (at ``tab.radii_march``), for rays beside the line.
     """
 
     A: np.ndarray
@@ -379,7 +441,8 @@ class _Lines:
     Ai: torch.Tensor
     Ui: torch.Tensor
     labels: torch.Tensor
-    labels_i: torch.Tensor | None
+    labels_i: torch.Tensor
+    shown: torch.Tensor
 
 
 @dataclass
@@ -413,20 +476,21 @@ class _Interfaces:
     in_contact: torch.Tensor
 
 
-def _march_lines(vol: _Volume, probe: CurvilinearProbe, T: np.ndarray,
-                 as_int: bool = True) -> _Lines:
+def _march_lines(vol: Volume, probe: CurvilinearProbe, tab: _Tables,
+                 T: np.ndarray) -> _Lines:
     """Ray march: the label of every sample of every scan line of the (B, 4, 4) probe
-    poses ``T`` (world, metres), by nearest voxel, in one gather (``as_int``: with
-    the int32 copy of the labels that the pixel stages index their tables with)."""
+    poses ``T`` (world, metres), by nearest voxel, in one gather at uniform true
+    radii, then resampled so that the displayed samples are uniform in time of flight
+    (each true sample advances the display by ``tab.slowness`` of its tissue)."""
     f32 = dict(dtype=torch.float32, device=vol.flat.device)
-    A, U, radii = line_geometry(T, probe)
-    r = torch.tensor(radii, **f32)
+    A, U, _ = line_geometry(T, probe)
     # Labels by nearest voxel: +0.5 so truncation rounds (after clamping at 0).
     Ai = torch.tensor((A - vol.origin_m) / vol.spacing_m + 0.5, **f32)
     Ui = torch.tensor(U / vol.spacing_m, **f32)
-    labels = vol.flat.index_select(0, _axis_indices(Ai, Ui, r, vol.dims, vol.index_dtype)
-                                   .view(-1)).view(len(T), probe.n_lines, probe.n_samples)
-    return _Lines(A, U, r, Ai, Ui, labels, labels.to(torch.int32) if as_int else None)
+    labels, x, shown = march_shown(vol, tab.slowness, Ai, Ui, tab.radii_march,
+                                   probe.n_samples)
+    r = x.mul_(probe.sample_spacing_m).add_(probe.radius_m)
+    return _Lines(A, U, r, Ai, Ui, labels, labels.to(torch.int32), shown)
 
 
 def _find_interfaces(lines: _Lines, tab: _Tables, min_coupled: float) -> _Interfaces:
@@ -476,19 +540,21 @@ def _line_hits(tab: _Tables, labels: np.ndarray) -> tuple[np.ndarray, ...]:
 
 
 def _bone_masks(tab: _Tables, probe: CurvilinearProbe, hits: tuple[np.ndarray, ...],
-                in_contact: np.ndarray, nthick: int) -> tuple[np.ndarray, np.ndarray]:
-    """True bone masks (B, H, W) bool and first-bone depths (B, L) float32 (metres
-    from the array surface, NaN where no bone is reached) of a chunk, from its
+                in_contact: np.ndarray, nthick: int,
+                visible: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """True bone masks (B, H, W) bool and first-bone depths (B, L) float32 (displayed
+    metres from the array surface, NaN where no bone is reached) of a chunk, from its
     :func:`_line_hits`: the first bone hit per line, if the beam gets there through
-    no air, as a band ``nthick`` samples thick; frames out of contact (``in_contact``
-    (B,) False) get no mask. Integer work on small arrays, done on the host."""
+    no air, as a band ``nthick`` samples thick where its echo is ``visible`` (B * L,)
+    bool; frames out of contact (``in_contact`` (B,) False) get no mask. Integer work
+    on small arrays, done on the host."""
     L, S = probe.n_lines, probe.n_samples
     B = len(in_contact)
     coupled, fb, fa = hits
     rl = np.flatnonzero((fb < S) & coupled & (fb < fa))
     depth = np.full(B * L, np.nan, dtype=np.float32)
     depth[rl] = tab.depths_np[fb[rl]]
-    rl = rl[in_contact[rl // L]]  # frames out of contact: no mask
+    rl = rl[in_contact[rl // L] & visible[rl]]  # out of contact or unseen: no mask
     band = np.zeros((B, L * S + 1), dtype=bool)  # last column: off the fan
     cols = np.minimum(fb[rl, None] + np.arange(nthick), S - 1)
     band[(rl // L)[:, None], (rl % L)[:, None] * S + cols] = True
@@ -502,35 +568,11 @@ def _in_contact(coupled: torch.Tensor, min_coupled: float) -> torch.Tensor:
     return coupled.to(torch.float32).mean(-1) >= min_coupled
 
 
-def _axis_indices(origin: torch.Tensor, direction: torch.Tensor, r: torch.Tensor,
-                  dims: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
-    """Linear voxel index of origin[b] + r[s] * direction[b, l], clamped per axis
-    into [0, dim - 1] (points outside take the nearest face voxel)."""
-    idx = None
-    for ax, n_ax in enumerate(dims):
-        c = torch.addcmul(origin[:, ax, None, None], direction[:, :, ax, None], r)
-        c = c.clamp_(0.0, n_ax - 1).to(dtype)
-        idx = c if idx is None else idx.mul_(n_ax).add_(c)
-    return idx
-
-
-def _incidence_cos(vol: _Volume, tab: _Tables, centre: torch.Tensor,
+def _incidence_cos(vol: Volume, tab: _Tables, centre: torch.Tensor,
                    direction: torch.Tensor) -> torch.Tensor:
-    """|cos| of the angle between ``direction`` (K, 3) and the impedance gradient at
-    ``centre`` (K, 3) voxel coordinates (+0.5 for rounding), by a 3x3x3 Sobel stencil
-    of 0.5 mm steps (at least one voxel); 1 where the gradient vanishes."""
-    step = max(1, int(round(0.5e-3 / vol.spacing_m)))
-    offs = torch.tensor(_OFFSETS * step, dtype=torch.float32, device=centre.device)
-    pts = centre[:, None, :] + offs[None]
-    nidx = None
-    for ax, n_ax in enumerate(vol.dims):
-        c = pts[..., ax].clamp_(0.0, n_ax - 1).to(vol.index_dtype)
-        nidx = c if nidx is None else nidx.mul_(n_ax).add_(c)
-    zn = tab.impedance.index_select(0, vol.flat.index_select(0, nidx.view(-1)).int())
-    grad = zn.view(-1, 27) @ tab.sobel
-    gnorm = grad.norm(dim=1)
-    cos = (grad * direction).sum(1).abs_() / (gnorm * direction.norm(dim=1)).clamp_min(1e-12)
-    return torch.where(gnorm > 1e-6, cos, torch.ones_like(cos))
+    """|cos| of the incidence angle at ``centre`` along ``direction`` (K, 3 each):
+    :func:`envs.world.us_march.incidence_cos` on the impedance table."""
+    return incidence_cos(vol, tab.impedance, centre, direction)
 
 
 def _first_per_line(line_id: torch.Tensor, s: torch.Tensor, n_lines: int,
@@ -583,20 +625,178 @@ def _attenuation(tab: _Tables, lines: _Lines, ifc: _Interfaces, trans: torch.Ten
     return echo_gain, cum.exp_()
 
 
-def _specular_echoes(vol: _Volume, tab: _Tables, probe: CurvilinearProbe, lines: _Lines,
-                     ifc: _Interfaces, refl: torch.Tensor,
-                     echo_gain: torch.Tensor) -> torch.Tensor:
-    """(K,) echo amplitude of each interface (``refl``, overwritten): the reflection
-    coefficient times the round-trip gain, weighted by cos^2 of the incidence angle.
-    The angle is computed only where an echo could show (not in shadows, not beyond
-    air): elsewhere the weight is 1."""
-    echo = refl.mul_(echo_gain)
-    seen = torch.nonzero(echo > _VISIBLE_ECHO).view(-1)
-    Ub = lines.Ui[ifc.bi[seen], ifc.li[seen]]
-    centre = lines.Ai[ifc.bi[seen]] + Ub * (lines.r[ifc.si[seen]]
-                                            - 0.5 * probe.sample_spacing_m)[:, None]
-    echo[seen] *= _incidence_cos(vol, tab, centre, Ub).square_()
-    return echo
+def _refine(vol: Volume, tab: _Tables, origin: torch.Tensor, direction: torch.Tensor,
+            r_lo: torch.Tensor, r_hi: torch.Tensor, lab_lo: torch.Tensor) -> torch.Tensor:
+    """(K,) radius of the label boundary between ``r_lo`` and ``r_hi``:
+    :func:`envs.world.us_march.refine_boundary` with ``tab.bisect_steps`` steps (a
+    quarter of the RF spacing or finer)."""
+    return refine_boundary(vol, origin, direction, r_lo, r_hi, lab_lo, tab.bisect_steps)
+
+
+@dataclass
+class _Echoes:
+    """Point echoes to form: (K,) flat line id ``b * L + l``, displayed position
+    (fractional sample) and amplitude (linear, after the round trip and TGC)."""
+
+    row: torch.Tensor
+    t: torch.Tensor
+    amp: torch.Tensor
+
+    @staticmethod
+    def cat(parts: list[_Echoes]) -> _Echoes:
+        return _Echoes(*(torch.cat([getattr(p, f) for p in parts])
+                         for f in ("row", "t", "amp")))
+
+
+def _interface_echoes(vol: Volume, tab: _Tables, lines: _Lines, ifc: _Interfaces,
+                      refl: torch.Tensor, gain_at: torch.Tensor, bone_only: bool
+                      ) -> tuple[_Echoes, torch.Tensor]:
+    """Echoes of the interfaces along the image-plane lines.
+
+    ``gain_at`` (K,) is the round-trip amplitude factor down to each interface. An
+    echo is weighted by cos^2 of its incidence angle where it could show (above
+    :data:`_VISIBLE_ECHO`; elsewhere the weight is 1) and placed at its boundary,
+    located by bisection. ``bone_only``: only the entries into bone are formed.
+
+    Returns:
+        the echoes (all K, in interface order) and ``seen`` (K,) bool, the ones
+        weighted and placed.
+    """
+    amp = refl * gain_at
+    seen = amp > _VISIBLE_ECHO
+    if bone_only:
+        seen &= tab.is_bone[ifc.after] & ~tab.is_bone[ifc.before]
+    k = torch.nonzero(seen).view(-1)
+    bi, li, si = ifc.bi[k], ifc.li[k], ifc.si[k]
+    r_lo, r_hi = lines.r[bi, li, si - 1], lines.r[bi, li, si]
+    origin, direction = lines.Ai[bi], lines.Ui[bi, li]
+    centre = torch.addcmul(origin, direction, (0.5 * (r_lo + r_hi))[:, None])
+    amp[k] *= _incidence_cos(vol, tab, centre, direction).square_()
+    t = si.to(torch.float32)
+    r_b = _refine(vol, tab, origin, direction, r_lo, r_hi, ifc.before[k])
+    t[...] = (si - 1).to(torch.float32) + (r_b - r_lo) / (r_hi - r_lo).clamp_min(1e-12)
+    t_all = ifc.si.to(torch.float32)
+    t_all[k] = t
+    return _Echoes(ifc.line_id, t_all, amp), seen
+
+
+@dataclass
+class _SideHits:
+    """First bone of the elevation rays beside the image plane, per hit (H,): flat
+    line id, ray index into ``tab.side_weights``, displayed position (fractional
+    sample), the first displayed sample at or below it, and the echo amplitude of
+    the surface alone (reflection x cos^2, before any gain)."""
+
+    row: torch.Tensor
+    ray: torch.Tensor
+    t: torch.Tensor
+    k: torch.Tensor
+    refl: torch.Tensor
+
+
+def _side_hits(vol: Volume, tab: _Tables, probe: CurvilinearProbe, T: np.ndarray,
+               lines: _Lines) -> _SideHits | None:
+    """The elevation rays' first bone on every line of the chunk (None without side
+    rays): each ray is the line moved by its offset along the probe's y axis."""
+    if len(tab.side_offsets) == 0:
+        return None
+    dev = lines.Ai.device
+    f32 = dict(dtype=torch.float32, device=dev)
+    B, L, _ = lines.Ui.shape
+    ey = T[:, :3, 1] / vol.spacing_m  # elevation axis, voxels per metre
+    origin = lines.Ai[:, None, :] + torch.tensor(
+        tab.side_offsets[None, :, None] * ey[:, None, :], **f32)
+    s, before, bone = (torch.from_numpy(a).to(dev) for a in
+                       first_bone(vol, tab.is_bone_np, origin, lines.Ui, tab.radii_march))
+    b, e, ln = torch.nonzero((s >= 1) & (s < tab.n_march)).unbind(1)
+    s, before, bone = s[b, e, ln], before[b, e, ln], bone[b, e, ln]
+    r_m = tab.radii_march
+    r_lo, r_hi = r_m[s - 1], r_m[s]
+    o, d = origin[b, e], lines.Ui[b, ln]
+    r_b = _refine(vol, tab, o, d, r_lo, r_hi, before)
+    shown = lines.shown[b, ln]
+    lo, hi = shown.gather(1, (s - 1)[:, None])[:, 0], shown.gather(1, s[:, None])[:, 0]
+    t = lo + (hi - lo) * (r_b - r_lo) / (r_hi - r_lo)
+    k = torch.ceil(t).to(torch.int64)
+    keep = k < probe.n_samples
+    b, e, ln, t, k, r_b, o, d = (v[keep] for v in (b, e, ln, t, k, r_b, o, d))
+    before, bone = before[keep].to(torch.int32), bone[keep].to(torch.int32)
+    z_before = torch.where(before == lab.AIR, tab.impedance[lab.GEL], tab.impedance[before])
+    z_bone = tab.impedance[bone]
+    refl = (z_bone - z_before).abs_() / (z_bone + z_before)
+    centre = torch.addcmul(o, d, r_b[:, None])
+    refl *= _incidence_cos(vol, tab, centre, d).square_()
+    return _SideHits(b * L + ln, e, t, k, refl)
+
+
+def _elevation_gain(tab: _Tables, gain: torch.Tensor, fb: torch.Tensor,
+                    side: _SideHits | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The round-trip gain (B, L, S) averaged over the elevation beam, and the gain of
+    the side rays (B * L, S) down to their bone.
+
+    ``gain`` is the image-plane ray's, ``fb`` (B * L,) int64 its first bone sample (S
+    where none). A side ray crosses the soft tissue of the image-plane ray and, below
+    that ray's bone, muscle; it is blocked from its own first bone down."""
+    B, L, S = gain.shape
+    g0 = gain.view(B * L, S)
+    # Below the image-plane bone: the gain just above it, carried on through muscle,
+    # g(fb - 1) exp(m (k - fb + 1)) = [g(fb - 1) exp(-m (fb - 1))] x exp(m k).
+    kpre = (fb - 1).clamp(min=0)
+    row = g0.gather(1, kpre[:, None]) * torch.exp(-tab.muscle_step * kpre[:, None])
+    gu = torch.where(tab.sample_index[None] >= fb[:, None], row * tab.muscle_exp[None], g0)
+    if side is None:
+        return gain, gu
+    blocked = torch.zeros((B * L, S + 1), dtype=torch.float32, device=gain.device)
+    blocked.index_put_((side.row, side.k), tab.side_weights[side.ray], accumulate=True)
+    blocked = blocked[:, :S].cumsum_(1)
+    open_w = (1.0 - tab.w0) - blocked
+    return torch.addcmul(g0 * tab.w0, open_w, gu).view(B, L, S), gu
+
+
+def _side_echoes(tab: _Tables, side: _SideHits, gu: torch.Tensor) -> _Echoes:
+    """The side rays' bone echoes: weight x reflection x the side ray's gain above."""
+    g = gu[side.row, (side.k - 1).clamp_(min=0)]
+    return _Echoes(side.row, side.t, side.refl * tab.side_weights[side.ray] * g)
+
+
+def _with_reverberation(tab: _Tables, echoes: _Echoes, n_samples: int) -> _Echoes:
+    """``echoes`` plus the first reverberation of each between its reflector and the
+    face: ``tab.reverb`` of its amplitude at twice its depth (the extra round trip's
+    attenuation is what the TGC of the deeper sample makes up)."""
+    if tab.reverb <= 0:
+        return echoes
+    t2 = 2.0 * echoes.t
+    k = torch.nonzero((t2 < n_samples - 1)
+                      & (echoes.amp * tab.reverb > _VISIBLE_ECHO)).view(-1)
+    ghost = _Echoes(echoes.row[k], t2[k], echoes.amp[k] * tab.reverb)
+    return _Echoes.cat([echoes, ghost])
+
+
+def _form_echoes(tab: _Tables, echoes: _Echoes, n_rows: int, n_samples: int,
+                 rf: bool = False) -> torch.Tensor:
+    """(n_rows, n_samples) echo lines: each echo's axial pulse (Gaussian envelope,
+    peak 1) sampled at ``tab.rf_q`` sub-positions per line sample (the RF spacing)
+    and averaged onto the sample (decimation). ``rf``: the lines at the RF spacing
+    itself (n_samples * rf_q per row), before the decimation."""
+    q = tab.rf_q if rf else 1
+    S = n_samples * q
+    out = torch.zeros(n_rows * S, dtype=torch.float32, device=echoes.amp.device)
+    k = torch.nonzero(echoes.amp > _VISIBLE_ECHO).view(-1)
+    if len(k) == 0:
+        return out.view(n_rows, S)
+    t = echoes.t[k] * q + 0.5 * (q - 1)  # position on this grid
+    half = tab.pulse_half * q
+    base = torch.floor(t)
+    s = base.to(torch.int64)[:, None] + torch.arange(-half, half + 2, device=out.device)
+    if rf:
+        w = torch.exp(-0.5 * ((s - t[:, None]) / (tab.pulse_sigma * q)).square())
+    else:
+        f = ((t - base) * PULSE_BINS).to(torch.int64).clamp_(max=PULSE_BINS - 1)
+        w = tab.pulse_lut.index_select(0, f)
+    ok = (s >= 0) & (s < S)
+    w.mul_(echoes.amp[k, None]).mul_(ok)
+    out.index_add_(0, (s.clamp_(0, S - 1) + echoes.row[k, None] * S).view(-1), w.view(-1))
+    return out.view(n_rows, S)
 
 
 def _speckle(texture: SpeckleTexture, tex: torch.Tensor, tab: _Tables, T: np.ndarray,
@@ -612,42 +812,41 @@ def _speckle(texture: SpeckleTexture, tex: torch.Tensor, tab: _Tables, T: np.nda
     At = torch.tensor(np.einsum("bij,bj->bi", Rz, lines.A) / texture.cell_m + CELL_OFFSET,
                       **f32)
     Ut = torch.tensor(np.einsum("bij,blj->bli", Rz, lines.U) / texture.cell_m, **f32)
-    m, nt = texture.n_cells - 1, texture.n_cells
-    tidx = None
-    for ax in range(3):
-        c = torch.addcmul(At[:, ax, None, None], Ut[:, :, ax, None], lines.r)
-        c = c.to(torch.int32).bitwise_and_(m)
-        tidx = c if tidx is None else tidx.mul_(nt).add_(c)
-    # One 4-byte gather per sample (re, im as two float16), then planar float32.
-    packed = tex.index_select(0, tidx.view(-1)).view(torch.float16).view(-1, 2)
-    iq = torch.empty((2, B, L, S), **f32)
-    iq.view(2, -1).copy_(packed.t())
-    li_flat = lines.labels_i.view(-1)
-    power = iq[0].square().addcmul_(iq[1], iq[1])
-    amp = tab.backscatter.index_select(0, li_flat).view(B, L, S)
-    amp = amp.masked_fill_(power <= tab.threshold.index_select(0, li_flat).view(B, L, S),
-                           0.0).mul_(gain)
-    return iq.mul_(amp)
+    return scatterer_iq(texture, tex, At, Ut, lines.r, lines.labels, tab.backscatter,
+                        tab.threshold, gain)
 
 
-def _psf(iq: torch.Tensor, tab: _Tables) -> torch.Tensor:
-    """(2, B, L, S) I/Q line data through the point spread function: the axial pulse
-    (fixed taps along the samples) and the lateral beam, whose width (metres) grows
-    with depth (per-depth taps across the lines, renormalised at the fan's edges)."""
+def _axial(iq: torch.Tensor, tab: _Tables) -> torch.Tensor:
+    """(2, B, L, S) I/Q of the diffuse backscatter through the axial pulse (fixed taps
+    along the samples; echoes are formed with it, :func:`_form_echoes`)."""
     ax_out = iq.clone() if tab.axial else iq
     for k, v in tab.axial:
         if k > 0:
             ax_out[..., :-k].add_(iq[..., k:], alpha=v)
         else:
             ax_out[..., -k:].add_(iq[..., :k], alpha=v)
+    return ax_out
+
+
+def _lateral(iq: torch.Tensor, tab: _Tables) -> torch.Tensor:
+    """(2, B, L, S) I/Q through the lateral beam, whose width (metres) changes with
+    depth (per-depth taps across the lines, renormalised at the fan's edges)."""
     hl = tab.lateral_half
-    lat = ax_out * tab.lateral[hl]
+    lat = iq * tab.lateral[hl]
     for t in range(-hl, hl + 1):
         if t > 0:
-            lat[:, :, :-t].addcmul_(ax_out[:, :, t:], tab.lateral[hl + t])
+            lat[:, :, :-t].addcmul_(iq[:, :, t:], tab.lateral[hl + t])
         elif t < 0:
-            lat[:, :, -t:].addcmul_(ax_out[:, :, :t], tab.lateral[hl + t])
+            lat[:, :, -t:].addcmul_(iq[:, :, :t], tab.lateral[hl + t])
     return lat.mul_(tab.lateral_edge)
+
+
+def _side_lobes(echo: torch.Tensor, tab: _Tables) -> torch.Tensor:
+    """(B, L, S) the side-lobe pedestal of the echo lines ``echo``: a box window of
+    ``2 tab.side_lobe_half + 1`` lines, unit sum, at ``tab.side_lobe`` of the echo."""
+    h = tab.side_lobe_half
+    c = F.pad(echo, (0, 0, h + 1, h)).cumsum_(1)
+    return (c[:, 2 * h + 1:] - c[:, :-2 * h - 1]).mul_(tab.side_lobe / (2 * h + 1))
 
 
 def _add_receiver_noise(iq: torch.Tensor, noise_amp: torch.Tensor, T: np.ndarray,
@@ -678,30 +877,57 @@ def _scan_convert(lines_data: torch.Tensor, tab: _Tables) -> torch.Tensor:
     return img.mul_(tab.fan_f)
 
 
-def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
+def _simulate_chunk(vol: Volume, probe: CurvilinearProbe, tab: _Tables,
                     texture: SpeckleTexture, tex: torch.Tensor, T: np.ndarray,
                     gain_db: float, dr_db: float, want_env: bool, nthick: int,
                     min_coupled: float, noise_amp: torch.Tensor | None, seed: int,
-                    pixels: bool = True) -> list[np.ndarray]:
+                    pixels: bool, mask_min: float) -> list[np.ndarray]:
     """Frames of the (B, 4, 4) poses ``T``: ``[images, bone_masks, bone_depth_m,
-    in_contact]`` (+ ``[envelope, envelope_lines]`` when ``want_env``) as in
-    :class:`BModeResult`; ``pixels=False`` gives None for the images (black) and
-    skips their stages (interface list, reflection to scan conversion)."""
-    B, L = len(T), probe.n_lines
-    lines = _march_lines(vol, probe, T, as_int=pixels)
+    in_contact]`` (+ ``[envelope, envelope_lines, echo_rf_lines]`` when ``want_env``)
+    as in :class:`BModeResult`; ``pixels=False`` gives None for the images (black) and
+    skips their stages (elevation rays, speckle, echoes, beam, scan conversion)."""
+    B, L, S = len(T), probe.n_lines, probe.n_samples
+    lines = _march_lines(vol, probe, tab, T)
     hits = _line_hits(tab, lines.labels.cpu().numpy())
-    if not pixels:  # the masks only: no interface list
-        in_contact = _in_contact(torch.from_numpy(hits[0]).view(B, L), min_coupled).numpy()
-        return [None, *_bone_masks(tab, probe, hits, in_contact, nthick), in_contact]
     ifc = _find_interfaces(lines, tab, min_coupled)
     in_contact = ifc.in_contact.cpu().numpy()
-    out = [None, *_bone_masks(tab, probe, hits, in_contact, nthick), in_contact]
     refl, trans, at_contact = _reflection(tab, ifc)
     echo_gain, gain = _attenuation(tab, lines, ifc, trans, at_contact)
-    echo = _specular_echoes(vol, tab, probe, lines, ifc, refl, echo_gain)
-    iq = _speckle(texture, tex, tab, T, lines, gain)
-    iq[0, ifc.bi, ifc.li, ifc.si] += echo
-    iq = _psf(iq, tab)
+    bone_entry = tab.is_bone[ifc.after] & ~tab.is_bone[ifc.before]
+    coupled, fb, fa = hits
+    fb = np.where(coupled & (fb < fa), fb, S)
+    fb_t = torch.from_numpy(fb).to(gain.device)
+    if pixels:
+        side = _side_hits(vol, tab, probe, T, lines)
+        gain_c, gu = _elevation_gain(tab, gain, fb_t, side)
+        # Soft-tissue interfaces stretch across the elevation beam and are lit by
+        # every ray that reaches them; bone surfaces on this plane echo by its ray's
+        # weight (the side rays bring their own).
+        plain = gain_c[ifc.bi, ifc.li, ifc.si - 1]
+        on_bone = tab.is_bone[ifc.after] | tab.is_bone[ifc.before]
+        gain_at = torch.where(on_bone, tab.w0 * echo_gain,
+                              torch.where(at_contact, echo_gain, plain))
+    else:
+        gain_at = tab.w0 * echo_gain
+    echoes, seen = _interface_echoes(vol, tab, lines, ifc, refl, gain_at, not pixels)
+    first = seen & bone_entry & (ifc.si == fb_t[ifc.line_id])
+    first &= echoes.amp >= tab.w0 * mask_min
+    visible = torch.zeros(B * L, dtype=torch.bool, device=gain.device)
+    visible[ifc.line_id[first]] = True
+    out = [None, *_bone_masks(tab, probe, hits, in_contact, nthick, visible.cpu().numpy()),
+           in_contact]
+    if not pixels:
+        return out
+    parts = [_Echoes(echoes.row[seen], echoes.t[seen], echoes.amp[seen])]
+    if side is not None:
+        parts.append(_side_echoes(tab, side, gu))
+    echoes = _with_reverberation(tab, _Echoes.cat(parts), S)
+    echo = _form_echoes(tab, echoes, B * L, S).view(B, L, S)
+    iq = _axial(_speckle(texture, tex, tab, T, lines, gain_c), tab)
+    iq[0] += echo
+    iq = _lateral(iq, tab)
+    if tab.side_lobe > 0:
+        iq[0] += _side_lobes(echo, tab)
     if noise_amp is not None:  # receiver noise enters before the TGC amplifies it
         _add_receiver_noise(iq, noise_amp, T, seed)
     power = iq[0].square_().addcmul_(iq[1], iq[1])
@@ -716,5 +942,7 @@ def _simulate_chunk(vol: _Volume, probe: CurvilinearProbe, tab: _Tables,
         eimg = _scan_convert(env, tab)
         eimg[off] = 0.0
         env[off] = 0.0
-        out += [eimg.cpu().numpy(), env.cpu().numpy()]
+        rf = _form_echoes(tab, echoes, B * L, S, rf=True).view(B, L, -1)
+        rf[off] = 0.0
+        out += [eimg.cpu().numpy(), env.cpu().numpy(), rf.cpu().numpy()]
     return out

@@ -43,10 +43,24 @@ class CurvilinearProbe:
         n_samples: samples per line, evenly spaced in depth over [0, depth_m].
         image_shape: (rows, cols) of the scan-converted image.
         pulse_cycles: transmit pulse length in cycles (axial resolution).
-        lateral_fwhm_m: (at the face, at depth_m) lateral beam width (FWHM, metres);
-            linear in depth between them.
-        elevation_fwhm_m: elevation beam width (FWHM, metres); how far the probe can
-            move across the image plane before the speckle decorrelates.
+        lateral_fwhm_m: (at the face, at depth_m) lateral beam width (FWHM, metres).
+        focal_depth_m: depth of the transmit focus (metres); None: no focus.
+        focal_fwhm_m: lateral beam width (FWHM, metres) at the focus; the width is
+            linear in depth from the face to the focus and from the focus to depth_m.
+        elevation_fwhm_m: pulse-echo elevation beam width (FWHM, metres): a small
+            reflector this far across the image plane echoes 6 dB weaker, and the
+            speckle decorrelates over about this distance.
+        elevation_rays: rays marched per scan line across the elevation beam (odd,
+            >= 1): the central one in the image plane and pairs at multiples of half
+            the elevation FWHM, each weighted by the beam profile it stands for (bone
+            off the image plane echoes and shadows in part).
+        side_lobe_db: level (dB re the main lobe) of the lateral side-lobe pedestal,
+            about four main-lobe widths wide; None: no side lobes.
+        reverberation_db: level (dB re the primary echo) of each interface's first
+            reverberation between it and the face, shown at twice its depth; None:
+            no reverberation.
+        rf_spacing_m: the largest axial sample spacing (metres) at which echoes are
+            formed before they are decimated onto the ``n_samples`` of a line.
         tgc_db_cm_mhz: time-gain compensation slope (one-way dB / cm / MHz). None
             (the default) takes the operator's preset for the phantom being imaged,
             :data:`TGC_PRESETS_DB_CM_MHZ`: full compensation of average soft tissue
@@ -64,8 +78,14 @@ class CurvilinearProbe:
     n_samples: int = 256
     image_shape: tuple[int, int] = (256, 256)
     pulse_cycles: float = 3.0
-    lateral_fwhm_m: tuple[float, float] = (1.2e-3, 4.0e-3)
+    lateral_fwhm_m: tuple[float, float] = (2.5e-3, 4.5e-3)
+    focal_depth_m: float | None = 0.06
+    focal_fwhm_m: float = 1.5e-3
     elevation_fwhm_m: float = 3.5e-3
+    elevation_rays: int = 3
+    side_lobe_db: float | None = -35.0
+    reverberation_db: float | None = -40.0
+    rf_spacing_m: float = 0.25e-3
     tgc_db_cm_mhz: float | None = None
     contact_tolerance_m: float = 2.0e-3
 
@@ -76,8 +96,20 @@ class CurvilinearProbe:
                 raise ValueError(f"{name} must be a positive number, got {v!r}")
 
         for name in ("radius_m", "depth_m", "center_freq_hz", "pulse_cycles",
-                     "elevation_fwhm_m"):
+                     "elevation_fwhm_m", "focal_fwhm_m", "rf_spacing_m"):
             positive(name)
+        if self.focal_depth_m is not None:
+            positive("focal_depth_m")
+            if not self.focal_depth_m < self.depth_m:
+                raise ValueError(f"focal_depth_m must be below depth_m ({self.depth_m}), "
+                                 f"got {self.focal_depth_m!r}")
+        er = self.elevation_rays
+        if not (isinstance(er, (int, np.integer)) and er >= 1 and er % 2 == 1):
+            raise ValueError(f"elevation_rays must be an odd integer >= 1, got {er!r}")
+        for name in ("side_lobe_db", "reverberation_db"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and v < 0):
+                raise ValueError(f"{name} must be a negative number of dB or None, got {v!r}")
         if not (math.isfinite(self.fov_deg) and 0 < self.fov_deg < 180):
             raise ValueError(f"fov_deg must be in (0, 180), got {self.fov_deg!r}")
         for name in ("n_lines", "n_samples"):
@@ -218,10 +250,41 @@ class CurvilinearProbe:
 
     # --- beam ---------------------------------------------------------------------
     def lateral_sigma_m(self, depth_m: np.ndarray) -> np.ndarray:
-        """Lateral beam standard deviation (metres) at the given depths."""
+        """Lateral beam standard deviation (metres) at the given depths: the FWHM
+        linear from the face to the focus and from the focus to ``depth_m``."""
         near, far = self.lateral_fwhm_m
-        fwhm = near + (far - near) * np.asarray(depth_m, float) / self.depth_m
+        d = np.asarray(depth_m, float)
+        if self.focal_depth_m is None:
+            fwhm = near + (far - near) * d / self.depth_m
+        else:
+            fwhm = np.interp(d, [0.0, self.focal_depth_m, self.depth_m],
+                             [near, self.focal_fwhm_m, far])
         return fwhm / FWHM_PER_SIGMA
+
+    @property
+    def rf_oversample(self) -> int:
+        """Echo samples formed per line sample: the smallest count that brings the
+        spacing to ``rf_spacing_m`` or below."""
+        return max(1, math.ceil(self.sample_spacing_m / self.rf_spacing_m - 1e-9))
+
+    @property
+    def elevation_sigma_m(self) -> float:
+        """Standard deviation (metres) of the pulse-echo elevation profile."""
+        return self.elevation_fwhm_m / FWHM_PER_SIGMA
+
+    @cached_property
+    def elevation_offsets_m(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(offsets, weights)``, each (elevation_rays,): the elevation position
+        (metres along probe y; 0 first, then pairs at multiples of half the FWHM) and
+        the amplitude weight of each ray, the pulse-echo profile there (Gaussian, 1 on
+        the image plane, 1/2 at half the FWHM), normalised to sum 1: a reflector
+        struck by one side ray alone echoes by that ray's weight against the
+        central one's (-6 dB at half the FWHM), one across the whole beam by 1."""
+        k = (self.elevation_rays - 1) // 2
+        step = 0.5 * self.elevation_fwhm_m
+        pos = np.concatenate([[0.0], *[[i * step, -i * step] for i in range(1, k + 1)]])
+        w = np.exp(-0.5 * (pos / self.elevation_sigma_m) ** 2)
+        return pos, w / w.sum()
 
     @property
     def axial_sigma_m(self) -> float:

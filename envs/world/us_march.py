@@ -1,0 +1,396 @@
+"""Ray marching through a phantom's label volume for the B-mode simulator.
+
+The label volume lives flattened on a torch device (:class:`Volume`, cached per
+phantom). :func:`axis_indices` turns ray points (voxel coordinates) into flat voxel
+indices, clamping each axis so that points outside take the nearest face voxel.
+
+:func:`first_bone` finds, for rays beside the image plane (the elevation rays of
+:mod:`envs.world.ultrasound`), only the first bone sample and the labels around it:
+on the CPU one compiled (numba) loop per ray that stops at the first bone; on other
+devices (or without numba) the reference, a full march and a search, which the
+compiled loop is tested against.
+
+Units: positions in voxel coordinates (plus 0.5, so truncation rounds to the nearest
+voxel), directions in voxels per metre, radii in metres.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+import torch
+
+from envs.core import labels as lab
+from envs.world.phantom import Phantom
+
+try:  # the compiled loop; the torch reference runs where numba is missing
+    import numba
+    from numba import njit, prange
+except ImportError:  # pragma: no cover - numba is a dependency
+    numba = None
+
+
+# Sobel stencil over the 27 neighbours: derivative along one axis, smoothing [1, 2, 1]
+# along the other two. Row k of _OFFSETS goes with row k of _SOBEL.
+_OFFSETS = np.stack(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij"),
+                    -1).reshape(-1, 3)
+_SMOOTH = np.array([1.0, 2.0, 1.0])
+_SOBEL = np.stack([_OFFSETS[:, a] * np.prod([_SMOOTH[_OFFSETS[:, b] + 1]
+                                             for b in range(3) if b != a], axis=0)
+                   for a in range(3)], axis=1)
+
+
+class Volume:
+    """The label volume flattened on a device.
+
+    Samples outside the volume take the label of the nearest face voxel: the tissue
+    at the volume's sides and bottom continues outward (a patient is wider and deeper
+    than the cropped volume), and above the skin that is air.
+    """
+
+    def __init__(self, phantom: Phantom, device: torch.device):
+        self.dims = phantom.labels.shape
+        self.flat = torch.from_numpy(np.ascontiguousarray(phantom.labels).reshape(-1)).to(device)
+        self.index_dtype = torch.int32 if phantom.labels.size < 2**31 else torch.int64
+        self.spacing_m = phantom.spacing_m
+        self.origin_m = phantom.origin_m.copy()
+
+
+_VOLUMES: list[tuple[weakref.ref, tuple, Volume]] = []
+
+
+def prepared_volume(phantom: Phantom, device: torch.device) -> Volume:
+    """The :class:`Volume` of ``phantom`` on ``device`` (the last two are cached by
+    identity of ``phantom.labels``: edit a phantom by building a new one)."""
+    key = (phantom.labels.shape, phantom.spacing_m, tuple(phantom.origin_m), str(device))
+    for ref, k, vol in _VOLUMES:
+        if ref() is phantom.labels and k == key:
+            return vol
+    vol = Volume(phantom, device)
+    _VOLUMES.insert(0, (weakref.ref(phantom.labels), key, vol))
+    del _VOLUMES[2:]
+    return vol
+
+
+def axis_indices(origin: torch.Tensor, direction: torch.Tensor, r: torch.Tensor,
+                 dims: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """(B, L, S) linear voxel index of ``origin[b] + r[s] * direction[b, l]``
+    (``origin`` (B, 3), ``direction`` (B, L, 3), ``r`` (S,) or (B, L, S)), clamped per
+    axis into [0, dim - 1] (points outside take the nearest face voxel)."""
+    idx = None
+    for ax, n_ax in enumerate(dims):
+        c = torch.addcmul(origin[:, ax, None, None], direction[:, :, ax, None], r)
+        c = c.clamp_(0.0, n_ax - 1).to(dtype)
+        idx = c if idx is None else idx.mul_(n_ax).add_(c)
+    return idx
+
+
+def refine_boundary(vol: Volume, origin: torch.Tensor, direction: torch.Tensor,
+                    r_lo: torch.Tensor, r_hi: torch.Tensor, lab_lo: torch.Tensor,
+                    steps: int, compiled: bool | None = None) -> torch.Tensor:
+    """(K,) radius (metres) of the label boundary between ``r_lo`` (label ``lab_lo``)
+    and ``r_hi`` on the rays ``origin + r * direction`` ((K, 3) voxel coordinates + 0.5,
+    voxels per metre), by ``steps`` bisections: the middle of the last bracket.
+    ``compiled``: the numba loop (CPU only; None: where it can run)."""
+    if compiled is None:
+        compiled = numba is not None and vol.flat.device.type == "cpu"
+    if compiled:
+        out = np.empty(len(r_lo), np.float32)
+        nx, ny, nz = vol.dims
+        with _numba_threads():
+            _refine_kernel(vol.flat.numpy(), nx, ny, nz, _f32(origin), _f32(direction),
+                           _f32(r_lo), _f32(r_hi), np.ascontiguousarray(lab_lo.numpy(),
+                                                                        np.uint8),
+                           int(steps), out)
+        return torch.from_numpy(out)
+    lo, hi = r_lo.clone(), r_hi.clone()
+    lab_lo = lab_lo.to(torch.uint8)
+    for _ in range(int(steps)):
+        mid = 0.5 * (lo + hi)
+        pts = torch.addcmul(origin, direction, mid[:, None])
+        idx = None
+        for ax, n_ax in enumerate(vol.dims):
+            c = pts[:, ax].clamp(0.0, n_ax - 1).to(vol.index_dtype)
+            idx = c if idx is None else idx.mul_(n_ax).add_(c)
+        same = vol.flat.index_select(0, idx) == lab_lo
+        lo = torch.where(same, mid, lo)
+        hi = torch.where(same, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def incidence_cos(vol: Volume, impedance: torch.Tensor, centre: torch.Tensor,
+                  direction: torch.Tensor, compiled: bool | None = None) -> torch.Tensor:
+    """(K,) |cos| of the angle between ``direction`` (K, 3) and the impedance gradient
+    at ``centre`` (K, 3) voxel coordinates (+0.5 for rounding), by a 3x3x3 Sobel
+    stencil of 0.5 mm steps (at least one voxel); 1 where the gradient vanishes.
+    ``impedance``: (256,) float32 per label; ``compiled``: the numba loop (CPU only;
+    None: where it can run)."""
+    if compiled is None:
+        compiled = numba is not None and vol.flat.device.type == "cpu"
+    step = max(1, int(round(0.5e-3 / vol.spacing_m)))
+    if compiled and len(centre):
+        out = np.empty(len(centre), np.float32)
+        nx, ny, nz = vol.dims
+        with _numba_threads():
+            _sobel_kernel(vol.flat.numpy(), nx, ny, nz, _f32(impedance), _f32(centre),
+                          _f32(direction), step, _OFFSETS.astype(np.int64),
+                          _SOBEL.astype(np.float32), out)
+        return torch.from_numpy(out)
+    offs = torch.tensor(_OFFSETS * step, dtype=torch.float32, device=centre.device)
+    pts = centre[:, None, :] + offs[None]
+    nidx = None
+    for ax, n_ax in enumerate(vol.dims):
+        c = pts[..., ax].clamp_(0.0, n_ax - 1).to(vol.index_dtype)
+        nidx = c if nidx is None else nidx.mul_(n_ax).add_(c)
+    zn = impedance.index_select(0, vol.flat.index_select(0, nidx.view(-1)).int())
+    sobel = torch.tensor(_SOBEL, dtype=torch.float32, device=centre.device)
+    grad = zn.view(-1, 27) @ sobel
+    gnorm = grad.norm(dim=1)
+    cos = (grad * direction).sum(1).abs_() / (gnorm * direction.norm(dim=1)).clamp_min(1e-12)
+    return torch.where(gnorm > 1e-6, cos, torch.ones_like(cos))
+
+
+def first_bone(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
+               direction: torch.Tensor, r: torch.Tensor,
+               compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first bone sample of rays ``origin[b, e] + r[s] * direction[b, l]``.
+
+    Args:
+        vol: the label volume.
+        is_bone: (256,) bool per label.
+        origin: (B, E, 3) float32 ray origins (voxel coordinates + 0.5).
+        direction: (B, L, 3) float32 line directions (voxels per metre).
+        r: (S,) float32 sample radii (metres).
+        compiled: use the numba loop (CPU only); None: where it can run.
+
+    Returns:
+        ``(s, before, bone)``, each (B, E, L): the first bone sample (int64, S where
+        the ray reaches none), the label of the sample before it (AIR when it is the
+        first) and the bone label (uint8; both 0 where there is no bone).
+    """
+    if compiled is None:
+        compiled = numba is not None and vol.flat.device.type == "cpu"
+    if compiled:
+        return _first_bone_compiled(vol, is_bone, origin, direction, r)
+    return _first_bone_reference(vol, is_bone, origin, direction, r)
+
+
+def march_shown(vol: Volume, slowness: torch.Tensor, origin: torch.Tensor,
+                direction: torch.Tensor, r: torch.Tensor, n_shown: int,
+                compiled: bool | None = None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """March lines at the uniform true radii ``r`` and resample them uniform in time of
+    flight.
+
+    Each true sample of label ``v`` advances the display by ``slowness[v]`` samples
+    (1540 m/s over the tissue's speed); displayed sample ``k`` takes the label of the
+    true sample nearest to where the display reaches ``k``.
+
+    Args:
+        vol: the label volume.
+        slowness: (256,) float32 displayed samples per true sample of each label.
+        origin: (B, 3) float32 line origins (voxel coordinates + 0.5).
+        direction: (B, L, 3) float32 line directions (voxels per metre).
+        r: (M,) float32 uniform true radii (metres), ``M >= n_shown``.
+        n_shown: displayed samples per line.
+        compiled: use the numba loop (CPU only); None: where it can run.
+
+    Returns:
+        ``(labels, x, shown)``: (B, L, n_shown) uint8 labels, (B, L, n_shown) float32
+        fractional true sample of each displayed sample, and (B, L, M) float32 the
+        displayed position of each true sample.
+    """
+    if compiled is None:
+        compiled = numba is not None and vol.flat.device.type == "cpu"
+    if compiled:
+        B, L = direction.shape[:2]
+        M = len(r)
+        labels = np.empty((B, L, n_shown), np.uint8)
+        x = np.empty((B, L, n_shown), np.float32)
+        shown = np.empty((B, L, M), np.float32)
+        nx, ny, nz = vol.dims
+        with _numba_threads():
+            _march_kernel(vol.flat.numpy(), nx, ny, nz, _f32(origin), _f32(direction),
+                          _f32(r), _f32(slowness), labels, x, shown)
+        return torch.from_numpy(labels), torch.from_numpy(x), torch.from_numpy(shown)
+    return _march_reference(vol, slowness, origin, direction, r, n_shown)
+
+
+def _march_reference(vol: Volume, slowness: torch.Tensor, origin: torch.Tensor,
+                     direction: torch.Tensor, r: torch.Tensor, n_shown: int):
+    B, L = direction.shape[:2]
+    M = len(r)
+    true = vol.flat.index_select(0, axis_indices(origin, direction, r, vol.dims,
+                                                 vol.index_dtype).view(-1)).view(B * L, M)
+    step = slowness.index_select(0, true.view(-1).to(torch.int32)).view(B * L, M)
+    shown = step.cumsum(-1).sub_(step)
+    k = torch.arange(n_shown, dtype=torch.float32, device=true.device)
+    k = k.expand(B * L, n_shown).contiguous()
+    j = torch.searchsorted(shown, k, right=True).clamp_(1, M - 1)
+    x = (j - 1).to(torch.float32).add_((k - shown.gather(1, j - 1))
+                                       .div_(step.gather(1, j - 1))).clamp_(max=M - 1)
+    labels = true.gather(1, (x + 0.5).to(torch.int64))
+    return (labels.view(B, L, n_shown), x.view(B, L, n_shown), shown.view(B, L, M))
+
+
+def _f32(t: torch.Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.numpy(), np.float32)
+
+
+class _numba_threads:
+    """Run numba's parallel loops on as many threads as torch uses."""
+
+    def __enter__(self):
+        self.saved = numba.get_num_threads()
+        numba.set_num_threads(max(1, min(torch.get_num_threads(),
+                                         numba.config.NUMBA_NUM_THREADS)))
+
+    def __exit__(self, *exc):
+        numba.set_num_threads(self.saved)
+
+
+def _first_bone_reference(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
+                          direction: torch.Tensor, r: torch.Tensor):
+    B, E, _ = origin.shape
+    L, S = direction.shape[1], len(r)
+    o = origin.reshape(B * E, 3)
+    d = direction.repeat_interleave(E, dim=0)
+    labels = vol.flat.index_select(0, axis_indices(o, d, r, vol.dims, vol.index_dtype)
+                                   .view(-1)).view(B, E, L, S).cpu().numpy()
+    bone = np.take(is_bone, labels)
+    s = bone.argmax(-1)
+    hit = np.take_along_axis(bone, s[..., None], -1)[..., 0]
+    s = np.where(hit, s, S)
+    sc = np.minimum(s, S - 1)[..., None]
+    before = np.where(s > 0, np.take_along_axis(labels, np.maximum(sc - 1, 0), -1)[..., 0],
+                      lab.AIR)
+    bone_lab = np.take_along_axis(labels, sc, -1)[..., 0]
+    return (s.astype(np.int64), np.where(hit, before, 0).astype(np.uint8),
+            np.where(hit, bone_lab, 0).astype(np.uint8))
+
+
+if numba is not None:
+    @njit(parallel=True, nogil=True, cache=True)
+    def _first_bone_kernel(flat, nx, ny, nz, origin, direction, r, is_bone,
+                           out_s, out_before, out_bone):  # pragma: no cover - compiled
+        B, E = origin.shape[0], origin.shape[1]
+        L, S = direction.shape[1], r.shape[0]
+        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+        zero = np.float32(0.0)
+        for t in prange(B * E * L):
+            b = t // (E * L)
+            e = (t // L) % E
+            ln = t % L
+            prev = 0
+            res = S
+            for s in range(S):
+                x = origin[b, e, 0] + direction[b, ln, 0] * r[s]
+                y = origin[b, e, 1] + direction[b, ln, 1] * r[s]
+                z = origin[b, e, 2] + direction[b, ln, 2] * r[s]
+                x = min(max(x, zero), fx)
+                y = min(max(y, zero), fy)
+                z = min(max(z, zero), fz)
+                v = flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]
+                if is_bone[v]:
+                    res = s
+                    out_before[b, e, ln] = prev
+                    out_bone[b, e, ln] = v
+                    break
+                prev = v
+            out_s[b, e, ln] = res
+
+    @njit(parallel=True, nogil=True, cache=True)
+    def _refine_kernel(flat, nx, ny, nz, origin, direction, r_lo, r_hi, lab_lo, steps,
+                       out):  # pragma: no cover - compiled
+        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+        zero = np.float32(0.0)
+        half = np.float32(0.5)
+        for i in prange(r_lo.shape[0]):
+            lo, hi = r_lo[i], r_hi[i]
+            for _ in range(steps):
+                mid = half * (lo + hi)
+                x = min(max(origin[i, 0] + direction[i, 0] * mid, zero), fx)
+                y = min(max(origin[i, 1] + direction[i, 1] * mid, zero), fy)
+                z = min(max(origin[i, 2] + direction[i, 2] * mid, zero), fz)
+                if flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)] == lab_lo[i]:
+                    lo = mid
+                else:
+                    hi = mid
+            out[i] = half * (lo + hi)
+
+    @njit(parallel=True, nogil=True, cache=True)
+    def _sobel_kernel(flat, nx, ny, nz, impedance, centre, direction, step, offsets,
+                      sobel, out):  # pragma: no cover - compiled
+        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+        zero = np.float32(0.0)
+        for i in prange(centre.shape[0]):
+            g0 = np.float32(0.0)
+            g1 = np.float32(0.0)
+            g2 = np.float32(0.0)
+            for n in range(27):
+                x = min(max(centre[i, 0] + np.float32(offsets[n, 0] * step), zero), fx)
+                y = min(max(centre[i, 1] + np.float32(offsets[n, 1] * step), zero), fy)
+                z = min(max(centre[i, 2] + np.float32(offsets[n, 2] * step), zero), fz)
+                zn = impedance[flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]]
+                g0 += zn * sobel[n, 0]
+                g1 += zn * sobel[n, 1]
+                g2 += zn * sobel[n, 2]
+            gn = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+            d0, d1, d2 = direction[i, 0], direction[i, 1], direction[i, 2]
+            dn = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            if gn > 1e-6:
+                out[i] = abs(g0 * d0 + g1 * d1 + g2 * d2) / max(gn * dn, np.float32(1e-12))
+            else:
+                out[i] = np.float32(1.0)
+
+    @njit(parallel=True, nogil=True, cache=True)
+    def _march_kernel(flat, nx, ny, nz, origin, direction, r, slowness,
+                      labels, x_out, shown):  # pragma: no cover - compiled
+        B, L = direction.shape[0], direction.shape[1]
+        M, S = r.shape[0], labels.shape[2]
+        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+        zero = np.float32(0.0)
+        for t in prange(B * L):
+            b = t // L
+            ln = t % L
+            true = np.empty(M, np.uint8)
+            pos = np.float32(0.0)
+            k = 0
+            for s in range(M):
+                x = origin[b, 0] + direction[b, ln, 0] * r[s]
+                y = origin[b, 1] + direction[b, ln, 1] * r[s]
+                z = origin[b, 2] + direction[b, ln, 2] * r[s]
+                x = min(max(x, zero), fx)
+                y = min(max(y, zero), fy)
+                z = min(max(z, zero), fz)
+                v = flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]
+                true[s] = v
+                shown[b, ln, s] = pos
+                step = slowness[v]
+                nxt = pos + step
+                # displayed samples k in [pos, nxt) come from this true sample
+                while k < S and (k < nxt or s == M - 1):
+                    xf = np.float32(s) + (np.float32(k) - pos) / step
+                    if xf > M - 1:
+                        xf = np.float32(M - 1)
+                    x_out[b, ln, k] = xf
+                    k += 1
+                pos = nxt
+            for k in range(S):
+                labels[b, ln, k] = true[min(np.int64(x_out[b, ln, k] + 0.5), M - 1)]
+
+
+def _first_bone_compiled(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
+                         direction: torch.Tensor, r: torch.Tensor):
+    B, E, _ = origin.shape
+    L = direction.shape[1]
+    out_s = np.empty((B, E, L), np.int64)
+    out_before = np.zeros((B, E, L), np.uint8)
+    out_bone = np.zeros((B, E, L), np.uint8)
+    nx, ny, nz = vol.dims
+    with _numba_threads():
+        _first_bone_kernel(vol.flat.numpy(), nx, ny, nz, _f32(origin), _f32(direction),
+                           _f32(r), np.ascontiguousarray(is_bone, np.bool_),
+                           out_s, out_before, out_bone)
+    return out_s, out_before, out_bone
