@@ -24,12 +24,6 @@ import numpy as np
 import torch
 from scipy.ndimage import gaussian_filter1d
 
-try:  # the compiled loop; the torch reference runs where numba is missing
-    import numba
-    from numba import njit, prange
-except ImportError:  # pragma: no cover - numba is a dependency
-    numba = None
-
 #: Offset (a multiple of every power-of-two period up to 2^16 cells) that makes
 #: truncation towards zero act as floor for the negative cell coordinates.
 CELL_OFFSET = float(1 << 16)
@@ -96,40 +90,18 @@ def _texture_tensor(texture: SpeckleTexture, device: str) -> torch.Tensor:
     return torch.from_numpy(texture.values().view(np.int32).reshape(-1).copy()).to(device)
 
 
-@lru_cache(maxsize=2)
-def _texture_f32(texture: SpeckleTexture) -> np.ndarray:
-    return texture.values().astype(np.float32)
-
-
 def scatterer_iq(texture: SpeckleTexture, table: torch.Tensor, origin: torch.Tensor,
                  direction: torch.Tensor, r: torch.Tensor, labels: torch.Tensor,
-                 backscatter: torch.Tensor, threshold: torch.Tensor, gain: torch.Tensor,
-                 compiled: bool | None = None) -> torch.Tensor:
+                 backscatter: torch.Tensor, threshold: torch.Tensor,
+                 gain: torch.Tensor) -> torch.Tensor:
     """(2, B, L, S) float32 I/Q of the scatterers at ``origin[b] + r[b, l, s] *
     direction[b, l]`` (texture cells, plus :data:`CELL_OFFSET`): the texture's complex
     amplitude, kept where its power exceeds ``threshold`` of the sample's label and
     scaled by the label's ``backscatter`` and by ``gain`` (B, L, S).
 
-    ``table`` is :meth:`SpeckleTexture.table` on the device; ``labels`` (B, L, S) uint8;
-    ``compiled``: the numba loop (CPU only; None: where it can run)."""
-    if compiled is None:
-        compiled = numba is not None and gain.device.type == "cpu"
+    ``table`` is :meth:`SpeckleTexture.table` on the device; ``labels`` (B, L, S) int32
+    (the index into the per-label tables)."""
     B, L, S = labels.shape
-    if compiled:
-        out = np.empty((2, B, L, S), np.float32)
-        threads = numba.get_num_threads()
-        numba.set_num_threads(max(1, min(torch.get_num_threads(),
-                                         numba.config.NUMBA_NUM_THREADS)))
-        try:
-            _scatter_kernel(_texture_f32(texture), texture.n_cells,
-                            *(np.ascontiguousarray(t.numpy(), np.float32)
-                              for t in (origin, direction, r)),
-                            np.ascontiguousarray(labels.numpy(), np.uint8),
-                            *(np.ascontiguousarray(t.numpy(), np.float32)
-                              for t in (backscatter, threshold, gain)), out)
-        finally:
-            numba.set_num_threads(threads)
-        return torch.from_numpy(out)
     m, nt = texture.n_cells - 1, texture.n_cells
     tidx = None
     for ax in range(3):
@@ -140,37 +112,12 @@ def scatterer_iq(texture: SpeckleTexture, table: torch.Tensor, origin: torch.Ten
     packed = table.index_select(0, tidx.view(-1)).view(torch.float16).view(-1, 2)
     iq = torch.empty((2, B, L, S), dtype=torch.float32, device=gain.device)
     iq.view(2, -1).copy_(packed.t())
-    li_flat = labels.view(-1).to(torch.int32)
+    li_flat = labels.reshape(-1)
     power = iq[0].square().addcmul_(iq[1], iq[1])
     amp = backscatter.index_select(0, li_flat).view(B, L, S)
     amp = amp.masked_fill_(power <= threshold.index_select(0, li_flat).view(B, L, S),
                            0.0).mul_(gain)
     return iq.mul_(amp)
-
-
-if numba is not None:
-    @njit(parallel=True, nogil=True, cache=True)
-    def _scatter_kernel(tex, n, origin, direction, r, labels, backscatter, threshold,
-                        gain, out):  # pragma: no cover - compiled
-        B, L, S = labels.shape
-        m = n - 1
-        for t in prange(B * L):
-            b = t // L
-            ln = t % L
-            for s in range(S):
-                rs = r[b, ln, s]
-                c0 = np.int32(origin[b, 0] + direction[b, ln, 0] * rs) & m
-                c1 = np.int32(origin[b, 1] + direction[b, ln, 1] * rs) & m
-                c2 = np.int32(origin[b, 2] + direction[b, ln, 2] * rs) & m
-                i = (c0 * n + c1) * n + c2
-                re, im = tex[i, 0], tex[i, 1]
-                v = labels[b, ln, s]
-                if re * re + im * im > threshold[v]:
-                    a = backscatter[v] * gain[b, ln, s]
-                else:
-                    a = np.float32(0.0)
-                out[0, b, ln, s] = re * a
-                out[1, b, ln, s] = im * a
 
 
 def elevation_alignment(R_world_probe: np.ndarray) -> np.ndarray:
@@ -214,7 +161,10 @@ def noise_offsets(T_world_probe: np.ndarray, seed: int, length: int) -> np.ndarr
     """
     if not 0 < length <= NOISE_LENGTH:
         raise ValueError(f"length must be in (0, {NOISE_LENGTH}], got {length}")
-    T = np.ascontiguousarray(np.asarray(T_world_probe, dtype=np.float64).reshape(-1, 16))
+    # Rounded to 1e-9 (nanometres, nanoradians): a pose that went through a matrix
+    # inverse gets the same noise.
+    T = np.asarray(T_world_probe, dtype=np.float64).reshape(-1, 16)
+    T = np.ascontiguousarray(np.round(T, 9) + 0.0)  # + 0.0: no negative zero
     salt = int(seed).to_bytes(8, "little", signed=True)
     span = NOISE_LENGTH - length + 1
     return np.array([zlib.crc32(salt + row.tobytes()) % span for row in T], dtype=np.int64)

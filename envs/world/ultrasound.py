@@ -57,7 +57,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,14 +66,6 @@ import torch.nn.functional as F
 from envs.core import labels as lab
 from envs.world.acoustics import Tissue, property_tables
 from envs.world.phantom import Phantom
-from envs.world.us_march import (
-    Volume,
-    first_bone,
-    incidence_cos,
-    march_shown,
-    refine_boundary,
-    prepared_volume,
-)
 from envs.world.speckle import (
     CELL_OFFSET,
     SpeckleTexture,
@@ -82,6 +73,14 @@ from envs.world.speckle import (
     noise_offsets,
     receiver_noise,
     scatterer_iq,
+)
+from envs.world.us_march import (
+    Volume,
+    first_bone,
+    incidence_cos,
+    march_shown,
+    prepared_volume,
+    refine_boundary,
 )
 from envs.world.us_probe import (
     FWHM_PER_SIGMA,
@@ -97,6 +96,12 @@ from envs.world.us_probe import (
 
 __all__ = ["BModeResult", "CurvilinearProbe", "env_probe", "line_points_world",
            "probe_pose_looking_down", "simulate_bmode"]
+
+#: Version of the simulated images and masks: training caches of frames, clouds and
+#: scans made with the simulator are keyed on it, so a change of the physics that
+#: alters what it produces must bump it. 2: elevation rays, time of flight, RF echo
+#: formation, side lobes, reverberation, clutter, visibility-gated masks.
+SIMULATOR_VERSION = 2
 
 #: Fractional-position bins of the decimated pulse table (1/128 sample: micrometres).
 PULSE_BINS = 128
@@ -812,7 +817,7 @@ def _speckle(texture: SpeckleTexture, tex: torch.Tensor, tab: _Tables, T: np.nda
     At = torch.tensor(np.einsum("bij,bj->bi", Rz, lines.A) / texture.cell_m + CELL_OFFSET,
                       **f32)
     Ut = torch.tensor(np.einsum("bij,blj->bli", Rz, lines.U) / texture.cell_m, **f32)
-    return scatterer_iq(texture, tex, At, Ut, lines.r, lines.labels, tab.backscatter,
+    return scatterer_iq(texture, tex, At, Ut, lines.r, lines.labels_i, tab.backscatter,
                         tab.threshold, gain)
 
 

@@ -1,5 +1,11 @@
 """Gallery of typical lumbar views: ``python -m envs.world.us_gallery --out DIR``.
 
+``--seeds 0 1 2 --gel`` instead writes ``views.png``: the three standard views (one
+column each) of several patients and the gel phantom (one row each), labelled as a
+sonographer would name what shows: each bone echo by its level (from the first bone
+each scan line meets) and the landmarks within 4 mm of the image plane (SP spinous
+process tip, LAM lamina, AP articular process / facet joint, TP transverse process).
+
 Samples a spine, builds its phantom and writes, for each view, a PNG of the B-mode
 image beside the true bone mask (drawn over a dimmed copy of the image), plus
 ``gallery.png`` with all views stacked:
@@ -21,10 +27,15 @@ from pathlib import Path
 import numpy as np
 
 from envs.core import labels as lab
-from envs.core.io import atomic_path
+from envs.core.io import atomic_path, save_figure
 from envs.world.anatomy import sample_spine
 from envs.world.phantom import Phantom
-from envs.world.ultrasound import CurvilinearProbe, probe_pose_looking_down, simulate_bmode
+from envs.world.ultrasound import (
+    CurvilinearProbe,
+    line_points_world,
+    probe_pose_looking_down,
+    simulate_bmode,
+)
 
 
 def skin_point(phantom: Phantom, x_m: float, y_m: float) -> np.ndarray:
@@ -111,13 +122,100 @@ def write_png(path: Path, rgb: np.ndarray) -> None:
         iio.imwrite(tmp, rgb, extension=".png")
 
 
+#: What a sonographer names in each view (the column titles of ``views.png``).
+VIEW_TITLES = {
+    "transverse_spinous": "transverse, spinous process:\nSP tip echo, laminae, shadow",
+    "transverse_interspace": "transverse interlaminar:\nAP, TP, posterior / anterior complex",
+    "paramedian_sagittal": "paramedian sagittal oblique:\nlaminae of two levels, gap between",
+}
+#: Landmark name suffix -> the sonographer's abbreviation.
+LANDMARK_TAGS = {"spinous_tip": "SP", "lamina_center": "LAM", "facet_left": "AP",
+                 "facet_right": "AP", "tp_left": "TP", "tp_right": "TP"}
+
+
+def view_labels(phantom: Phantom, T_world_probe: np.ndarray, probe: CurvilinearProbe,
+                max_off_plane_m: float = 4e-3) -> list[tuple[float, float, str]]:
+    """``(row, col, text)`` image positions to label in one view: each level whose
+    bone is the first that at least 3 scan lines meet (at the median of those hits),
+    and the spine landmarks within ``max_off_plane_m`` of the image plane."""
+    T_img = T_world_probe @ probe.T_probe_image
+    inv = np.linalg.inv(T_img)
+    pts = line_points_world(T_world_probe[None], probe)[0]  # (L, S, 3)
+    labels = phantom.label_at(pts.reshape(-1, 3)).reshape(pts.shape[:2])
+    bone = np.isin(labels, list(lab.BONE_LABELS))
+    first = np.where(bone.any(1), bone.argmax(1), -1)
+    out: list[tuple[float, float, str]] = []
+    hits = {}
+    for ln in np.flatnonzero(first >= 0):
+        hits.setdefault(int(labels[ln, first[ln]]), []).append(pts[ln, first[ln]])
+    for level, p in hits.items():
+        if len(p) >= 3:
+            c = inv @ np.append(np.median(np.stack(p), 0), 1.0)
+            out.append((c[1] - 6.0, c[0], lab.NAMES.get(level, str(level))))
+    if phantom.spine is not None:
+        for name, p in phantom.spine.landmarks.items():
+            tag = LANDMARK_TAGS.get(name.split("/")[-1])
+            if tag is None:
+                continue
+            c = inv @ np.append(p, 1.0)
+            h, w = probe.image_shape
+            r, k = int(round(c[1])), int(round(c[0]))
+            if (abs(c[2]) * probe.pixel_size_m < max_off_plane_m and 0 <= k < w and 0 <= r < h
+                    and probe.fan_mask[r, k]):
+                out.append((c[1], c[0], tag))
+    return out
+
+
+def views_figure(path: Path, seeds: list[int], gel: bool, level: str = "L3") -> Path:
+    """``views.png``: the standard views of each patient seed (and the gel phantom),
+    labelled by :func:`view_labels`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [(f"patient {s}", Phantom.from_spine(sample_spine(s), kind="patient"), s)
+            for s in seeds]
+    if gel:
+        rows.append(("gel phantom", Phantom.from_spine(sample_spine(seeds[0]), kind="phantom"),
+                     seeds[0]))
+    probe = CurvilinearProbe()
+    fig, axes = plt.subplots(len(rows), 3, figsize=(10.5, 3.3 * len(rows)), squeeze=False)
+    for r, (name, phantom, seed) in enumerate(rows):
+        views = gallery_views(phantom, level)
+        res = simulate_bmode(phantom, np.stack(list(views.values())), probe, seed=seed)
+        for c, view in enumerate(views):
+            ax = axes[r, c]
+            ax.imshow(res.images[c], cmap="gray", vmin=0, vmax=255)
+            for row, col, text in view_labels(phantom, views[view], probe):
+                ax.text(col, row, text, color="yellow", fontsize=7, ha="center",
+                        va="bottom", bbox=dict(fc="black", alpha=0.4, lw=0, pad=0.5))
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_ylim(probe.image_shape[0] * 0.75, 0)
+            if r == 0:
+                ax.set_title(VIEW_TITLES[view], fontsize=8)
+            if c == 0:
+                ax.set_ylabel(f"{name}, {level}", fontsize=8)
+    fig.tight_layout()
+    save_figure(fig, path, dpi=110)
+    return path
+
+
 def main(argv: list[str] | None = None) -> list[Path]:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, required=True, help="folder for the PNGs")
     p.add_argument("--seed", type=int, default=0, help="spine and speckle seed")
+    p.add_argument("--seeds", type=int, nargs="+", default=None,
+                   help="several patients: write the labelled views.png only")
+    p.add_argument("--gel", action="store_true", help="with --seeds: add the gel phantom")
     p.add_argument("--kind", choices=("patient", "phantom"), default="patient")
     p.add_argument("--level", default="L3", help="vertebra of the views (L1..L4)")
     args = p.parse_args(argv)
+    if args.seeds:
+        path = views_figure(args.out / "views.png", args.seeds, args.gel, args.level)
+        print(path)
+        return [path]
     phantom = Phantom.from_spine(sample_spine(args.seed), kind=args.kind)
     views = gallery_views(phantom, args.level)
     # A water-like gel barely attenuates: the operator turns the TGC down.

@@ -26,7 +26,9 @@ from envs.world.phantom import Phantom
 
 try:  # the compiled loop; the torch reference runs where numba is missing
     import numba
-    from numba import njit, prange
+    from numba import njit
+
+    from envs.core.numba_threads import run_rows
 except ImportError:  # pragma: no cover - numba is a dependency
     numba = None
 
@@ -98,11 +100,9 @@ def refine_boundary(vol: Volume, origin: torch.Tensor, direction: torch.Tensor,
     if compiled:
         out = np.empty(len(r_lo), np.float32)
         nx, ny, nz = vol.dims
-        with _numba_threads():
-            _refine_kernel(vol.flat.numpy(), nx, ny, nz, _f32(origin), _f32(direction),
-                           _f32(r_lo), _f32(r_hi), np.ascontiguousarray(lab_lo.numpy(),
-                                                                        np.uint8),
-                           int(steps), out)
+        run_rows(_refine_kernel, len(out), vol.flat.numpy(), nx, ny, nz, _f32(origin),
+                 _f32(direction), _f32(r_lo), _f32(r_hi),
+                 np.ascontiguousarray(lab_lo.numpy(), np.uint8), int(steps), out)
         return torch.from_numpy(out)
     lo, hi = r_lo.clone(), r_hi.clone()
     lab_lo = lab_lo.to(torch.uint8)
@@ -132,10 +132,9 @@ def incidence_cos(vol: Volume, impedance: torch.Tensor, centre: torch.Tensor,
     if compiled and len(centre):
         out = np.empty(len(centre), np.float32)
         nx, ny, nz = vol.dims
-        with _numba_threads():
-            _sobel_kernel(vol.flat.numpy(), nx, ny, nz, _f32(impedance), _f32(centre),
-                          _f32(direction), step, _OFFSETS.astype(np.int64),
-                          _SOBEL.astype(np.float32), out)
+        run_rows(_sobel_kernel, len(out), vol.flat.numpy(), nx, ny, nz, _f32(impedance),
+                 _f32(centre), _f32(direction), step, _OFFSETS.astype(np.int64),
+                 _SOBEL.astype(np.float32), out)
         return torch.from_numpy(out)
     offs = torch.tensor(_OFFSETS * step, dtype=torch.float32, device=centre.device)
     pts = centre[:, None, :] + offs[None]
@@ -210,9 +209,8 @@ def march_shown(vol: Volume, slowness: torch.Tensor, origin: torch.Tensor,
         x = np.empty((B, L, n_shown), np.float32)
         shown = np.empty((B, L, M), np.float32)
         nx, ny, nz = vol.dims
-        with _numba_threads():
-            _march_kernel(vol.flat.numpy(), nx, ny, nz, _f32(origin), _f32(direction),
-                          _f32(r), _f32(slowness), labels, x, shown)
+        run_rows(_march_kernel, B * L, vol.flat.numpy(), nx, ny, nz, _f32(origin),
+                 _f32(direction), _f32(r), _f32(slowness), labels, x, shown)
         return torch.from_numpy(labels), torch.from_numpy(x), torch.from_numpy(shown)
     return _march_reference(vol, slowness, origin, direction, r, n_shown)
 
@@ -238,18 +236,6 @@ def _f32(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.numpy(), np.float32)
 
 
-class _numba_threads:
-    """Run numba's parallel loops on as many threads as torch uses."""
-
-    def __enter__(self):
-        self.saved = numba.get_num_threads()
-        numba.set_num_threads(max(1, min(torch.get_num_threads(),
-                                         numba.config.NUMBA_NUM_THREADS)))
-
-    def __exit__(self, *exc):
-        numba.set_num_threads(self.saved)
-
-
 def _first_bone_reference(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
                           direction: torch.Tensor, r: torch.Tensor):
     B, E, _ = origin.shape
@@ -271,14 +257,15 @@ def _first_bone_reference(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor
 
 
 if numba is not None:
-    @njit(parallel=True, nogil=True, cache=True)
+    @njit(nogil=True, cache=True)
     def _first_bone_kernel(flat, nx, ny, nz, origin, direction, r, is_bone,
-                           out_s, out_before, out_bone):  # pragma: no cover - compiled
-        B, E = origin.shape[0], origin.shape[1]
+                           out_s, out_before, out_bone, start,
+                           stop):  # pragma: no cover - compiled
+        E = origin.shape[1]
         L, S = direction.shape[1], r.shape[0]
         fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
         zero = np.float32(0.0)
-        for t in prange(B * E * L):
+        for t in range(start, stop):
             b = t // (E * L)
             e = (t // L) % E
             ln = t % L
@@ -300,13 +287,13 @@ if numba is not None:
                 prev = v
             out_s[b, e, ln] = res
 
-    @njit(parallel=True, nogil=True, cache=True)
+    @njit(nogil=True, cache=True)
     def _refine_kernel(flat, nx, ny, nz, origin, direction, r_lo, r_hi, lab_lo, steps,
-                       out):  # pragma: no cover - compiled
+                       out, start, stop):  # pragma: no cover - compiled
         fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
         zero = np.float32(0.0)
         half = np.float32(0.5)
-        for i in prange(r_lo.shape[0]):
+        for i in range(start, stop):
             lo, hi = r_lo[i], r_hi[i]
             for _ in range(steps):
                 mid = half * (lo + hi)
@@ -319,12 +306,12 @@ if numba is not None:
                     hi = mid
             out[i] = half * (lo + hi)
 
-    @njit(parallel=True, nogil=True, cache=True)
+    @njit(nogil=True, cache=True)
     def _sobel_kernel(flat, nx, ny, nz, impedance, centre, direction, step, offsets,
-                      sobel, out):  # pragma: no cover - compiled
+                      sobel, out, start, stop):  # pragma: no cover - compiled
         fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
         zero = np.float32(0.0)
-        for i in prange(centre.shape[0]):
+        for i in range(start, stop):
             g0 = np.float32(0.0)
             g1 = np.float32(0.0)
             g2 = np.float32(0.0)
@@ -344,14 +331,14 @@ if numba is not None:
             else:
                 out[i] = np.float32(1.0)
 
-    @njit(parallel=True, nogil=True, cache=True)
+    @njit(nogil=True, cache=True)
     def _march_kernel(flat, nx, ny, nz, origin, direction, r, slowness,
-                      labels, x_out, shown):  # pragma: no cover - compiled
+                      labels, x_out, shown, start, stop):  # pragma: no cover - compiled
         B, L = direction.shape[0], direction.shape[1]
         M, S = r.shape[0], labels.shape[2]
         fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
         zero = np.float32(0.0)
-        for t in prange(B * L):
+        for t in range(start, stop):
             b = t // L
             ln = t % L
             true = np.empty(M, np.uint8)
@@ -389,8 +376,7 @@ def _first_bone_compiled(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
     out_before = np.zeros((B, E, L), np.uint8)
     out_bone = np.zeros((B, E, L), np.uint8)
     nx, ny, nz = vol.dims
-    with _numba_threads():
-        _first_bone_kernel(vol.flat.numpy(), nx, ny, nz, _f32(origin), _f32(direction),
-                           _f32(r), np.ascontiguousarray(is_bone, np.bool_),
-                           out_s, out_before, out_bone)
+    run_rows(_first_bone_kernel, B * E * L, vol.flat.numpy(), nx, ny, nz, _f32(origin),
+             _f32(direction), _f32(r), np.ascontiguousarray(is_bone, np.bool_),
+             out_s, out_before, out_bone)
     return out_s, out_before, out_bone

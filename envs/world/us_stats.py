@@ -182,7 +182,7 @@ def fat_delay_mm(probe: CurvilinearProbe | None = None, fat_m: float = 0.020) ->
             pk.append(i + 0.5 * (a - c) / (a - 2 * b + c))  # Gaussian vertex
         depth.append(np.mean(pk) * ds)
     c_fat = TISSUES[lab.FAT].speed_m_s
-    return {"delay_mm": 1e3 * (depth[0] - depth[1]),
+    return {"delay_mm": float(1e3 * (depth[0] - depth[1])),
             "reference_mm": 1e3 * fat_m * (SPEED_OF_SOUND_M_S / c_fat - 1.0),
             "fat_speed_m_s": c_fat, "fat_m": fat_m}
 

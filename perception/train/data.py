@@ -17,9 +17,10 @@ frame: z along the beam, x along the array, y elevation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.ndimage import gaussian_filter, median_filter
 from scipy.spatial.transform import Rotation
 
 from completion.partial import first_hits, random_sweep, sweep_rays
@@ -32,6 +33,7 @@ from envs.world.level_truth import LevelOracle
 from envs.world.patients import SyntheticPatients
 from envs.world.phantom import Phantom
 from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
+from envs.world.us_probe import TGC_PRESETS_DB_CM_MHZ
 
 SWEEP_PATTERNS = ("linear", "u_shape", "zigzag")
 
@@ -184,9 +186,34 @@ def augment_frames(images: np.ndarray, masks: np.ndarray,
     return (np.clip(x, 0, 1) * 255).astype(np.uint8), m
 
 
+#: Domain randomisation of the scanner per block of frames (uniform ranges): transmit
+#: frequency (MHz), displayed dynamic range (dB), display gain (dB), the TGC slope
+#: around the operator's preset for the phantom (dB/cm/MHz), and the chance and
+#: strength (Gaussian sigma, pixels, after a 3 x 3 median) of a speckle-reduction
+#: filter, as scanners apply in post-processing.
+SCANNER_RANGES = {"freq_mhz": (2.5, 5.0), "dynamic_range_db": (45.0, 75.0),
+                  "gain_db": (-6.0, 6.0), "tgc_delta": (-0.25, 0.25),
+                  "speckle_reduction_p": 0.5, "speckle_reduction_sigma": (0.4, 1.2)}
+
+
+def speckle_reduction(images: np.ndarray, sigma_px: float) -> np.ndarray:
+    """(N, H, W) uint8 frames smoothed as a scanner's speckle reduction does: a 3 x 3
+    median then a Gaussian of ``sigma_px`` pixels, per frame (zeros outside the fan
+    stay zero)."""
+    x = median_filter(images, size=(1, 3, 3))
+    x = gaussian_filter(x.astype(np.float32), sigma=(0.0, sigma_px, sigma_px))
+    x[images == 0] = 0.0
+    return np.clip(np.rint(x), 0, 255).astype(np.uint8)
+
+
 def segmentation_frames(seed: int, n_frames: int, kind: str | None = None,
-                        probe=None) -> tuple[np.ndarray, np.ndarray]:
+                        probe=None, randomise: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Simulated frames and true bone masks of patient ``seed`` at freehand poses.
+
+    The frames come in four blocks; with ``randomise`` each block has its own scanner
+    settings drawn from :data:`SCANNER_RANGES` (frequency, dynamic range, gain, TGC,
+    speckle reduction), as different machines and operators would set them;
+    without, only the gain changes.
 
     Returns:
         images (M, H, W) uint8 and masks (M, H, W) bool, M <= n_frames: the frames
@@ -197,14 +224,25 @@ def segmentation_frames(seed: int, n_frames: int, kind: str | None = None,
     probe = CurvilinearProbe() if probe is None else probe
     poses = freehand_poses(phantom, rng, n_frames)
     images, masks = [], []
-    # A few display gains per patient, as an operator would turn the knob.
+    r = SCANNER_RANGES
+    preset = TGC_PRESETS_DB_CM_MHZ.get(phantom.kind, TGC_PRESETS_DB_CM_MHZ["patient"])
     for part in np.array_split(np.arange(n_frames), 4):
         if len(part) == 0:
             continue
-        res = simulate_bmode(phantom, poses[part], probe, seed=seed,
-                             gain_db=float(rng.uniform(-6.0, 6.0)))
+        gain = float(rng.uniform(*r["gain_db"]))
+        block_probe, dr, smooth = probe, 60.0, 0.0
+        if randomise:
+            tgc = max(0.0, preset + float(rng.uniform(*r["tgc_delta"])))
+            block_probe = replace(probe, center_freq_hz=1e6 * float(rng.uniform(*r["freq_mhz"])),
+                                  tgc_db_cm_mhz=tgc)
+            dr = float(rng.uniform(*r["dynamic_range_db"]))
+            if rng.random() < r["speckle_reduction_p"]:
+                smooth = float(rng.uniform(*r["speckle_reduction_sigma"]))
+        res = simulate_bmode(phantom, poses[part], block_probe, seed=seed, gain_db=gain,
+                             dynamic_range_db=dr)
         keep = np.asarray(res.in_contact, dtype=bool)
-        images.append(np.asarray(res.images)[keep])
+        im = np.asarray(res.images)[keep]
+        images.append(speckle_reduction(im, smooth) if smooth > 0 else im)
         masks.append(np.asarray(res.bone_masks, dtype=bool)[keep])
     return np.concatenate(images), np.concatenate(masks)
 

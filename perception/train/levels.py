@@ -30,6 +30,7 @@ from tqdm import tqdm
 from completion.synthetic import toy_spine
 from envs.core.io import cache_dir, read_manifest, update_manifest, write_json_atomic
 from envs.world.anatomy import sample_spine
+from envs.world.ultrasound import SIMULATOR_VERSION
 from perception.levels import (
     CLASS_NAMES,
     N_CLASSES,
@@ -146,7 +147,8 @@ def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np
     """The labelled clouds of one patient seed (cached outside the repo)."""
     per = (f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
            if source == "env" else a.sweeps_per_pattern)
-    f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}.npz",
+    sim = "" if "raycast" in source else f"_sim{SIMULATOR_VERSION}"
+    f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}{sim}.npz",
                       lambda: _make_clouds(seed, source, a))
     bounds = np.concatenate([[0], np.cumsum(f["sizes"])])
     return [(f["points"][s:e].astype(np.float64), f["classes"][s:e].astype(np.int64))
@@ -233,6 +235,7 @@ def main(argv: list[str] | None = None) -> dict:
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
                     "source", "seed", "init", "env_random_scans")}
+    key["simulator"] = str(SIMULATOR_VERSION)
     state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
 
     def batch_loss() -> torch.Tensor:

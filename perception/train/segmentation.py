@@ -25,7 +25,7 @@ import torch
 from tqdm import tqdm
 
 from envs.core.io import cache_dir, save_figure, update_manifest, write_json_atomic
-from envs.world.ultrasound import CurvilinearProbe, env_probe
+from envs.world.ultrasound import SIMULATOR_VERSION, CurvilinearProbe, env_probe
 from perception.segmentation import (
     WEIGHTS_FILE,
     WEIGHTS_NAME,
@@ -69,6 +69,7 @@ class Args:
     out: Path = WEIGHTS_FILE
     figure: Path = WEIGHTS_FILE.with_name(f"{WEIGHTS_NAME}_heldout.png")
     no_manifest: bool = False
+    no_randomise: bool = False  # no domain randomisation of the scanner settings
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -89,12 +90,15 @@ def patient_frames(seed: int, a: Args, env: bool = False) -> tuple[np.ndarray, n
 
     def make() -> dict[str, np.ndarray]:
         if a.source == "sim":
-            im, m = data.segmentation_frames(seed, n, probe=env_probe() if env else None)
+            im, m = data.segmentation_frames(seed, n, probe=env_probe() if env else None,
+                                             randomise=not a.no_randomise)
         else:
             im, m = data.synthetic_frames(np.random.default_rng([seed, 2]), n)
         return {"images": im, "masks": np.packbits(m, axis=-1), "width": np.array(m.shape[-1])}
 
-    name = f"{a.source}_{seed}_{n}{'_env' if env else ''}.npz"
+    sim = f"_sim{SIMULATOR_VERSION}" if a.source == "sim" else ""
+    dr = "_fixed" if a.no_randomise else ""
+    name = f"{a.source}_{seed}_{n}{'_env' if env else ''}{sim}{dr}.npz"
     f = cached_arrays(cache_dir("segmentation") / name, make)
     masks = np.unpackbits(f["masks"], axis=-1, count=int(f["width"])).astype(bool)
     return f["images"], masks
@@ -187,7 +191,8 @@ def main(argv: list[str] | None = None) -> dict:
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("batch", "crop", "lr", "base", "train_patients", "frames_per_patient", "source",
-                    "seed", "steps", "env_frames_per_patient", "init")}
+                    "seed", "steps", "env_frames_per_patient", "init", "no_randomise")}
+    key["simulator"] = str(SIMULATOR_VERSION)
     tag = "_env" if a.env_frames_per_patient else ""
     state_path = cache_dir("segmentation") / f"state_{a.source}_{a.seed}{tag}.pt"
 
