@@ -20,6 +20,7 @@ from envs.world.us_march import (
     march_shown,
     prepared_volume,
     refine_boundary,
+    side_echoes,
 )
 from envs.world.us_probe import env_probe, line_geometry
 
@@ -191,3 +192,46 @@ def test_compiled_first_bone_refine_and_incidence_match_the_reference(spine_line
     kr = incidence_cos(vol, tab.impedance, centre, d, compiled=False)
     assert ((kc - kr).abs() < 1e-4).float().mean() > 0.999
     assert (kc >= 0).all() and (kc <= 1.0 + 1e-5).all()
+
+
+def test_compiled_side_echoes_match_the_reference(spine_lines):
+    vol, tab, probe, Ai, Ui = spine_lines
+    g = torch.Generator().manual_seed(1)
+    origin = Ai[:, None] + 3.0 * torch.randn(len(Ai), 2, 3, generator=g)
+    shown = torch.arange(len(tab.radii_march), dtype=torch.float32).expand(
+        len(Ai), Ui.shape[1], -1) * 0.97
+    kw = dict(steps=tab.bisect_steps)
+    tc, ac = side_echoes(vol, tab.is_bone_np, tab.impedance, origin, Ui, tab.radii_march,
+                         shown, compiled=True, **kw)
+    tr, ar = side_echoes(vol, tab.is_bone_np, tab.impedance, origin, Ui, tab.radii_march,
+                         shown, compiled=False, **kw)
+    hit = torch.isfinite(tr)
+    assert hit.float().mean() > 0.3
+    assert (torch.isfinite(tc) == hit).float().mean() > 0.999
+    both = hit & torch.isfinite(tc)
+    assert ((tc[both] - tr[both]).abs() < 1e-3).float().mean() > 0.999
+    assert ((ac - ar).abs() < 1e-4).float().mean() > 0.999
+
+
+def test_compiled_line_stages_match_the_reference():
+    from envs.world.us_lines import elevation_gain, form_echoes, side_lobes
+
+    g = torch.Generator().manual_seed(2)
+    R, S = 64, 200
+    g0 = torch.exp(-0.01 * torch.arange(S, dtype=torch.float32))[None].repeat(R, 1)
+    g0 *= torch.rand(R, 1, generator=g) + 0.5
+    fb = torch.randint(20, S + 1, (R,), generator=g)
+    H = 90
+    row, k = torch.randint(0, R, (H,), generator=g), torch.randint(0, S + 1, (H,), generator=g)
+    w = torch.rand(H, generator=g) * 0.2
+    a = elevation_gain(g0, fb, row, k, w, 0.5, -0.004, compiled=True)
+    b = elevation_gain(g0, fb, row, k, w, 0.5, -0.004, compiled=False)
+    torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    lut = torch.rand(128, 8, generator=g)
+    t = torch.rand(H, generator=g) * (S + 6) - 3
+    amp = torch.rand(H, generator=g)
+    torch.testing.assert_close(form_echoes(row, t, amp, R, S, lut, 3, compiled=True),
+                               form_echoes(row, t, amp, R, S, lut, 3, compiled=False))
+    echo = torch.rand(4, 16, S, generator=g)
+    torch.testing.assert_close(side_lobes(echo, 3, 0.02, compiled=True),
+                               side_lobes(echo, 3, 0.02, compiled=False), rtol=1e-4, atol=1e-7)

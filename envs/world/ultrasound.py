@@ -74,13 +74,14 @@ from envs.world.speckle import (
     receiver_noise,
     scatterer_iq,
 )
+from envs.world.us_lines import elevation_gain, form_echoes, side_gain, side_lobes
 from envs.world.us_march import (
     Volume,
-    first_bone,
     incidence_cos,
     march_shown,
     prepared_volume,
     refine_boundary,
+    side_echoes,
 )
 from envs.world.us_probe import (
     FWHM_PER_SIGMA,
@@ -172,8 +173,6 @@ class _Tables:
         # Time of flight: displayed samples per true sample of each tissue.
         self.slowness = torch.tensor(SPEED_OF_SOUND_M_S / t["speed_m_s"], **f32)
         self.muscle_step = float(self.tgc_step - loss[lab.MUSCLE])
-        self.sample_index = torch.arange(probe.n_samples, device=device)
-        self.muscle_exp = torch.exp(self.muscle_step * self.sample_index.to(torch.float32))
         # Enough true samples that the deepest displayed one is reached through fast
         # tissue (bone's 3500 m/s beyond a shadow does not matter: clamped).
         self.n_march = probe.n_samples + int(math.ceil(0.06 * probe.n_samples)) + 2
@@ -711,56 +710,35 @@ def _side_hits(vol: Volume, tab: _Tables, probe: CurvilinearProbe, T: np.ndarray
     ey = T[:, :3, 1] / vol.spacing_m  # elevation axis, voxels per metre
     origin = lines.Ai[:, None, :] + torch.tensor(
         tab.side_offsets[None, :, None] * ey[:, None, :], **f32)
-    s, before, bone = (torch.from_numpy(a).to(dev) for a in
-                       first_bone(vol, tab.is_bone_np, origin, lines.Ui, tab.radii_march))
-    b, e, ln = torch.nonzero((s >= 1) & (s < tab.n_march)).unbind(1)
-    s, before, bone = s[b, e, ln], before[b, e, ln], bone[b, e, ln]
-    r_m = tab.radii_march
-    r_lo, r_hi = r_m[s - 1], r_m[s]
-    o, d = origin[b, e], lines.Ui[b, ln]
-    r_b = _refine(vol, tab, o, d, r_lo, r_hi, before)
-    shown = lines.shown[b, ln]
-    lo, hi = shown.gather(1, (s - 1)[:, None])[:, 0], shown.gather(1, s[:, None])[:, 0]
-    t = lo + (hi - lo) * (r_b - r_lo) / (r_hi - r_lo)
+    t, amp = side_echoes(vol, tab.is_bone_np, tab.impedance, origin, lines.Ui,
+                         tab.radii_march, lines.shown, tab.bisect_steps)
+    t, amp = t.to(dev), amp.to(dev)
+    b, e, ln = torch.nonzero(t <= probe.n_samples - 1).unbind(1)
+    t = t[b, e, ln]
     k = torch.ceil(t).to(torch.int64)
-    keep = k < probe.n_samples
-    b, e, ln, t, k, r_b, o, d = (v[keep] for v in (b, e, ln, t, k, r_b, o, d))
-    before, bone = before[keep].to(torch.int32), bone[keep].to(torch.int32)
-    z_before = torch.where(before == lab.AIR, tab.impedance[lab.GEL], tab.impedance[before])
-    z_bone = tab.impedance[bone]
-    refl = (z_bone - z_before).abs_() / (z_bone + z_before)
-    centre = torch.addcmul(o, d, r_b[:, None])
-    refl *= _incidence_cos(vol, tab, centre, d).square_()
+    refl = amp[b, e, ln]
     return _SideHits(b * L + ln, e, t, k, refl)
 
 
 def _elevation_gain(tab: _Tables, gain: torch.Tensor, fb: torch.Tensor,
-                    side: _SideHits | None) -> tuple[torch.Tensor, torch.Tensor]:
-    """The round-trip gain (B, L, S) averaged over the elevation beam, and the gain of
-    the side rays (B * L, S) down to their bone.
-
-    ``gain`` is the image-plane ray's, ``fb`` (B * L,) int64 its first bone sample (S
-    where none). A side ray crosses the soft tissue of the image-plane ray and, below
-    that ray's bone, muscle; it is blocked from its own first bone down."""
-    B, L, S = gain.shape
-    g0 = gain.view(B * L, S)
-    # Below the image-plane bone: the gain just above it, carried on through muscle,
-    # g(fb - 1) exp(m (k - fb + 1)) = [g(fb - 1) exp(-m (fb - 1))] x exp(m k).
-    kpre = (fb - 1).clamp(min=0)
-    row = g0.gather(1, kpre[:, None]) * torch.exp(-tab.muscle_step * kpre[:, None])
-    gu = torch.where(tab.sample_index[None] >= fb[:, None], row * tab.muscle_exp[None], g0)
+                    side: _SideHits | None) -> torch.Tensor:
+    """The round-trip gain (B, L, S) averaged over the elevation beam
+    (:func:`envs.world.us_lines.elevation_gain`); ``gain`` is the image-plane ray's,
+    ``fb`` (B * L,) int64 its first bone sample (S where none)."""
     if side is None:
-        return gain, gu
-    blocked = torch.zeros((B * L, S + 1), dtype=torch.float32, device=gain.device)
-    blocked.index_put_((side.row, side.k), tab.side_weights[side.ray], accumulate=True)
-    blocked = blocked[:, :S].cumsum_(1)
-    open_w = (1.0 - tab.w0) - blocked
-    return torch.addcmul(g0 * tab.w0, open_w, gu).view(B, L, S), gu
+        return gain
+    B, L, S = gain.shape
+    return elevation_gain(gain.view(B * L, S), fb, side.row, side.k,
+                          tab.side_weights[side.ray], tab.w0, tab.muscle_step).view(B, L, S)
 
 
-def _side_echoes(tab: _Tables, side: _SideHits, gu: torch.Tensor) -> _Echoes:
-    """The side rays' bone echoes: weight x reflection x the side ray's gain above."""
-    g = gu[side.row, (side.k - 1).clamp_(min=0)]
+def _side_echoes(tab: _Tables, side: _SideHits, gain: torch.Tensor,
+                 fb: torch.Tensor) -> _Echoes:
+    """The side rays' bone echoes: weight x reflection x the side ray's gain above
+    (:func:`envs.world.us_lines.side_gain` of the image-plane ``gain``)."""
+    B, L, S = gain.shape
+    g = side_gain(gain.view(B * L, S), fb, (side.k - 1).clamp(min=0), tab.muscle_step,
+                  rows=side.row)
     return _Echoes(side.row, side.t, side.refl * tab.side_weights[side.ray] * g)
 
 
@@ -783,24 +761,21 @@ def _form_echoes(tab: _Tables, echoes: _Echoes, n_rows: int, n_samples: int,
     peak 1) sampled at ``tab.rf_q`` sub-positions per line sample (the RF spacing)
     and averaged onto the sample (decimation). ``rf``: the lines at the RF spacing
     itself (n_samples * rf_q per row), before the decimation."""
-    q = tab.rf_q if rf else 1
-    S = n_samples * q
-    out = torch.zeros(n_rows * S, dtype=torch.float32, device=echoes.amp.device)
     k = torch.nonzero(echoes.amp > _VISIBLE_ECHO).view(-1)
-    if len(k) == 0:
-        return out.view(n_rows, S)
-    t = echoes.t[k] * q + 0.5 * (q - 1)  # position on this grid
+    row, t, amp = echoes.row[k], echoes.t[k], echoes.amp[k]
+    if not rf:
+        return form_echoes(row, t, amp, n_rows, n_samples, tab.pulse_lut, tab.pulse_half)
+    q = tab.rf_q
+    S = n_samples * q
+    out = torch.zeros(n_rows * S, dtype=torch.float32, device=amp.device)
+    t = t * q + 0.5 * (q - 1)  # position on the RF grid
     half = tab.pulse_half * q
-    base = torch.floor(t)
-    s = base.to(torch.int64)[:, None] + torch.arange(-half, half + 2, device=out.device)
-    if rf:
-        w = torch.exp(-0.5 * ((s - t[:, None]) / (tab.pulse_sigma * q)).square())
-    else:
-        f = ((t - base) * PULSE_BINS).to(torch.int64).clamp_(max=PULSE_BINS - 1)
-        w = tab.pulse_lut.index_select(0, f)
+    s = torch.floor(t).to(torch.int64)[:, None] + torch.arange(-half, half + 2,
+                                                               device=out.device)
+    w = torch.exp(-0.5 * ((s - t[:, None]) / (tab.pulse_sigma * q)).square())
     ok = (s >= 0) & (s < S)
-    w.mul_(echoes.amp[k, None]).mul_(ok)
-    out.index_add_(0, (s.clamp_(0, S - 1) + echoes.row[k, None] * S).view(-1), w.view(-1))
+    w.mul_(amp[:, None]).mul_(ok)
+    out.index_add_(0, (s.clamp_(0, S - 1) + row[:, None] * S).view(-1), w.view(-1))
     return out.view(n_rows, S)
 
 
@@ -849,9 +824,7 @@ def _lateral(iq: torch.Tensor, tab: _Tables) -> torch.Tensor:
 def _side_lobes(echo: torch.Tensor, tab: _Tables) -> torch.Tensor:
     """(B, L, S) the side-lobe pedestal of the echo lines ``echo``: a box window of
     ``2 tab.side_lobe_half + 1`` lines, unit sum, at ``tab.side_lobe`` of the echo."""
-    h = tab.side_lobe_half
-    c = F.pad(echo, (0, 0, h + 1, h)).cumsum_(1)
-    return (c[:, 2 * h + 1:] - c[:, :-2 * h - 1]).mul_(tab.side_lobe / (2 * h + 1))
+    return side_lobes(echo, tab.side_lobe_half, tab.side_lobe)
 
 
 def _add_receiver_noise(iq: torch.Tensor, noise_amp: torch.Tensor, T: np.ndarray,
@@ -904,7 +877,7 @@ def _simulate_chunk(vol: Volume, probe: CurvilinearProbe, tab: _Tables,
     fb_t = torch.from_numpy(fb).to(gain.device)
     if pixels:
         side = _side_hits(vol, tab, probe, T, lines)
-        gain_c, gu = _elevation_gain(tab, gain, fb_t, side)
+        gain_c = _elevation_gain(tab, gain, fb_t, side)
         # Soft-tissue interfaces stretch across the elevation beam and are lit by
         # every ray that reaches them; bone surfaces on this plane echo by its ray's
         # weight (the side rays bring their own).
@@ -925,7 +898,7 @@ def _simulate_chunk(vol: Volume, probe: CurvilinearProbe, tab: _Tables,
         return out
     parts = [_Echoes(echoes.row[seen], echoes.t[seen], echoes.amp[seen])]
     if side is not None:
-        parts.append(_side_echoes(tab, side, gu))
+        parts.append(_side_echoes(tab, side, gain, fb_t))
     echoes = _with_reverberation(tab, _Echoes.cat(parts), S)
     echo = _form_echoes(tab, echoes, B * L, S).view(B, L, S)
     iq = _axial(_speckle(texture, tex, tab, T, lines, gain_c), tab)

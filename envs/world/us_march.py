@@ -236,6 +236,59 @@ def _f32(t: torch.Tensor) -> np.ndarray:
     return np.ascontiguousarray(t.numpy(), np.float32)
 
 
+def side_echoes(vol: Volume, is_bone: np.ndarray, impedance: torch.Tensor, origin: torch.Tensor,
+                direction: torch.Tensor, r: torch.Tensor, shown: torch.Tensor, steps: int,
+                compiled: bool | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The first bone of rays beside the image plane, where it shows and how it echoes.
+
+    Each ray ``origin[b, e] + r * direction[b, l]`` is marched to its first bone
+    (:func:`first_bone`), the boundary located by ``steps`` bisections
+    (:func:`refine_boundary`), mapped to a displayed sample by the line's time of
+    flight ``shown`` (B, L, M), and its echo taken as the normal-incidence reflection
+    from the tissue before it (gel for air: a coupled face) times cos^2 of the
+    incidence (:func:`incidence_cos`).
+
+    Returns:
+        ``(t, amp)``, each (B, E, L) float32: the displayed position (fractional
+        sample; inf where the ray meets no bone) and the echo amplitude (reflection x
+        cos^2, before any gain; 0 where none).
+    """
+    if compiled is None:
+        compiled = numba is not None and vol.flat.device.type == "cpu"
+    B, E, _ = origin.shape
+    L = direction.shape[1]
+    if compiled:
+        t = np.empty((B, E, L), np.float32)
+        amp = np.zeros((B, E, L), np.float32)
+        nx, ny, nz = vol.dims
+        step = max(1, int(round(0.5e-3 / vol.spacing_m)))
+        run_rows(_side_echo_kernel, B * E * L, vol.flat.numpy(), nx, ny, nz, _f32(origin),
+                 _f32(direction), _f32(r), np.ascontiguousarray(is_bone, np.bool_),
+                 _f32(impedance), _f32(shown), int(steps), step, _OFFSETS.astype(np.int64),
+                 _SOBEL.astype(np.float32), lab.AIR, lab.GEL, t, amp)
+        return torch.from_numpy(t), torch.from_numpy(amp)
+    dev = origin.device
+    s, before, bone = (torch.from_numpy(a).to(dev) for a in
+                       first_bone(vol, is_bone, origin, direction, r, compiled=False))
+    t = torch.full((B, E, L), float("inf"), dtype=torch.float32, device=dev)
+    amp = torch.zeros((B, E, L), dtype=torch.float32, device=dev)
+    b, e, ln = torch.nonzero((s >= 1) & (s < len(r))).unbind(1)
+    s, before, bone = s[b, e, ln], before[b, e, ln], bone[b, e, ln]
+    r_lo, r_hi = r[s - 1], r[s]
+    o, d = origin[b, e], direction[b, ln]
+    r_b = refine_boundary(vol, o, d, r_lo, r_hi, before, steps, compiled=False)
+    sh = shown[b, ln]
+    lo, hi = sh.gather(1, (s - 1)[:, None])[:, 0], sh.gather(1, s[:, None])[:, 0]
+    t[b, e, ln] = lo + (hi - lo) * (r_b - r_lo) / (r_hi - r_lo)
+    before, bone = before.to(torch.int32), bone.to(torch.int32)
+    z_before = torch.where(before == lab.AIR, impedance[lab.GEL], impedance[before])
+    z_bone = impedance[bone]
+    refl = (z_bone - z_before).abs_() / (z_bone + z_before)
+    centre = torch.addcmul(o, d, r_b[:, None])
+    amp[b, e, ln] = refl * incidence_cos(vol, impedance, centre, d, compiled=False).square_()
+    return t, amp
+
+
 def _first_bone_reference(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
                           direction: torch.Tensor, r: torch.Tensor):
     B, E, _ = origin.shape
@@ -288,6 +341,79 @@ if numba is not None:
             out_s[b, e, ln] = res
 
     @njit(nogil=True, cache=True)
+    def _sobel_at(flat, nx, ny, nz, impedance, cx, cy, cz, d0, d1, d2, step, offsets,
+                  sobel):  # pragma: no cover - compiled
+        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+        zero = np.float32(0.0)
+        g0 = np.float32(0.0)
+        g1 = np.float32(0.0)
+        g2 = np.float32(0.0)
+        for n in range(27):
+            x = min(max(cx + np.float32(offsets[n, 0] * step), zero), fx)
+            y = min(max(cy + np.float32(offsets[n, 1] * step), zero), fy)
+            z = min(max(cz + np.float32(offsets[n, 2] * step), zero), fz)
+            zn = impedance[flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]]
+            g0 += zn * sobel[n, 0]
+            g1 += zn * sobel[n, 1]
+            g2 += zn * sobel[n, 2]
+        gn = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
+        dn = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if gn > 1e-6:
+            return abs(g0 * d0 + g1 * d1 + g2 * d2) / max(gn * dn, np.float32(1e-12))
+        return np.float32(1.0)
+
+    @njit(nogil=True, cache=True)
+    def _side_echo_kernel(flat, nx, ny, nz, origin, direction, r, is_bone, impedance, shown,
+                          steps, step, offsets, sobel, air, gel, out_t, out_amp, start,
+                          stop):  # pragma: no cover - compiled
+        E = origin.shape[1]
+        L, M = direction.shape[1], r.shape[0]
+        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
+        zero = np.float32(0.0)
+        half = np.float32(0.5)
+        for t in range(start, stop):
+            b = t // (E * L)
+            e = (t // L) % E
+            ln = t % L
+            ox, oy, oz = origin[b, e, 0], origin[b, e, 1], origin[b, e, 2]
+            dx, dy, dz = direction[b, ln, 0], direction[b, ln, 1], direction[b, ln, 2]
+            prev = air
+            hit = -1
+            bone = 0
+            for s in range(M):
+                x = min(max(ox + dx * r[s], zero), fx)
+                y = min(max(oy + dy * r[s], zero), fy)
+                z = min(max(oz + dz * r[s], zero), fz)
+                v = flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]
+                if is_bone[v]:
+                    hit = s
+                    bone = v
+                    break
+                prev = v
+            if hit < 1:
+                out_t[b, e, ln] = np.inf
+                out_amp[b, e, ln] = zero
+                continue
+            lo, hi = r[hit - 1], r[hit]
+            for _ in range(steps):
+                mid = half * (lo + hi)
+                x = min(max(ox + dx * mid, zero), fx)
+                y = min(max(oy + dy * mid, zero), fy)
+                z = min(max(oz + dz * mid, zero), fz)
+                if flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)] == prev:
+                    lo = mid
+                else:
+                    hi = mid
+            rb = half * (lo + hi)
+            s0, s1 = shown[b, ln, hit - 1], shown[b, ln, hit]
+            out_t[b, e, ln] = s0 + (s1 - s0) * (rb - r[hit - 1]) / (r[hit] - r[hit - 1])
+            z0 = impedance[gel] if prev == air else impedance[prev]  # a coupled face
+            zb = impedance[bone]
+            c = _sobel_at(flat, nx, ny, nz, impedance, ox + dx * rb, oy + dy * rb,
+                          oz + dz * rb, dx, dy, dz, step, offsets, sobel)
+            out_amp[b, e, ln] = abs(zb - z0) / (zb + z0) * c * c
+
+    @njit(nogil=True, cache=True)
     def _refine_kernel(flat, nx, ny, nz, origin, direction, r_lo, r_hi, lab_lo, steps,
                        out, start, stop):  # pragma: no cover - compiled
         fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
@@ -334,7 +460,7 @@ if numba is not None:
     @njit(nogil=True, cache=True)
     def _march_kernel(flat, nx, ny, nz, origin, direction, r, slowness,
                       labels, x_out, shown, start, stop):  # pragma: no cover - compiled
-        B, L = direction.shape[0], direction.shape[1]
+        L = direction.shape[1]
         M, S = r.shape[0], labels.shape[2]
         fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
         zero = np.float32(0.0)
