@@ -4,15 +4,18 @@
 
 Runs every measurement of :mod:`envs.world.us_stats` (speckle SNR, bone-echo axial
 FWHM, elevation loss off the image plane, the time-of-flight delay under fat, shadow
-contrast in a patient-like volume and in the gel phantom) with both probe settings
-and writes them with their references; ``tests/test_bmode_physics.py`` holds the same
-figures to their tolerances.
+contrast in a patient-like volume and in the gel phantom) with both probe settings,
+and the lamina echoes of a paramedian sagittal oblique sweep over L2-L5 of five
+generated patients, and writes them with their references;
+``tests/test_bmode_physics.py`` holds the image statistics to their tolerances.
 """
 
 from __future__ import annotations
 
 from benchmarks._common import parse_args, write_report
 from envs.world import us_stats
+from envs.world.anatomy import sample_spine
+from envs.world.phantom import Phantom
 from envs.world.us_probe import CurvilinearProbe, env_probe
 
 
@@ -32,6 +35,10 @@ def main() -> None:
             "shadow": us_stats.shadow_contrast_db(probe),
             "gel_shadow": us_stats.shadow_contrast_db(probe, gel=True),
         }
+    # The paramedian sagittal oblique sweep over L2-L5 of a few generated patients.
+    figures["paramedian_laminae"] = {
+        f"seed-{seed}": us_stats.paramedian_laminae(
+            Phantom.from_spine(sample_spine(seed), kind="patient")) for seed in range(5)}
     path = write_report("bench_bmode_physics", figures, args.out)
     for name, block in figures.items():
         for k, v in block.items():

@@ -235,3 +235,15 @@ def test_compiled_line_stages_match_the_reference():
     echo = torch.rand(4, 16, S, generator=g)
     torch.testing.assert_close(side_lobes(echo, 3, 0.02, compiled=True),
                                side_lobes(echo, 3, 0.02, compiled=False), rtol=1e-4, atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_paramedian_sweep_shows_separated_laminae(seed):
+    """Issue check: a paramedian sagittal oblique sweep over L2-L5 finds at least three
+    lamina echoes separated by interlaminar gaps."""
+    from envs.world.anatomy import sample_spine
+    from envs.world.phantom import Phantom
+
+    r = us_stats.paramedian_laminae(Phantom.from_spine(sample_spine(seed), kind="patient"))
+    assert r["separated"] >= 3, r
+    assert r["echoes"] == sorted(r["echoes"]), r  # cranial first: L2 before L5

@@ -19,6 +19,7 @@ from envs.world.ultrasound import (
     probe_pose_looking_down,
     simulate_bmode,
 )
+from envs.world import us_gallery
 from envs.world.us_gallery import gallery_views, side_by_side, skin_point
 
 SPACING = 0.5e-3
@@ -311,8 +312,13 @@ def test_gallery_views_on_synthetic_landmarks(plate):
                  spine=Spine(meshes={}, landmarks=marks))
     views = gallery_views(ph, "L3")
     assert set(views) == {"transverse_spinous", "transverse_interspace", "paramedian_sagittal"}
-    for T in views.values():
-        assert abs(T[2, 3] - SKIN_Z) < SPACING and T[2, 2] == -1.0
+    for name, T in views.items():
+        assert abs(T[2, 3] - SKIN_Z) < SPACING
+        if name == "paramedian_sagittal":  # tilted towards the midline (x = 0)
+            assert np.isclose(T[2, 2], -np.cos(us_gallery.PSO_TILT_RAD))
+            assert T[0, 3] > 0 and T[0, 2] < 0
+        else:
+            assert T[2, 2] == -1.0
     res = simulate_bmode(ph, np.stack(list(views.values())))
     assert res.in_contact.all()
     rgb = side_by_side(res.images[0], res.bone_masks[0])

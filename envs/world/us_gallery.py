@@ -14,9 +14,10 @@ image beside the true bone mask (drawn over a dimmed copy of the image), plus
   and the laminae form a fan, dark shadow below);
 * ``transverse_interspace.png``: transverse, between the L3 and L4 spinous processes
   at the facet joints (paired articular humps, the deeper line through the window);
-* ``paramedian_sagittal.png``: sagittal, 15-20 mm off the midline over the laminae
-  of the level and the next one down (the "sawtooth" of consecutive laminae), where
-  the skin lets the face couple best.
+* ``paramedian_sagittal.png``: paramedian sagittal oblique, over the laminae about
+  1 cm off the midline and tilted towards it, of the level and the next one down
+  (the "sawtooth" of consecutive laminae with the interlaminar windows between),
+  where the skin lets the face couple best.
 """
 
 from __future__ import annotations
@@ -84,6 +85,24 @@ def best_coupled_pose(phantom: Phantom, poses: np.ndarray) -> np.ndarray:
     return poses[int(np.argmax((images[:, probe.fan_mask] > 0).mean(axis=1)))]
 
 
+#: Paramedian sagittal oblique view: the plane over the laminae, this fraction of the
+#: way from the midline to the facet joints, the beam tilted this much towards the
+#: midline (sonographers aim 10-15 degrees medially to see through the interlaminar
+#: windows; Karmakar, Anaesthesia 64 (2009) 1121).
+PSO_LATERAL_FRACTION = 0.55
+PSO_TILT_RAD = np.deg2rad(12.0)
+
+
+def tilted_towards_midline(T: np.ndarray, x_m: float, angle_rad: float) -> np.ndarray:
+    """(4, 4) ``T`` turned about its own position by ``angle_rad`` around world y, so
+    that a beam at world x = ``x_m`` points towards x = 0."""
+    a = np.sign(x_m) * angle_rad  # the beam (0, 0, -1) turns to (-sin a, 0, -cos a)
+    R = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    out = T.copy()
+    out[:3, :3] = R @ T[:3, :3]
+    return out
+
+
 def gallery_views(phantom: Phantom, level: str = "L3") -> dict[str, np.ndarray]:
     """name -> T_world_probe (4, 4) of the standard views around ``level``."""
     if phantom.spine is None:
@@ -96,12 +115,15 @@ def gallery_views(phantom: Phantom, level: str = "L3") -> dict[str, np.ndarray]:
     lamina = lm[f"{level}/lamina_center"]
     side_x = 0.5 * (abs(lm[f"{level}/facet_left"][0]) + abs(lm[f"{level}/facet_right"][0]))
     window_y = interlaminar_window_y(phantom, level, nxt)
+    pso_x = lamina[0] + PSO_LATERAL_FRACTION * side_x
     return {
         "transverse_spinous": probe_pose_looking_down(skin_point(phantom, tip[0], tip[1])),
         "transverse_interspace": probe_pose_looking_down(
             skin_point(phantom, lamina[0], window_y)),
         "paramedian_sagittal": best_coupled_pose(phantom, np.stack([
-            probe_pose_looking_down(skin_point(phantom, side_x, y), np.pi / 2)
+            tilted_towards_midline(probe_pose_looking_down(skin_point(phantom, pso_x, y),
+                                                           np.pi / 2), pso_x - lamina[0],
+                                   PSO_TILT_RAD)
             for y in np.linspace(lm[f"{nxt}/lamina_center"][1], lamina[1], 9)])),
     }
 

@@ -215,3 +215,62 @@ def shadow_contrast_db(probe: CurvilinearProbe | None = None, gel: bool = False)
             "shadow_mean_grey": float(res.images[0][under].mean()),
             "beside_mean_grey": float(res.images[0][beside].mean()),
             "phantom": "gel" if gel else "patient-like"}
+
+
+def paramedian_laminae(phantom: Phantom, levels: tuple[str, ...] = ("L2", "L3", "L4", "L5"),
+                       step_m: float = 4e-3, gap_m: float = 2e-3) -> dict:
+    """Lamina echoes along a paramedian sagittal oblique sweep (the gallery's plane,
+    :func:`envs.world.us_gallery.gallery_views`) from the lowest to the highest of
+    ``levels``: the bone each scan line shows first (the visible-gated true mask), by
+    level, projected on the cranio-caudal axis; a lamina echo is one level's run of
+    hits; two runs are separated when at least ``gap_m`` of the axis between them
+    shows no bone of either.
+
+    Returns:
+        ``{"echoes": [level, ...] in cranio-caudal order, "separated": n,
+        "gaps_mm": [...], "extent_mm": {level: length}}``.
+    """
+    from envs.world.us_gallery import (
+        PSO_LATERAL_FRACTION,
+        PSO_TILT_RAD,
+        skin_point,
+        tilted_towards_midline,
+    )
+
+    lm = phantom.spine.landmarks
+    side_x = 0.5 * (abs(lm["L3/facet_left"][0]) + abs(lm["L3/facet_right"][0]))
+    x = lm["L3/lamina_center"][0] + PSO_LATERAL_FRACTION * side_x
+    ys = [lm[f"{lv}/lamina_center"][1] for lv in levels]
+    probe = CurvilinearProbe()
+    poses = np.stack([tilted_towards_midline(
+        probe_pose_looking_down(skin_point(phantom, x, y), np.pi / 2), x, PSO_TILT_RAD)
+        for y in np.arange(min(ys) - 0.01, max(ys) + 0.01, step_m)])
+    res = simulate_bmode(phantom, poses, probe, pixels=False)
+    hits_y, hits_level = [], []
+    dirs = np.stack([np.sin(probe.line_angles_rad), np.zeros(probe.n_lines),
+                     np.cos(probe.line_angles_rad)], 1)
+    wanted = {lab.LEVEL_LABELS[lv]: lv for lv in levels}
+    for T, depth in zip(poses, res.bone_depth_m, strict=True):
+        ok = np.isfinite(depth) & res.bone_masks.any()
+        c = probe.center_of_curvature_m
+        p_probe = c + (probe.radius_m + depth[ok, None]) * dirs[ok]
+        p = p_probe @ T[:3, :3].T + T[:3, 3]
+        # 0.5 mm into the bone: the label of the surface struck
+        inward = (T[:3, :3] @ dirs[ok].T).T * 0.5e-3
+        labels = phantom.label_at(p + inward)
+        keep = np.isin(labels, list(wanted))
+        hits_y.append(p[keep, 1])
+        hits_level.append(labels[keep])
+    y = np.concatenate(hits_y)
+    lv = np.concatenate(hits_level)
+    runs = []
+    for label in wanted:
+        yy = y[lv == label]
+        if len(yy) >= 3:
+            runs.append((float(np.percentile(yy, 2)), float(np.percentile(yy, 98)), label))
+    runs.sort(reverse=True)  # cranial first
+    gaps = [1e3 * (a[0] - b[1]) for a, b in zip(runs[:-1], runs[1:], strict=True)]
+    return {"echoes": [wanted[r[2]] for r in runs],
+            "separated": 1 + sum(g >= 1e3 * gap_m for g in gaps) if runs else 0,
+            "gaps_mm": gaps,
+            "extent_mm": {wanted[r[2]]: 1e3 * (r[1] - r[0]) for r in runs}}
