@@ -168,14 +168,11 @@ def test_compiled_march_matches_the_reference(spine_lines):
                           atol=1e-3)
 
 
-def test_compiled_first_bone_refine_and_incidence_match_the_reference(spine_lines):
+def test_compiled_refine_and_incidence_match_the_reference(spine_lines):
     vol, tab, probe, Ai, Ui = spine_lines
     g = torch.Generator().manual_seed(0)
     origin = Ai[:, None] + 4.0 * torch.randn(len(Ai), 4, 3, generator=g)
-    c = first_bone(vol, tab.is_bone_np, origin, Ui, tab.radii_march, compiled=True)
-    r = first_bone(vol, tab.is_bone_np, origin, Ui, tab.radii_march, compiled=False)
-    for x, y in zip(c, r, strict=True):
-        assert (x == y).mean() > 0.999
+    c = first_bone(vol, tab.is_bone_np, origin, Ui, tab.radii_march)
     assert (c[0] < len(tab.radii_march)).mean() > 0.3  # many rays reach bone
     b, e, ln = np.nonzero((c[0] >= 1) & (c[0] < len(tab.radii_march)))
     s = torch.from_numpy(c[0][b, e, ln])

@@ -10,6 +10,7 @@ import torch
 
 from envs.core import labels as lab
 from envs.world import ultrasound as us
+from envs.world import us_gallery
 from envs.world.acoustics import TISSUES
 from envs.world.anatomy import Spine
 from envs.world.phantom import Phantom
@@ -19,7 +20,6 @@ from envs.world.ultrasound import (
     probe_pose_looking_down,
     simulate_bmode,
 )
-from envs.world import us_gallery
 from envs.world.us_gallery import gallery_views, side_by_side, skin_point
 
 SPACING = 0.5e-3

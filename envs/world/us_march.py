@@ -4,11 +4,15 @@ The label volume lives flattened on a torch device (:class:`Volume`, cached per
 phantom). :func:`axis_indices` turns ray points (voxel coordinates) into flat voxel
 indices, clamping each axis so that points outside take the nearest face voxel.
 
-:func:`first_bone` finds, for rays beside the image plane (the elevation rays of
-:mod:`envs.world.ultrasound`), only the first bone sample and the labels around it:
-on the CPU one compiled (numba) loop per ray that stops at the first bone; on other
-devices (or without numba) the reference, a full march and a search, which the
-compiled loop is tested against.
+:func:`march_shown` marches the image-plane lines and resamples them uniform in time
+of flight; :func:`side_echoes` finds, for the rays beside the image plane (the
+elevation rays of :mod:`envs.world.ultrasound`), only where their first bone shows
+and how it echoes; :func:`refine_boundary` locates label boundaries by bisection and
+:func:`incidence_cos` the incidence angle by a Sobel stencil. Each runs as one compiled
+(numba) loop on the CPU, on a fork-safe thread pool (:mod:`envs.core.numba_threads`),
+and as its torch reference elsewhere (other devices, or no numba), which the compiled
+loop is tested against; the side rays' reference is :func:`first_bone`, a full march
+and a search.
 
 Units: positions in voxel coordinates (plus 0.5, so truncation rounds to the nearest
 voxel), directions in voxels per metre, radii in metres.
@@ -151,9 +155,10 @@ def incidence_cos(vol: Volume, impedance: torch.Tensor, centre: torch.Tensor,
 
 
 def first_bone(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
-               direction: torch.Tensor, r: torch.Tensor,
-               compiled: bool | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The first bone sample of rays ``origin[b, e] + r[s] * direction[b, l]``.
+               direction: torch.Tensor, r: torch.Tensor
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The first bone sample of rays ``origin[b, e] + r[s] * direction[b, l]``, by a full
+    march and a search (the reference of :func:`side_echoes`' compiled loop).
 
     Args:
         vol: the label volume.
@@ -161,18 +166,28 @@ def first_bone(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
         origin: (B, E, 3) float32 ray origins (voxel coordinates + 0.5).
         direction: (B, L, 3) float32 line directions (voxels per metre).
         r: (S,) float32 sample radii (metres).
-        compiled: use the numba loop (CPU only); None: where it can run.
 
     Returns:
         ``(s, before, bone)``, each (B, E, L): the first bone sample (int64, S where
         the ray reaches none), the label of the sample before it (AIR when it is the
         first) and the bone label (uint8; both 0 where there is no bone).
     """
-    if compiled is None:
-        compiled = numba is not None and vol.flat.device.type == "cpu"
-    if compiled:
-        return _first_bone_compiled(vol, is_bone, origin, direction, r)
-    return _first_bone_reference(vol, is_bone, origin, direction, r)
+    B, E, _ = origin.shape
+    L, S = direction.shape[1], len(r)
+    o = origin.reshape(B * E, 3)
+    d = direction.repeat_interleave(E, dim=0)
+    labels = vol.flat.index_select(0, axis_indices(o, d, r, vol.dims, vol.index_dtype)
+                                   .view(-1)).view(B, E, L, S).cpu().numpy()
+    bone = np.take(is_bone, labels)
+    s = bone.argmax(-1)
+    hit = np.take_along_axis(bone, s[..., None], -1)[..., 0]
+    s = np.where(hit, s, S)
+    sc = np.minimum(s, S - 1)[..., None]
+    before = np.where(s > 0, np.take_along_axis(labels, np.maximum(sc - 1, 0), -1)[..., 0],
+                      lab.AIR)
+    bone_lab = np.take_along_axis(labels, sc, -1)[..., 0]
+    return (s.astype(np.int64), np.where(hit, before, 0).astype(np.uint8),
+            np.where(hit, bone_lab, 0).astype(np.uint8))
 
 
 def march_shown(vol: Volume, slowness: torch.Tensor, origin: torch.Tensor,
@@ -269,7 +284,7 @@ def side_echoes(vol: Volume, is_bone: np.ndarray, impedance: torch.Tensor, origi
         return torch.from_numpy(t), torch.from_numpy(amp)
     dev = origin.device
     s, before, bone = (torch.from_numpy(a).to(dev) for a in
-                       first_bone(vol, is_bone, origin, direction, r, compiled=False))
+                       first_bone(vol, is_bone, origin, direction, r))
     t = torch.full((B, E, L), float("inf"), dtype=torch.float32, device=dev)
     amp = torch.zeros((B, E, L), dtype=torch.float32, device=dev)
     b, e, ln = torch.nonzero((s >= 1) & (s < len(r))).unbind(1)
@@ -289,57 +304,7 @@ def side_echoes(vol: Volume, is_bone: np.ndarray, impedance: torch.Tensor, origi
     return t, amp
 
 
-def _first_bone_reference(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
-                          direction: torch.Tensor, r: torch.Tensor):
-    B, E, _ = origin.shape
-    L, S = direction.shape[1], len(r)
-    o = origin.reshape(B * E, 3)
-    d = direction.repeat_interleave(E, dim=0)
-    labels = vol.flat.index_select(0, axis_indices(o, d, r, vol.dims, vol.index_dtype)
-                                   .view(-1)).view(B, E, L, S).cpu().numpy()
-    bone = np.take(is_bone, labels)
-    s = bone.argmax(-1)
-    hit = np.take_along_axis(bone, s[..., None], -1)[..., 0]
-    s = np.where(hit, s, S)
-    sc = np.minimum(s, S - 1)[..., None]
-    before = np.where(s > 0, np.take_along_axis(labels, np.maximum(sc - 1, 0), -1)[..., 0],
-                      lab.AIR)
-    bone_lab = np.take_along_axis(labels, sc, -1)[..., 0]
-    return (s.astype(np.int64), np.where(hit, before, 0).astype(np.uint8),
-            np.where(hit, bone_lab, 0).astype(np.uint8))
-
-
 if numba is not None:
-    @njit(nogil=True, cache=True)
-    def _first_bone_kernel(flat, nx, ny, nz, origin, direction, r, is_bone,
-                           out_s, out_before, out_bone, start,
-                           stop):  # pragma: no cover - compiled
-        E = origin.shape[1]
-        L, S = direction.shape[1], r.shape[0]
-        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
-        zero = np.float32(0.0)
-        for t in range(start, stop):
-            b = t // (E * L)
-            e = (t // L) % E
-            ln = t % L
-            prev = 0
-            res = S
-            for s in range(S):
-                x = origin[b, e, 0] + direction[b, ln, 0] * r[s]
-                y = origin[b, e, 1] + direction[b, ln, 1] * r[s]
-                z = origin[b, e, 2] + direction[b, ln, 2] * r[s]
-                x = min(max(x, zero), fx)
-                y = min(max(y, zero), fy)
-                z = min(max(z, zero), fz)
-                v = flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]
-                if is_bone[v]:
-                    res = s
-                    out_before[b, e, ln] = prev
-                    out_bone[b, e, ln] = v
-                    break
-                prev = v
-            out_s[b, e, ln] = res
-
     @njit(nogil=True, cache=True)
     def _sobel_at(flat, nx, ny, nz, impedance, cx, cy, cz, d0, d1, d2, step, offsets,
                   sobel):  # pragma: no cover - compiled
@@ -435,27 +400,10 @@ if numba is not None:
     @njit(nogil=True, cache=True)
     def _sobel_kernel(flat, nx, ny, nz, impedance, centre, direction, step, offsets,
                       sobel, out, start, stop):  # pragma: no cover - compiled
-        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
-        zero = np.float32(0.0)
         for i in range(start, stop):
-            g0 = np.float32(0.0)
-            g1 = np.float32(0.0)
-            g2 = np.float32(0.0)
-            for n in range(27):
-                x = min(max(centre[i, 0] + np.float32(offsets[n, 0] * step), zero), fx)
-                y = min(max(centre[i, 1] + np.float32(offsets[n, 1] * step), zero), fy)
-                z = min(max(centre[i, 2] + np.float32(offsets[n, 2] * step), zero), fz)
-                zn = impedance[flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]]
-                g0 += zn * sobel[n, 0]
-                g1 += zn * sobel[n, 1]
-                g2 += zn * sobel[n, 2]
-            gn = np.sqrt(g0 * g0 + g1 * g1 + g2 * g2)
-            d0, d1, d2 = direction[i, 0], direction[i, 1], direction[i, 2]
-            dn = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if gn > 1e-6:
-                out[i] = abs(g0 * d0 + g1 * d1 + g2 * d2) / max(gn * dn, np.float32(1e-12))
-            else:
-                out[i] = np.float32(1.0)
+            out[i] = _sobel_at(flat, nx, ny, nz, impedance, centre[i, 0], centre[i, 1],
+                               centre[i, 2], direction[i, 0], direction[i, 1],
+                               direction[i, 2], step, offsets, sobel)
 
     @njit(nogil=True, cache=True)
     def _march_kernel(flat, nx, ny, nz, origin, direction, r, slowness,
@@ -492,17 +440,3 @@ if numba is not None:
                 pos = nxt
             for k in range(S):
                 labels[b, ln, k] = true[min(np.int64(x_out[b, ln, k] + 0.5), M - 1)]
-
-
-def _first_bone_compiled(vol: Volume, is_bone: np.ndarray, origin: torch.Tensor,
-                         direction: torch.Tensor, r: torch.Tensor):
-    B, E, _ = origin.shape
-    L = direction.shape[1]
-    out_s = np.empty((B, E, L), np.int64)
-    out_before = np.zeros((B, E, L), np.uint8)
-    out_bone = np.zeros((B, E, L), np.uint8)
-    nx, ny, nz = vol.dims
-    run_rows(_first_bone_kernel, B * E * L, vol.flat.numpy(), nx, ny, nz, _f32(origin),
-             _f32(direction), _f32(r), np.ascontiguousarray(is_bone, np.bool_),
-             out_s, out_before, out_bone)
-    return out_s, out_before, out_bone
