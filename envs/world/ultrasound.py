@@ -660,7 +660,8 @@ def _interface_echoes(vol: Volume, tab: _Tables, lines: _Lines, ifc: _Interfaces
     ``gain_at`` (K,) is the round-trip amplitude factor down to each interface. An
     echo is weighted by cos^2 of its incidence angle where it could show (above
     :data:`_VISIBLE_ECHO`; elsewhere the weight is 1) and placed at its boundary,
-    located by bisection. ``bone_only``: only the entries into bone are formed.
+    located by bisection. ``bone_only``: only the entries into bone are weighted, and
+    none is placed (what the true masks need).
 
     Returns:
         the echoes (all K, in interface order) and ``seen`` (K,) bool, the ones
@@ -676,12 +677,11 @@ def _interface_echoes(vol: Volume, tab: _Tables, lines: _Lines, ifc: _Interfaces
     origin, direction = lines.Ai[bi], lines.Ui[bi, li]
     centre = torch.addcmul(origin, direction, (0.5 * (r_lo + r_hi))[:, None])
     amp[k] *= _incidence_cos(vol, tab, centre, direction).square_()
-    t = si.to(torch.float32)
-    r_b = _refine(vol, tab, origin, direction, r_lo, r_hi, ifc.before[k])
-    t[...] = (si - 1).to(torch.float32) + (r_b - r_lo) / (r_hi - r_lo).clamp_min(1e-12)
-    t_all = ifc.si.to(torch.float32)
-    t_all[k] = t
-    return _Echoes(ifc.line_id, t_all, amp), seen
+    t = ifc.si.to(torch.float32)
+    if not bone_only:  # the masks need the amplitudes only
+        r_b = _refine(vol, tab, origin, direction, r_lo, r_hi, ifc.before[k])
+        t[k] = (si - 1).to(torch.float32) + (r_b - r_lo) / (r_hi - r_lo).clamp_min(1e-12)
+    return _Echoes(ifc.line_id, t, amp), seen
 
 
 @dataclass
