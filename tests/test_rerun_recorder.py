@@ -74,10 +74,15 @@ def test_recorded_episode_loads_back_and_matches_the_episode(tmp_path):
     assert _column(data["/force"], "step")[:n] == [
         k + 1 for k, f in enumerate(frames) for _ in range(len(f["time_s"]))]
     # the second episode's time goes on after the first's
-    # (over every chunk of the column: how rerun batches the rows is its own affair)
-    t_all = np.array([v for b in data["/force"] if "time" in b.schema.names
-                      for v in b.column("time").cast("int64").to_pylist()]) * 1e-9
-    assert np.all(np.diff(t_all) > 0)
+    # (over every chunk of the column, in frame order: how rerun batches and orders the
+    # rows is its own affair)
+    chunks = [b for b in data["/force"] if "time" in b.schema.names]
+    order = np.argsort([v for b in chunks for v in b.column("frame").to_pylist()])
+    t_all = np.array([v for b in chunks
+                      for v in b.column("time").cast("int64").to_pylist()])[order] * 1e-9
+    # (non-decreasing: a step's last frame and the next step's first, or an episode's
+    # last and the next one's first, can share an instant)
+    assert np.all(np.diff(t_all) >= 0) and t_all[-1] > t_all[n - 1] > t_all[0]
     # every new estimate of a level is drawn at the step that made it, the last included
     for k, f in enumerate(frames):
         for lv in f["new_levels"]:
