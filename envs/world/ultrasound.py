@@ -18,9 +18,10 @@ builds the echo signal line by line:
   stencil on the impedance field, evaluated only at interfaces); each interface is
   located to a fraction of a sample by bisection on the volume;
 * the elevation beam: besides the ray in the image plane, ``probe.elevation_rays - 1``
-  rays across it, each weighted by the slab of the pulse-echo elevation profile it
-  stands for, find their first bone; bone off the image plane echoes at its own depth
-  with its weight and shadows that part of the beam (partial shadows at bone edges);
+  rays across it, each weighted by the pulse-echo elevation profile at its offset
+  (:attr:`CurvilinearProbe.elevation_offsets_m`), find their first bone; bone off the
+  image plane echoes at its own depth with its weight and shadows that part of the
+  beam (partial shadows at bone edges);
 * round-trip transmission loss and frequency-dependent attenuation carried down the
   line (a cumulative sum in the log domain), so bone casts a real shadow, followed by
   time-gain compensation;
@@ -189,7 +190,6 @@ class _Tables:
         self.rf_q = q
         self.pulse_sigma = probe.axial_sigma_m / probe.sample_spacing_m  # samples
         self.pulse_half = int(math.ceil(3.0 * self.pulse_sigma + 0.5))
-        self.pulse_taps = torch.arange(-self.pulse_half, self.pulse_half + 2, **f32)
         self.rf_sub = torch.tensor((np.arange(q) + 0.5) / q - 0.5, **f32)
         # The decimated pulse by the echo's fractional position (PULSE_BINS bins):
         # row f, tap j is the average over the sub-positions of the pulse at

@@ -92,6 +92,16 @@ def axis_indices(origin: torch.Tensor, direction: torch.Tensor, r: torch.Tensor,
     return idx
 
 
+def point_labels(vol: Volume, points: torch.Tensor) -> torch.Tensor:
+    """(...) uint8 labels at (..., 3) voxel coordinates (+0.5 for rounding), each axis
+    clamped into the volume (points outside take the nearest face voxel)."""
+    idx = None
+    for ax, n_ax in enumerate(vol.dims):
+        c = points[..., ax].clamp(0.0, n_ax - 1).to(vol.index_dtype)
+        idx = c if idx is None else idx.mul_(n_ax).add_(c)
+    return vol.flat.index_select(0, idx.reshape(-1)).view(idx.shape)
+
+
 def refine_boundary(vol: Volume, origin: torch.Tensor, direction: torch.Tensor,
                     r_lo: torch.Tensor, r_hi: torch.Tensor, lab_lo: torch.Tensor,
                     steps: int, compiled: bool | None = None) -> torch.Tensor:
@@ -112,12 +122,7 @@ def refine_boundary(vol: Volume, origin: torch.Tensor, direction: torch.Tensor,
     lab_lo = lab_lo.to(torch.uint8)
     for _ in range(int(steps)):
         mid = 0.5 * (lo + hi)
-        pts = torch.addcmul(origin, direction, mid[:, None])
-        idx = None
-        for ax, n_ax in enumerate(vol.dims):
-            c = pts[:, ax].clamp(0.0, n_ax - 1).to(vol.index_dtype)
-            idx = c if idx is None else idx.mul_(n_ax).add_(c)
-        same = vol.flat.index_select(0, idx) == lab_lo
+        same = point_labels(vol, torch.addcmul(origin, direction, mid[:, None])) == lab_lo
         lo = torch.where(same, mid, lo)
         hi = torch.where(same, hi, mid)
     return 0.5 * (lo + hi)
@@ -141,12 +146,8 @@ def incidence_cos(vol: Volume, impedance: torch.Tensor, centre: torch.Tensor,
                  _SOBEL.astype(np.float32), out)
         return torch.from_numpy(out)
     offs = torch.tensor(_OFFSETS * step, dtype=torch.float32, device=centre.device)
-    pts = centre[:, None, :] + offs[None]
-    nidx = None
-    for ax, n_ax in enumerate(vol.dims):
-        c = pts[..., ax].clamp_(0.0, n_ax - 1).to(vol.index_dtype)
-        nidx = c if nidx is None else nidx.mul_(n_ax).add_(c)
-    zn = impedance.index_select(0, vol.flat.index_select(0, nidx.view(-1)).int())
+    labels = point_labels(vol, centre[:, None, :] + offs[None])
+    zn = impedance.index_select(0, labels.view(-1).int())
     sobel = torch.tensor(_SOBEL, dtype=torch.float32, device=centre.device)
     grad = zn.view(-1, 27) @ sobel
     gnorm = grad.norm(dim=1)
@@ -305,19 +306,39 @@ def side_echoes(vol: Volume, is_bone: np.ndarray, impedance: torch.Tensor, origi
 
 
 if numba is not None:
+    @njit(nogil=True, cache=True, inline="always")
+    def _voxel(flat, nx, ny, nz, x, y, z):  # pragma: no cover - compiled
+        """Label at voxel coordinates (x, y, z) (+0.5), each clamped into the volume."""
+        zero = np.float32(0.0)
+        x = min(max(x, zero), np.float32(nx - 1))
+        y = min(max(y, zero), np.float32(ny - 1))
+        z = min(max(z, zero), np.float32(nz - 1))
+        return flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]
+
+    @njit(nogil=True, cache=True, inline="always")
+    def _bisect(flat, nx, ny, nz, ox, oy, oz, dx, dy, dz, lo, hi, lab_lo,
+                steps):  # pragma: no cover - compiled
+        """Middle of the last bracket of ``steps`` bisections of the boundary between
+        radii ``lo`` (label ``lab_lo``) and ``hi`` on the ray o + r d."""
+        half = np.float32(0.5)
+        for _ in range(steps):
+            mid = half * (lo + hi)
+            if _voxel(flat, nx, ny, nz, ox + dx * mid, oy + dy * mid, oz + dz * mid) == lab_lo:
+                lo = mid
+            else:
+                hi = mid
+        return half * (lo + hi)
+
     @njit(nogil=True, cache=True)
     def _sobel_at(flat, nx, ny, nz, impedance, cx, cy, cz, d0, d1, d2, step, offsets,
                   sobel):  # pragma: no cover - compiled
-        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
-        zero = np.float32(0.0)
         g0 = np.float32(0.0)
         g1 = np.float32(0.0)
         g2 = np.float32(0.0)
         for n in range(27):
-            x = min(max(cx + np.float32(offsets[n, 0] * step), zero), fx)
-            y = min(max(cy + np.float32(offsets[n, 1] * step), zero), fy)
-            z = min(max(cz + np.float32(offsets[n, 2] * step), zero), fz)
-            zn = impedance[flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]]
+            zn = impedance[_voxel(flat, nx, ny, nz, cx + np.float32(offsets[n, 0] * step),
+                                  cy + np.float32(offsets[n, 1] * step),
+                                  cz + np.float32(offsets[n, 2] * step))]
             g0 += zn * sobel[n, 0]
             g1 += zn * sobel[n, 1]
             g2 += zn * sobel[n, 2]
@@ -333,9 +354,6 @@ if numba is not None:
                           stop):  # pragma: no cover - compiled
         E = origin.shape[1]
         L, M = direction.shape[1], r.shape[0]
-        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
-        zero = np.float32(0.0)
-        half = np.float32(0.5)
         for t in range(start, stop):
             b = t // (E * L)
             e = (t // L) % E
@@ -346,10 +364,7 @@ if numba is not None:
             hit = -1
             bone = 0
             for s in range(M):
-                x = min(max(ox + dx * r[s], zero), fx)
-                y = min(max(oy + dy * r[s], zero), fy)
-                z = min(max(oz + dz * r[s], zero), fz)
-                v = flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]
+                v = _voxel(flat, nx, ny, nz, ox + dx * r[s], oy + dy * r[s], oz + dz * r[s])
                 if is_bone[v]:
                     hit = s
                     bone = v
@@ -357,19 +372,10 @@ if numba is not None:
                 prev = v
             if hit < 1:
                 out_t[b, e, ln] = np.inf
-                out_amp[b, e, ln] = zero
+                out_amp[b, e, ln] = np.float32(0.0)
                 continue
-            lo, hi = r[hit - 1], r[hit]
-            for _ in range(steps):
-                mid = half * (lo + hi)
-                x = min(max(ox + dx * mid, zero), fx)
-                y = min(max(oy + dy * mid, zero), fy)
-                z = min(max(oz + dz * mid, zero), fz)
-                if flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)] == prev:
-                    lo = mid
-                else:
-                    hi = mid
-            rb = half * (lo + hi)
+            rb = _bisect(flat, nx, ny, nz, ox, oy, oz, dx, dy, dz, r[hit - 1], r[hit], prev,
+                         steps)
             s0, s1 = shown[b, ln, hit - 1], shown[b, ln, hit]
             out_t[b, e, ln] = s0 + (s1 - s0) * (rb - r[hit - 1]) / (r[hit] - r[hit - 1])
             z0 = impedance[gel] if prev == air else impedance[prev]  # a coupled face
@@ -381,21 +387,10 @@ if numba is not None:
     @njit(nogil=True, cache=True)
     def _refine_kernel(flat, nx, ny, nz, origin, direction, r_lo, r_hi, lab_lo, steps,
                        out, start, stop):  # pragma: no cover - compiled
-        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
-        zero = np.float32(0.0)
-        half = np.float32(0.5)
         for i in range(start, stop):
-            lo, hi = r_lo[i], r_hi[i]
-            for _ in range(steps):
-                mid = half * (lo + hi)
-                x = min(max(origin[i, 0] + direction[i, 0] * mid, zero), fx)
-                y = min(max(origin[i, 1] + direction[i, 1] * mid, zero), fy)
-                z = min(max(origin[i, 2] + direction[i, 2] * mid, zero), fz)
-                if flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)] == lab_lo[i]:
-                    lo = mid
-                else:
-                    hi = mid
-            out[i] = half * (lo + hi)
+            out[i] = _bisect(flat, nx, ny, nz, origin[i, 0], origin[i, 1], origin[i, 2],
+                             direction[i, 0], direction[i, 1], direction[i, 2], r_lo[i],
+                             r_hi[i], lab_lo[i], steps)
 
     @njit(nogil=True, cache=True)
     def _sobel_kernel(flat, nx, ny, nz, impedance, centre, direction, step, offsets,
@@ -410,8 +405,6 @@ if numba is not None:
                       labels, x_out, shown, start, stop):  # pragma: no cover - compiled
         L = direction.shape[1]
         M, S = r.shape[0], labels.shape[2]
-        fx, fy, fz = np.float32(nx - 1), np.float32(ny - 1), np.float32(nz - 1)
-        zero = np.float32(0.0)
         for t in range(start, stop):
             b = t // L
             ln = t % L
@@ -419,13 +412,9 @@ if numba is not None:
             pos = np.float32(0.0)
             k = 0
             for s in range(M):
-                x = origin[b, 0] + direction[b, ln, 0] * r[s]
-                y = origin[b, 1] + direction[b, ln, 1] * r[s]
-                z = origin[b, 2] + direction[b, ln, 2] * r[s]
-                x = min(max(x, zero), fx)
-                y = min(max(y, zero), fy)
-                z = min(max(z, zero), fz)
-                v = flat[(np.int64(x) * ny + np.int64(y)) * nz + np.int64(z)]
+                v = _voxel(flat, nx, ny, nz, origin[b, 0] + direction[b, ln, 0] * r[s],
+                           origin[b, 1] + direction[b, ln, 1] * r[s],
+                           origin[b, 2] + direction[b, ln, 2] * r[s])
                 true[s] = v
                 shown[b, ln, s] = pos
                 step = slowness[v]

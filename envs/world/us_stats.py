@@ -247,17 +247,11 @@ def paramedian_laminae(phantom: Phantom, levels: tuple[str, ...] = ("L2", "L3", 
         for y in np.arange(min(ys) - 0.01, max(ys) + 0.01, step_m)])
     res = simulate_bmode(phantom, poses, probe, pixels=False)
     hits_y, hits_level = [], []
-    dirs = np.stack([np.sin(probe.line_angles_rad), np.zeros(probe.n_lines),
-                     np.cos(probe.line_angles_rad)], 1)
     wanted = {lab.LEVEL_LABELS[lv]: lv for lv in levels}
-    for T, depth in zip(poses, res.bone_depth_m, strict=True):
-        ok = np.isfinite(depth) & res.bone_masks.any()
-        c = probe.center_of_curvature_m
-        p_probe = c + (probe.radius_m + depth[ok, None]) * dirs[ok]
-        p = p_probe @ T[:3, :3].T + T[:3, 3]
-        # 0.5 mm into the bone: the label of the surface struck
-        inward = (T[:3, :3] @ dirs[ok].T).T * 0.5e-3
-        labels = phantom.label_at(p + inward)
+    for T, mask in zip(poses, res.bone_masks, strict=True):
+        rows, cols = np.nonzero(mask)  # the visible-gated true mask
+        p = probe.pixel_to_probe(rows + 0.5, cols) @ T[:3, :3].T + T[:3, 3]  # half a px in
+        labels = phantom.label_at(p)
         keep = np.isin(labels, list(wanted))
         hits_y.append(p[keep, 1])
         hits_level.append(labels[keep])
