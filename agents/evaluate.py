@@ -39,6 +39,7 @@ import torch
 from scipy.stats import wilcoxon
 from stable_baselines3 import PPO
 
+from agents.planner import GreedyPlanner
 from agents.ray_cluster import connect
 from agents.ray_eval import evaluate_on_ray
 from agents.rollout import METRICS, finite_stats, named_episode, run_episode
@@ -50,6 +51,12 @@ from envs.core.io import WEIGHTS_DIR, save_figure, write_json_atomic, write_text
 from envs.core.labels import LUMBAR
 from envs.sweep.env import LumbarSweepEnv
 from envs.world.patients import GelPhantom, SyntheticPatients
+from envs.world.population import (
+    POPULATIONS,
+    get_population,
+    habitus_skin_to_lamina_m,
+    scoliosis_draw,
+)
 
 #: First seed of the held-out evaluation patients.
 EVAL_SEED0 = 300_000
@@ -62,7 +69,7 @@ TRAIN_SEEDS = tuple(range(2000, 2016))
 POLICY_FILE = WEIGHTS_DIR / "ppo_sweep.zip"
 #: Column names of the tables (``us`` / ``ref``: Table II's population and refined network).
 NAMES = {"linear": "Linear", "u_shape": "U-shape", "zigzag": "Zig-Zag", "ppo": "PPO",
-         "linear_fan": "Linear+fan", "us": "US", "ref": "Ref."}
+         "linear_fan": "Linear+fan", "planner": "Planner", "us": "US", "ref": "Ref."}
 
 
 def _display_path(path: Path) -> str:
@@ -241,23 +248,25 @@ def make_env(patients, perception: str, env_kwargs: dict | None = None, **stages
 
 
 def build_eval(source, perception: str, env_kwargs: dict, protocols: tuple[str, ...],
-               policy_path: str | None, fan_reference: bool, stages: dict | None = None
-               ) -> tuple[LumbarSweepEnv, dict[str, Any]]:
+               policy_path: str | None, fan_reference: bool, stages: dict | None = None,
+               planner: bool = False) -> tuple[LumbarSweepEnv, dict[str, Any]]:
     """The evaluation env over ``source`` and its policies by name: the ``protocols``,
     ``"ppo"`` (the checkpoint at ``policy_path``, if any) and ``"linear_fan"``
-    (:class:`agents.scripted.FanFirst`, with ``fan_reference``). A Ray worker calls it
+    (:class:`agents.scripted.FanFirst`, with ``fan_reference``) and ``"planner"``
+    (:class:`agents.planner.GreedyPlanner`, with ``planner``). A Ray worker calls it
     once per evaluation (:mod:`agents.ray_eval`)."""
     env = make_env(source, perception, env_kwargs, **(stages or {}))
-    makers = {"ppo": lambda: load_policy(policy_path)[0], "linear_fan": lambda: FanFirst(env)}
+    makers = {"ppo": lambda: load_policy(policy_path)[0], "linear_fan": lambda: FanFirst(env),
+              "planner": lambda: GreedyPlanner(env)}
     return env, {n: makers[n]() if n in makers else n
-                 for n in policy_names(protocols, policy_path, fan_reference)}
+                 for n in policy_names(protocols, policy_path, fan_reference, planner)}
 
 
 def policy_names(protocols: tuple[str, ...], policy_path: str | None,
-                 fan_reference: bool) -> list[str]:
+                 fan_reference: bool, planner: bool = False) -> list[str]:
     """The names of :func:`build_eval`'s policies, in table order."""
     return [*protocols, *(["ppo"] if policy_path is not None else []),
-            *(["linear_fan"] if fan_reference else [])]
+            *(["linear_fan"] if fan_reference else []), *(["planner"] if planner else [])]
 
 
 def run_rows(args, source, protocols: tuple[str, ...], env_kwargs: dict, start: str,
@@ -266,9 +275,9 @@ def run_rows(args, source, protocols: tuple[str, ...], env_kwargs: dict, start: 
     """``(local env or None, policy names, rows)`` of every (patient, policy) of
     ``source``: in this process, or as Ray tasks with ``args.ray``."""
     build = partial(build_eval, source, args.perception, env_kwargs, protocols, policy_path,
-                    fan_reference)
+                    fan_reference, planner=args.planner)
     if args.ray:
-        names = policy_names(protocols, policy_path, fan_reference)
+        names = policy_names(protocols, policy_path, fan_reference, args.planner)
         return None, names, evaluate_on_ray(build, source.keys(), names, args.seed, start)
     env, policies = build(stages=stages)
     return env, list(policies), evaluate(env, policies, source.keys(), args.seed, start)
@@ -316,6 +325,9 @@ class EvalConfig:
     policy: Path = opt(POLICY_FILE, "PPO checkpoint (.zip); 'none' evaluates the protocols only")
     protocols: str = opt(",".join(PROTOCOLS), "comma-separated scripted protocols")
     patients: int = opt(20, "held-out synthetic patients")
+    population: str = opt("typical", "patient population of the held-out patients "
+                                     "(envs.world.population: 'typical' or 'varied')",
+                          choices=tuple(POPULATIONS))
     perception: str = opt("learned", "'learned' (U-Net, PointNet, completion) or 'oracle'",
                           choices=("learned", "oracle"))
     phantom: bool = opt(True, "also scan the gel phantom (Table I)")
@@ -323,11 +335,61 @@ class EvalConfig:
     fan_reference: bool = opt(True, "also run Linear with a cranial fan first "
                                     "(agents.scripted.FanFirst), a reference beside the "
                                     "paper's protocols")
+    planner: bool = opt(True, "also run the greedy next-best-segment planner "
+                              "(agents.planner.GreedyPlanner), a non-learned adaptive "
+                              "reference")
     seed: int = opt(0, "reset seed of every episode")
     ray: str | None = opt(None, "run every (patient, policy) episode as a Ray task on the "
                                 "cluster at this address ('auto', 'local' or HOST:PORT; "
                                 "agents.ray_cluster); Table II stays in this process")
     out: Path = opt(Path("results/agents"), "output folder")
+
+
+#: Drawn skin-to-lamina depth (m) from which a patient counts as deep.
+DEEP_M = 0.055
+
+
+def patient_groups(rows: list[dict], population: str) -> dict[str, list[str]]:
+    """The patients of ``rows`` by subgroup: ``scoliotic`` (a lumbar curve),
+    ``deep`` (drawn skin-to-lamina >= :data:`DEEP_M`), ``start_off`` (the operator
+    palpated the start an interspace off, in every policy's episode: the reset seed
+    is shared) and ``typical`` (none of these). A patient may be in several."""
+    pop = get_population(population)
+    out: dict[str, list[str]] = {g: [] for g in ("typical", "scoliotic", "deep", "start_off")}
+    offsets: dict[str, set] = {}
+    for r in rows:
+        offsets.setdefault(r["patient"], set()).add(int(r.get("start_offset", 0)))
+    for key, offs in offsets.items():
+        seed = int(key.rsplit("-", 1)[1])
+        tags = []
+        if scoliosis_draw(pop, seed) is not None:
+            tags.append("scoliotic")
+        depth = habitus_skin_to_lamina_m(pop, seed)
+        if depth is not None and depth >= DEEP_M:
+            tags.append("deep")
+        if offs != {0}:
+            tags.append("start_off")
+        for t in tags or ["typical"]:
+            out[t].append(key)
+    return out
+
+
+def subgroup_table(rows: list[dict], policies, groups: dict[str, list[str]]) -> list[str]:
+    """Markdown: mean CD per subgroup and policy (empty when all are typical)."""
+    if all(not v for g, v in groups.items() if g != "typical"):
+        return []
+    head = ["| subgroup | n | " + " | ".join(NAMES.get(p, p) for p in policies) + " |",
+            "|---|---|" + "---|" * len(policies)]
+    lines = ["### Mean CD by subgroup", ""] + head
+    for g, keys in groups.items():
+        if not keys:
+            continue
+        cells = []
+        for p in policies:
+            v = [r["cd"] for r in rows if r["policy"] == p and r["patient"] in keys]
+            cells.append(_fmt(*finite_stats(v)[:2]))
+        lines.append(f"| {g} | {len(keys)} | " + " | ".join(cells) + " |")
+    return [*lines, ""]
 
 
 def _ppo_sections(rows: list[dict], policies, best: str | None, report: dict) -> list[str]:
@@ -344,12 +406,14 @@ def _ppo_sections(rows: list[dict], policies, best: str | None, report: dict) ->
                f"p = {t['p_value']:.3g} over {t['n']} patients; path "
                f"{report[f'ppo_vs_{best}_path_m']['mean_a']:.3f} vs "
                f"{report[f'ppo_vs_{best}_path_m']['mean_b']:.3f} m.", ""]
-    if "ppo" in policies and "linear_fan" in policies:
-        t = report["ppo_vs_linear_fan_cd"] = paired_test(rows, "ppo", "linear_fan")
-        md += ["### PPO against Linear with a fan first (scripted reference)", "",
-               f"PPO mean CD {t['mean_a']:.2f} vs {t['mean_b']:.2f} "
-               f"({100 * t['relative_change']:+.1f} %), Wilcoxon one-sided p = "
-               f"{t['p_value']:.3g} over {t['n']} patients.", ""]
+    for ref, title in (("linear_fan", "Linear with a fan first (scripted reference)"),
+                       ("planner", "the greedy planner (non-learned adaptive reference)")):
+        if "ppo" in policies and ref in policies:
+            t = report[f"ppo_vs_{ref}_cd"] = paired_test(rows, "ppo", ref)
+            md += [f"### PPO against {title}", "",
+                   f"PPO mean CD {t['mean_a']:.2f} vs {t['mean_b']:.2f} "
+                   f"({100 * t['relative_change']:+.1f} %), Wilcoxon one-sided p = "
+                   f"{t['p_value']:.3g} over {t['n']} patients.", ""]
     return md
 
 
@@ -397,19 +461,23 @@ def main(argv: list[str] | None = None) -> dict:
     start = meta.get("start_protocol", "linear")
     if args.ray:
         connect(args.ray)
-    source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)])
+    source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)],
+                               population=args.population)
     env, names, rows = run_rows(args, source, protocols, env_kwargs, start, policy_path,
                                 args.fan_reference)
     policies = dict.fromkeys(names)
     best = best_protocol(rows, protocols) if protocols else None
+    groups = patient_groups(rows, args.population)
     report: dict[str, Any] = {"patients": source.keys(), "perception": args.perception,
+                              "population": args.population, "subgroups": groups,
                               "policy": _display_path(args.policy) if "ppo" in policies else None,
                               "best_protocol": best}
     md = [f"# Scan policies on {args.patients} held-out patients ({args.perception} perception)",
           "", "Command: `" + " ".join(["python -m agents.evaluate",
                                         *(sys.argv[1:] if argv is None else argv)]) + "`", "",
           metric_table(rows, names, "Completion quality (paper units), mean over patients"),
-          "### Scans", "", scan_table(rows, names), *_ppo_sections(rows, policies, best, report)]
+          "### Scans", "", scan_table(rows, names),
+          *subgroup_table(rows, names, groups), *_ppo_sections(rows, policies, best, report)]
     args.out.mkdir(parents=True, exist_ok=True)
     write_config(args, args.out / "config.toml", "python -m agents.evaluate")
     write_csv(rows, args.out / "agents.csv")

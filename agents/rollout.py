@@ -41,7 +41,8 @@ def summarise(info: dict) -> dict[str, Any]:
     :func:`envs.sweep.observation.final_info`; a level's metric is None where the scan
     never saw it)."""
     final = info["final"]
-    row: dict[str, Any] = {"patient": str(info["patient"])}
+    row: dict[str, Any] = {"patient": str(info["patient"]),
+                           "start_offset": int(info["start_offset"])}
     for m in METRICS:
         for lv in LUMBAR:
             v = float(final[f"{m}_{lv}"])

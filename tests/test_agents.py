@@ -44,7 +44,7 @@ def _info(cds, path=0.1):
     final = {**final_figures(levels), "path_m": path, "scan_time_s": 3.0, "frames": 10,
              "steps": 2, "quality": 0.1, "end_reason": np.array("stop"), "force_max_n": 5.5,
              "return": 0.05}
-    return {"patient": np.array("seed-1"), "levels": levels, "final": final}
+    return {"patient": np.array("seed-1"), "start_offset": 1, "levels": levels, "final": final}
 
 
 def test_summarise_counts_unseen_levels_at_the_worst_seen_value():
@@ -55,6 +55,7 @@ def test_summarise_counts_unseen_levels_at_the_worst_seen_value():
     assert row["f1"] == pytest.approx(0.2 * 3 / 5)
     assert row["cd_L3"] is None and row["cd_L4"] == 30.0
     assert row["end_reason"] == "stop" and row["patient"] == "seed-1"
+    assert row["start_offset"] == 1
     none = summarise(_info([None] * 5))
     assert np.isnan(none["cd"]) and none["f1"] == 0.0 and none["levels_unseen"] == 5
 

@@ -159,21 +159,9 @@ def test_skin_to_flavum_l3_l4_in_published_range():
     inside the published range but about 13 mm deeper than its mean: the skin stays at
     least 9 mm over the spinous tips, and the processes reach 36-43 mm behind the
     canal."""
-    depths = []
-    for seed in range(20):
-        ph = Phantom.from_spine(sample_spine(seed, spacing_m=2e-3), kind="patient",
-                                spacing_m=2e-3)
-        a, b = (ph.spine.landmarks[f"{n}/lamina_center"] for n in ("L3", "L4"))
-        x, y = 0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])
-        i, j, _ = _idx(ph, [x, y, 0])
-        top = None
-        for dj in (0, -1, 1, -2, 2):  # the flavum's top near the midline of the window
-            ks = np.nonzero(ph.labels[i - 1:i + 2, j + dj] == L.FLAVUM)[1]
-            if len(ks):
-                top = ph.origin_m[2] + 2e-3 * ks.max()
-                break
-        assert top is not None, seed
-        depths.append(float(ph.surface_height(np.array([[x, y]]))[0] - top))
+    depths = [Phantom.from_spine(sample_spine(seed, spacing_m=2e-3), kind="patient",
+                                 spacing_m=2e-3).skin_to_flavum_m("L3", "L4")
+              for seed in range(20)]
     d = np.asarray(depths)
     assert 0.032 <= d.mean() <= 0.054, d.mean()
     assert np.all((d >= 0.028) & (d <= 0.06)), d

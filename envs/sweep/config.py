@@ -53,7 +53,7 @@ class SweepConfig:
     recomplete_tol: float = 0.2
     map_shape: tuple[int, int] = (96, 48)
     compound_spacing_m: float = 1e-3
-    operator_error_m: float = 0.003
+    operator_error_m: float | None = None
     tracking_noise_m: float = 0.0
     device: str = "cpu"
     render_size: int = 256
@@ -89,9 +89,10 @@ class SweepConfig:
         if not (np.isfinite(self.force_limit_n) and self.force_limit_n > self.force_n):
             raise ValueError(f"force_limit_n ({self.force_limit_n}) must exceed force_n "
                              f"({self.force_n})")
-        for name in ("quality_weight", "path_cost_per_m", "operator_error_m",
-                     "tracking_noise_m"):
+        for name in ("quality_weight", "path_cost_per_m", "tracking_noise_m"):
             check_non_negative(name, getattr(self, name))
+        if self.operator_error_m is not None:
+            check_non_negative("operator_error_m", self.operator_error_m)
         for name, lo in (("max_steps", 1), ("render_size", 32), ("emd_points", 8)):
             check_int(name, getattr(self, name), lo)
         shape = tuple(self.map_shape)

@@ -8,6 +8,7 @@ patient's right, y cranial, z up (posterior); the L3 body centre at x = y = 0.
 from __future__ import annotations
 
 import copy
+import zlib
 from typing import Any
 
 import gymnasium as gym
@@ -29,6 +30,7 @@ from envs.sweep.maps import CHANNELS, ScanMaps
 from envs.sweep.observation import VECTOR_FIELDS
 from envs.sweep.render import RenderView, render_frame
 from envs.world.patients import Patient, make_source
+from envs.world.population import get_population, interspace_offset
 from envs.world.protocols import PROTOCOLS, make, operator_points
 from envs.world.robot import RobotSim, Trajectory, UnreachableError
 from envs.world.ultrasound import CurvilinearProbe, env_probe
@@ -172,7 +174,9 @@ class LumbarSweepEnv(gym.Env):
     ``reward_path``, ``path_m``, ``path_left_m``, ``path_budget_m``, ``scan_time_s``
     (simulated time of the motion along the segments, s), ``step_path_m``, ``steps``,
     ``frames``, ``frames_step``, ``force_mean_n``, ``force_max_n``, ``force_min_n``
-    (last segment), ``episode_force_max_n``, ``end_reason``, ``patient``, ``protocol``,
+    (last segment), ``episode_force_max_n``, ``end_reason``, ``patient``,
+    ``start_offset`` (interspaces by which the operator palpated the start off: -1
+    caudal, 0, +1 cranial; from the patient's population), ``protocol``,
     ``probe_xy_m``, ``orientation``. When the episode ends, ``final`` is a flat dict of
     its figures (:func:`envs.sweep.observation.final_info`): per level and mean CD,
     EMD and F1 (an unseen level at the worst seen value), ``levels_unseen``,
@@ -223,7 +227,7 @@ class LumbarSweepEnv(gym.Env):
     | ``recomplete_tol`` | float | 0.2 | relative point-count change re-completing a level |
     | ``map_shape`` | (int, int) | (96, 48) | map rows (y) and columns (x) |
     | ``compound_spacing_m`` | float | 0.001 | voxel size of the compounded volume (m) |
-    | ``operator_error_m`` | float | 0.003 | std of the operator's placement error (m) |
+    | ``operator_error_m`` | float | None | operator's placement error std (m); None: population's |
     | ``tracking_noise_m`` | float | 0.0 | std of the tracked-pose noise (m) |
     | ``segmenter`` | object | ``BoneSegmenter.pretrained()`` | ``predict(images) -> masks`` |
     | ``level_classifier`` | object | ``LevelClassifier.pretrained()`` | ``predict(points)`` |
@@ -411,8 +415,16 @@ class LumbarSweepEnv(gym.Env):
     def _place_operator_points(self, protocol: str) -> None:
         """The operator's start and end points (clipped to the region) and the budget."""
         region = self.patient.region_m
+        pop = get_population(self.patient.spine.params.get("population", "typical"))
+        error = self.config.operator_error_m
+        # the palpation is the patient's as much as the episode's: drawn from both, so
+        # that patients scanned with one reset seed are not all palpated the same way
+        self.start_offset = 0 if pop.interspace_p[1] >= 1.0 else interspace_offset(
+            pop, np.random.default_rng([zlib.crc32(self.patient.key.encode()),
+                                        int(self.np_random.integers(2 ** 32))]))
         start, end = operator_points(self.patient.spine, protocol, rng=self.np_random,
-                                     error_m=self.config.operator_error_m)
+                                     error_m=pop.operator_error_m if error is None else error,
+                                     interspace_offset=self.start_offset)
         self.start_xy = np.clip(start[:2], region[0], region[1])
         self.end_xy = np.clip(end[:2], region[0], region[1])
         self.xy = self.start_xy.copy()

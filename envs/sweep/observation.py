@@ -148,6 +148,7 @@ def info(env, r_quality: float, r_path: float, step_path: float, frames: int) ->
         "episode_force_max_n": float(env.episode_force_max_n),
         "end_reason": text("end_reason", env.end_reason),
         "patient": text("patient", env.patient.key),
+        "start_offset": int(env.start_offset),
         "protocol": text("protocol", env.episode_protocol),
         "probe_xy_m": np.asarray(env.xy, dtype=np.float64).copy(),
         "orientation": text("orientation", env.orientation),

@@ -29,6 +29,7 @@ from skimage.measure import marching_cubes
 from envs.core.io import atomic_path
 from envs.core.labels import LUMBAR
 from envs.world import sdf
+from envs.world.population import Population, get_population, scoliosis_draw, scoliosis_segments
 from envs.world.spine_views import save_views
 from envs.world.vertebra_shape import (
     BLEND_MM,
@@ -464,7 +465,8 @@ def clean_mesh(verts: np.ndarray, faces: np.ndarray) -> trimesh.Trimesh:
                            np.ascontiguousarray(faces), process=False)
 
 
-def sample_spine(seed: int, spacing_m: float = DEFAULT_SPACING_M, with_t12: bool = False) -> Spine:
+def sample_spine(seed: int, spacing_m: float = DEFAULT_SPACING_M, with_t12: bool = False,
+                 population: str | Population = "typical") -> Spine:
     """Draw one lumbar spine (L1-L5 and the sacrum) from the population model.
 
     Args:
@@ -472,6 +474,10 @@ def sample_spine(seed: int, spacing_m: float = DEFAULT_SPACING_M, with_t12: bool
         spacing_m: marching-cubes lattice spacing in metres (<= 0.5 mm for the
             published sizes; coarser only for quick previews), in (0, 2e-3].
         with_t12: also build T12 above L1.
+        population: a name of :data:`envs.world.population.POPULATIONS` (or a
+            :class:`~envs.world.population.Population`): adds its lumbar curve, if
+            this seed draws one, to the base draw (``params["scoliosis"]``); the
+            base sizes of a seed are the same in every population.
 
     Returns:
         A :class:`Spine` with world-frame meshes (metres), landmarks and parameters.
@@ -480,8 +486,16 @@ def sample_spine(seed: int, spacing_m: float = DEFAULT_SPACING_M, with_t12: bool
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     if not (np.isfinite(spacing_m) and 0 < spacing_m <= 2e-3):
         raise ValueError(f"spacing_m must be in (0, 2e-3] metres, got {spacing_m}")
+    pop = get_population(population)
     rng = np.random.default_rng(int(seed))
     prm = _sample_params(rng, with_t12)
+    prm["population"] = pop.name
+    curve = scoliosis_draw(pop, int(seed))
+    if curve is not None:
+        prm["scoliosis"] = curve
+        for name, (bend, rot) in scoliosis_segments(curve, pop.rotation_per_cobb).items():
+            prm["levels"][name]["lateral_bend_deg"] += bend
+            prm["levels"][name]["axial_rot_deg"] += rot
     levels, info = _build_levels(prm)
     _place(levels, prm["z_anterior_m"])
     meshes: dict[str, trimesh.Trimesh] = {}

@@ -28,6 +28,7 @@ from envs.world.anatomy import Spine, sample_spine
 from envs.world.level_truth import LevelOracle
 from envs.world.nifti_io import read_robous_header, spine_from_nifti
 from envs.world.phantom import Phantom
+from envs.world.population import POPULATIONS, get_population
 from envs.world.robot import RobotSim
 from envs.world.spine_estimate import estimate_spine, with_estimates
 
@@ -192,12 +193,16 @@ class SyntheticPatients(PatientSource):
         kind: ``"patient"`` (soft tissue) or ``"phantom"`` (gel block).
         spacing_m: label-volume voxel size (m), in [0.2, 2] mm.
         mesh_spacing_m: marching-cubes spacing of the bone meshes (m), in (0, 2] mm.
+        population: a name of :data:`envs.world.population.POPULATIONS` (its curves,
+            habitus and operator); keys are ``"seed-N"`` for ``"typical"`` and
+            ``"<population>-N"`` for the others.
     """
 
     kind = "synthetic"
 
     def __init__(self, seeds: Iterable[int] = range(8), kind: str = "patient",
-                 spacing_m: float = 1e-3, mesh_spacing_m: float = 1e-3) -> None:
+                 spacing_m: float = 1e-3, mesh_spacing_m: float = 1e-3,
+                 population: str = "typical") -> None:
         seeds = [int(s) for s in seeds]
         if not seeds or any(s < 0 for s in seeds):
             raise ValueError(f"seeds must be a non-empty list of non-negative integers, "
@@ -205,19 +210,21 @@ class SyntheticPatients(PatientSource):
         if kind not in ("patient", "phantom"):
             raise ValueError(f"kind must be 'patient' or 'phantom', got {kind!r}")
         _check_spacing(spacing_m, mesh_spacing_m)
+        self.population = get_population(population).name
         self.seeds, self.tissue = seeds, kind
         self.spacing_m, self.mesh_spacing_m = float(spacing_m), float(mesh_spacing_m)
-        self._keys = [f"seed-{s}" for s in seeds]
+        tag = "seed" if self.population == "typical" else self.population
+        self._keys = [f"{tag}-{s}" for s in seeds]
 
     def keys(self) -> list[str]:
         return self._keys
 
     def _cache_id(self) -> tuple:
-        return (self.tissue, self.spacing_m, self.mesh_spacing_m)
+        return (self.tissue, self.spacing_m, self.mesh_spacing_m, self.population)
 
     def _build(self, key: str) -> Patient:
-        seed = int(key.split("-", 1)[1])
-        spine = sample_spine(seed, spacing_m=self.mesh_spacing_m)
+        seed = int(key.rsplit("-", 1)[1])
+        spine = sample_spine(seed, spacing_m=self.mesh_spacing_m, population=self.population)
         phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m)
         return build_patient(phantom, key)
 
@@ -360,15 +367,20 @@ class NiftiPatients(PatientSource):
 
 def make_source(spec) -> PatientSource:
     """A :class:`PatientSource` from ``spec``: a source (returned as is), ``"synthetic"``
-    (the default seed pool), ``"phantom"`` (the gel phantom), or a list of NIfTI paths."""
+    (the default seed pool), ``"phantom"`` (the gel phantom), a population name
+    (``"typical"``, ``"varied"``: the default seeds drawn from it), or a list of NIfTI
+    paths."""
     if isinstance(spec, PatientSource):
         return spec
     if isinstance(spec, str) and spec == "synthetic":
         return SyntheticPatients()
     if isinstance(spec, str) and spec == "phantom":
         return GelPhantom()
-    accepted = ("patients must be 'synthetic', 'phantom', a PatientSource, or the path (or a "
-                "list of paths) of existing NIfTI label files (.nii, .nii.gz)")
+    if isinstance(spec, str) and spec in POPULATIONS:
+        return SyntheticPatients(population=spec)
+    accepted = ("patients must be 'synthetic', 'phantom', a population name "
+                f"{sorted(POPULATIONS)}, a PatientSource, or the path (or a list of paths) of "
+                "existing NIfTI label files (.nii, .nii.gz)")
     paths = [spec] if isinstance(spec, (str, Path)) else spec
     if isinstance(paths, (list, tuple)) and paths and all(isinstance(p, (str, Path))
                                                           for p in paths):

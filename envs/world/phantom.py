@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 import trimesh
 
-from envs.core.labels import BONE_LABELS
+from envs.core.labels import BONE_LABELS, FLAVUM
 from envs.world.anatomy import Spine, write_meshes
 from envs.world.nifti_io import read_robous_header, spine_from_nifti, write_label_nifti
 from envs.world.phantom_build import build_phantom, spine_from_meshes
@@ -226,6 +226,25 @@ class Phantom:
             raise ValueError("this phantom has no back surface")
         p = self.spine.landmarks[f"{level}/lamina_center"]
         return float(self.surface_height(p[None, :2])[0] - p[2])
+
+    def skin_to_flavum_m(self, upper: str = "L3", lower: str = "L4") -> float:
+        """Vertical distance (metres) from the back surface down to the top of the
+        ligamentum flavum between ``upper`` and ``lower``, on the midline half way
+        between their lamina centre landmarks (the flavum's top within two voxels
+        cranio-caudally and one laterally of that column; FACTS.md section 4 quotes
+        skin to flavum at L3-4)."""
+        names = [f"{n}/lamina_center" for n in (upper, lower)]
+        if self.spine is None or any(n not in self.spine.landmarks for n in names):
+            raise ValueError(f"no lamina landmarks for {upper!r} and {lower!r} in this phantom")
+        a, b = (np.asarray(self.spine.landmarks[n], dtype=np.float64) for n in names)
+        x, y = 0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])
+        i, j, _ = np.rint(self.world_to_index(np.array([x, y, 0.0]))).astype(int)
+        for dj in (0, -1, 1, -2, 2):  # the flavum's top near the midline of the window
+            ks = np.nonzero(self.labels[max(i - 1, 0):i + 2, j + dj] == FLAVUM)[1]
+            if len(ks):
+                top = self.origin_m[2] + self.spacing_m * ks.max()
+                return float(self.surface_height(np.array([[x, y]]))[0] - top)
+        raise ValueError(f"no flavum between {upper} and {lower} near the midline")
 
     def surface_height(self, xy_m: np.ndarray) -> np.ndarray:
         """(N,) world z (m) of the back surface above (N, 2) world x, y points."""

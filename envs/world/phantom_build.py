@@ -16,6 +16,7 @@ from scipy.interpolate import RegularGridInterpolator
 
 from envs.core import labels as L
 from envs.world.anatomy import Spine
+from envs.world.population import get_population, habitus_skin_to_lamina_m
 from envs.world.soft_tissue import (
     add_discs,
     add_ligaments,
@@ -118,6 +119,11 @@ def build_phantom(cls, spine, kind: str, spacing_m: float, seed, half_width_m: f
     h = float(spacing_m)
     rng = np.random.default_rng([0 if seed is None else int(seed), 7])
     draw = _tissue_draw(rng)
+    # the population's body habitus, from its own stream (typical: the draw above)
+    deep = habitus_skin_to_lamina_m(get_population(spine.params.get("population", "typical")),
+                                    seed)
+    if deep is not None:
+        draw["skin_to_lamina_m"] = deep
     lo, hi = _crop(spine, h, half_width_m)
     # room above the highest bone for the tissue / gel (trimmed once the top is known)
     hi[2] += 0.09
@@ -215,7 +221,7 @@ def _surface_top(spine, kind: str, draw: dict, env: np.ndarray, xs: np.ndarray,
     if lam is not None:
         over_l3 = float(np.interp(lam[1], ys, mid) - np.interp(lam[1], ys, env))
         draw["fat_m"] = float(np.clip(over_l3 - draw["skin_m"] - draw["tip_muscle_m"],
-                                      5e-3, 30e-3))
+                                      5e-3, 70e-3))
     return mid[None, :] + back_profile(xs, draw["groove_m"], draw["drop_m"])[:, None]
 
 

@@ -105,8 +105,8 @@ def _landmark(spine, name: str) -> np.ndarray:
 
 
 def operator_points(spine, protocol: str, rng: np.random.Generator | int | None = None,
-                    error_m: float = 0.003, start_side: str = "left"
-                    ) -> tuple[np.ndarray, np.ndarray]:
+                    error_m: float = 0.003, start_side: str = "left",
+                    interspace_offset: int = 0) -> tuple[np.ndarray, np.ndarray]:
     """Emulate the operator's two manually set points from the spine's landmarks.
 
     - ``linear``: start over the T12/L1 interspace on the midline (between the T12 and
@@ -116,6 +116,10 @@ def operator_points(spine, protocol: str, rng: np.random.Generator | int | None 
       ``start_side`` (``"left"``: the patient's left, world x < 0, the side the robot
       stands on by default; ``"right"``: x > 0), end over the L5 tip on the other side.
 
+    ``interspace_offset`` moves the start one interspace cranial (+1) or caudal (-1)
+    of the intended one (the operator palpated the wrong level; see
+    :func:`envs.world.population.interspace_offset`): by the spacing of the first two
+    levels' spinous tips (linear) or transverse-process tips (u_shape / zigzag).
     Each point gets isotropic Gaussian x-y error of std ``error_m`` (the operator's
     hand); z is the landmark's (the robot projects the points onto the skin).
 
@@ -125,6 +129,7 @@ def operator_points(spine, protocol: str, rng: np.random.Generator | int | None 
         rng: generator or seed of the human error.
         error_m: std (m) of the placement error, >= 0.
         start_side: ``"left"`` (x < 0) or ``"right"`` (x > 0), the patient's side.
+        interspace_offset: -1, 0 or +1 (interspaces; + cranial).
 
     Returns:
         ``(start, end)``, two (3,) world points (m).
@@ -135,19 +140,23 @@ def operator_points(spine, protocol: str, rng: np.random.Generator | int | None 
         raise ValueError(f"error_m must be >= 0, got {error_m}")
     if start_side not in ("right", "left"):
         raise ValueError(f"start_side must be 'right' or 'left', got {start_side!r}")
+    if interspace_offset not in (-1, 0, 1):
+        raise ValueError(f"interspace_offset must be -1, 0 or 1, got {interspace_offset!r}")
     gen = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
     if protocol == "linear":
         l1 = _landmark(spine, "L1/spinous_tip")
+        step = l1 - _landmark(spine, "L2/spinous_tip")  # one level, caudal to cranial
         if "T12/spinous_tip" in spine.landmarks:
             start = 0.5 * (l1 + _landmark(spine, "T12/spinous_tip"))
         else:
-            start = l1 + 0.5 * (l1 - _landmark(spine, "L2/spinous_tip"))
+            start = l1 + 0.5 * step
         end = _landmark(spine, "S/crest")
     else:
         other = "left" if start_side == "right" else "right"
         start = _landmark(spine, f"L1/tp_{start_side}")
+        step = start - _landmark(spine, f"L2/tp_{start_side}")
         end = _landmark(spine, f"L5/tp_{other}")
-    start, end = start.copy(), end.copy()
+    start, end = start + interspace_offset * step, end.copy()
     start[:2] += gen.normal(0.0, error_m, 2)
     end[:2] += gen.normal(0.0, error_m, 2)
     return start, end
