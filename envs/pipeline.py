@@ -94,11 +94,16 @@ class Frames:
     Attributes:
         n: frames compounded.
         T_world_image: (n, 4, 4) image poses they were compounded at.
-        last_image: (H, W) uint8 B-mode of the last of them (None when n = 0).
+        last_T_world_probe: (4, 4) world probe pose of the last of them (None when n = 0).
+        last_image: (H, W) uint8 B-mode of the last of them where the pipeline simulated
+            pixels (a learned segmenter), else None: with the true masks no frame needs
+            pixels, and :meth:`ScanPipeline.preview` of ``last_T_world_probe`` gives the
+            same image on demand (what a viewer shows; nothing the scan computes uses it).
     """
 
     n: int
     T_world_image: np.ndarray
+    last_T_world_probe: np.ndarray | None
     last_image: np.ndarray | None
 
 
@@ -241,13 +246,9 @@ class ScanPipeline:
         T_all = np.concatenate(kept) if kept else np.zeros((0, 4, 4))
         self.frames += len(T_all)
         if last_pose is None:
-            return Frames(0, T_all, None)
-        if self.segmenter is None:
-            # The true masks need no pixels, so only the last frame gets them
-            # (what a viewer shows); pixels never change the masks.
-            with self.timings.timed("bmode"):
-                last_image = self.preview(last_pose)[0][0]
-        return Frames(len(T_all), T_all, last_image.copy())
+            return Frames(0, T_all, None, None)
+        return Frames(len(T_all), T_all, last_pose.copy(),
+                      None if last_image is None else last_image.copy())
 
     def preview(self, T_world_probe: np.ndarray
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -262,7 +263,8 @@ class ScanPipeline:
     def _add_batch(self, T_world_probe: np.ndarray, T_world_image: np.ndarray | None
                    ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """(image poses compounded, last B-mode image, last probe pose in contact) of one
-        batch; the image and pose are None when no frame is in contact."""
+        batch; the pose is None when no frame is in contact, the image also with the
+        true masks (no pixels simulated)."""
         cfg = self.config
         oracle = self.segmenter is None
         with self.timings.timed("bmode"):
@@ -279,7 +281,7 @@ class ScanPipeline:
                      else np.asarray(self.segmenter.predict(res.images[keep]), dtype=bool))
         with self.timings.timed("compounding"):
             self.compounder.add(masks, T_img)
-        return T_img, res.images[keep[-1]], T_world_probe[keep[-1]]
+        return T_img, None if oracle else res.images[keep[-1]], T_world_probe[keep[-1]]
 
     # ------------------------------------------------------------------ shapes
     def update(self, rng: np.random.Generator | None = None) -> ScanEstimate:

@@ -67,8 +67,9 @@ def test_pipeline_scans_completes_and_recompletes_only_what_changed(toy_phantom,
                         completer=comp, oracle=LevelOracle(toy_phantom.spine.meshes))
     half = len(poses) // 2
     got = pipe.add_frames(poses[:half])
-    assert 0 < got.n <= half and got.last_image.dtype == np.uint8
-    assert got.last_image.max() > 0  # the true masks need no pixels, the last frame has them
+    assert 0 < got.n <= half and got.last_image is None  # the true masks need no pixels
+    shown = pipe.preview(got.last_T_world_probe)[0][0]  # the last frame's, on demand
+    assert shown.dtype == np.uint8 and shown.max() > 0
     first = pipe.update(np.random.default_rng(0))
     assert first.changed and set(first.changed) == set(first.levels) <= set(LUMBAR)
     for lv in first.changed:

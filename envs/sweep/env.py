@@ -360,6 +360,16 @@ class LumbarSweepEnv(gym.Env):
         return self.estimate.points_m
 
     @property
+    def last_image(self) -> np.ndarray | None:
+        """(H, W) uint8 B-mode of the last frame compounded (None before the first). With
+        the true masks no frame needs pixels: this one is simulated when first read (for
+        viewers; nothing the episode computes uses it), the image the pipeline's
+        :meth:`~envs.pipeline.ScanPipeline.preview` gives at its pose."""
+        if self._last_image is None and self._last_T_world_probe is not None:
+            self._last_image = self.pipeline.preview(self._last_T_world_probe)[0][0]
+        return self._last_image
+
+    @property
     def frames(self) -> int:
         """Frames compounded this episode."""
         return 0 if self.pipeline is None else self.pipeline.frames
@@ -400,7 +410,8 @@ class LumbarSweepEnv(gym.Env):
         self.last_force = (sweep.force_mean_n, sweep.force_max_n, sweep.force_min_n)
         self.episode_force_max_n = float(sweep.force_max_n)
         self.last_qpos = sweep.qpos[-1].copy()
-        self.last_image: np.ndarray | None = None
+        self._last_image: np.ndarray | None = None  # see last_image
+        self._last_T_world_probe: np.ndarray | None = None
         self.last_T_world_image: np.ndarray | None = None
         self.end_reason: str | None = None
         self.last_reward = self.episode_return = 0.0
@@ -647,7 +658,8 @@ class LumbarSweepEnv(gym.Env):
         with self.timings.timed("maps"):
             foot = np.einsum("nij,jp->npi", got.T_world_image[:, :3], self._fan_px)
             self.maps.add_coverage(foot[..., :2].reshape(-1, 2))
-        self.last_image, self.last_T_world_image = got.last_image, got.T_world_image[-1].copy()
+        self._last_image, self._last_T_world_probe = got.last_image, got.last_T_world_probe
+        self.last_T_world_image = got.T_world_image[-1].copy()
         return got.n
 
     def _new_frame_log(self) -> None:
