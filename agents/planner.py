@@ -38,13 +38,17 @@ _IDX = {name: i for i, name in enumerate(VECTOR_FIELDS)}
 
 @dataclass(frozen=True)
 class PlannerSettings:
-    """The planner's settings (metres; gains in units of the uncertainty map's scale)."""
+    """The planner's settings (metres; gains in units of the uncertainty map's scale).
 
-    unseen_gain: float = 1.0
-    explore_m: float = 0.04
+    The defaults are the best of :data:`TUNE_GRID` on four training patients of the
+    ``varied`` population (``python -m agents.planner --patients 4 --perception
+    oracle``, 2026-12-23: mean CD 6.68, against 6.80 for the worst combination)."""
+
+    unseen_gain: float = 0.5
+    explore_m: float = 0.02
     band_m: float = 0.025
     fan_reach_m: float = 0.025
-    fan_cost_m: float = 0.02
+    fan_cost_m: float = 0.03
     stop_gain: float = 2.0
     slack_m: float = 0.01
 

@@ -57,7 +57,7 @@ def test_goes_where_the_shape_is_uncertain():
 
 
 def test_explores_beyond_the_start_while_l1_is_unseen():
-    pl = GreedyPlanner(_env(), PlannerSettings(explore_m=0.04))
+    pl = GreedyPlanner(_env(), PlannerSettings(explore_m=0.04, unseen_gain=1.0))
     covered = [(-0.1, 0.1)]  # the operator's stretch is done
     seen = pl.row_gain(_obs(probe_y=0.1, covered=covered))
     unseen = pl.row_gain(_obs(probe_y=0.1, covered=covered, points=(0, 1, 1, 1, 1)))

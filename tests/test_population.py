@@ -148,8 +148,10 @@ def test_env_places_the_start_from_the_population(tiny_env_kwargs):
     """The env draws the palpation offset of the patient's population at reset and
     reports it (``info["start_offset"]``); the start moves by about a level."""
     from envs.sweep.env import LumbarSweepEnv
-    from envs.world.patients import SyntheticPatients
+    from envs.world.patients import SyntheticPatients, make_source
 
+    assert make_source("varied").keys()[0] == "varied-0"
+    assert make_source("typical").keys()[0] == "seed-0"
     src = SyntheticPatients([0], spacing_m=2e-3, mesh_spacing_m=2e-3, population="varied")
     assert src.keys() == ["varied-0"]
     env = LumbarSweepEnv(**{**tiny_env_kwargs("oracle"), "patients": src})
