@@ -10,8 +10,11 @@ All clouds are (N, 3) world metres.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import trimesh
+from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
@@ -51,9 +54,28 @@ class NearestGrid:
 
     def query(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(distances (m), indices) of the (approximately) nearest points to ``x`` (N, 3)."""
-        ijk = np.clip(np.floor((x - self.lo) / self.voxel).astype(np.int64), 0, self.hi)
-        nn = self.table[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
-        return np.linalg.norm(x - self.points[nn], axis=1), nn
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        dist, nn = np.empty(len(x)), np.empty(len(x), dtype=self.table.dtype)
+        _grid_query(x, self.lo, self.voxel, self.hi, self.table, self.points, dist, nn)
+        return dist, nn
+
+
+@njit(cache=True, nogil=True)
+def _grid_query(x, lo, voxel, hi, table, points, dist, nn):
+    """:meth:`NearestGrid.query` into ``dist`` and ``nn``: each point's voxel (clipped to
+    the table), its owner, and the distance to it, by the same float operations as the
+    NumPy expression ``norm(x - points[table[clip(floor((x - lo) / voxel))]], axis=1)``
+    (bit-identical results, without its dozen temporary arrays per call)."""
+    for n in range(x.shape[0]):
+        i = min(max(int(math.floor((x[n, 0] - lo[0]) / voxel)), 0), hi[0])
+        j = min(max(int(math.floor((x[n, 1] - lo[1]) / voxel)), 0), hi[1])
+        k = min(max(int(math.floor((x[n, 2] - lo[2]) / voxel)), 0), hi[2])
+        owner = table[i, j, k]
+        dx = x[n, 0] - points[owner, 0]
+        dy = x[n, 1] - points[owner, 1]
+        dz = x[n, 2] - points[owner, 2]
+        dist[n] = math.sqrt(dx * dx + dy * dy + dz * dz)
+        nn[n] = owner
 
 
 def _icp(source: np.ndarray, target: np.ndarray, iterations: int = 30,

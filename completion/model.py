@@ -98,8 +98,8 @@ class PointEncoder(nn.Module):
 
     def forward(self, pts: torch.Tensor) -> torch.Tensor:
         x = self.first(pts.transpose(1, 2))
-        g = x.max(dim=2, keepdim=True).values
-        return _mlp1d_const(self.second, x, g).max(dim=2).values
+        g = x.amax(dim=2, keepdim=True)  # the max's values, without its indices
+        return _mlp1d_const(self.second, x, g).amax(dim=2)
 
 
 class Gaussian(nn.Module):
@@ -169,7 +169,7 @@ class ShapeCompleter(nn.Module):
         flag = torch.cat([torch.zeros_like(coarse[..., :1]), torch.ones_like(obs[..., :1])], 1)
         x = self.ref_local(torch.cat([merged, flag], dim=2).transpose(1, 2))
         n = x.shape[2]
-        g = x.max(dim=2, keepdim=True).values
+        g = x.amax(dim=2, keepdim=True)
         h = self.ref_cond(torch.cat([cond, z], dim=1))[:, :, None]
         x = _mlp1d_const(self.ref_mix, x, torch.cat([g, h], dim=1))  # (B, 64, n)
         b = x.shape[0]

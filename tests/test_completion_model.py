@@ -253,7 +253,11 @@ def test_nearest_grid_matches_a_kd_tree():
     q = rng.normal(size=(300, 3)) * [0.035, 0.025, 0.015]
     d_grid, nn = grid.query(q)
     d_true, _ = cKDTree(pts).query(q)
-    np.testing.assert_allclose(d_grid, np.linalg.norm(q - pts[nn], axis=1))
+    # The compiled lookup is the NumPy expression of its docstring, bit for bit.
+    ijk = np.clip(np.floor((q - grid.lo) / grid.voxel).astype(np.int64), 0, grid.hi)
+    want = grid.table[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    np.testing.assert_array_equal(nn, want)
+    np.testing.assert_array_equal(d_grid, np.linalg.norm(q - pts[want], axis=1))
     assert np.all(d_grid >= d_true - 1e-12)
     inside = np.all((q > pts.min(0) - 0.01) & (q < pts.max(0) + 0.01), axis=1)
     # Within the box the voxel answer is off by at most about one voxel diagonal.
