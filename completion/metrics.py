@@ -31,6 +31,8 @@ from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
+from envs.core.nearest import NearestTree
+
 #: Squared-distance threshold (units^2) of the paper's F1.
 F1_THRESHOLD_SQ = 1e-4
 #: Padding (mm) added to the partial's left-right extent in the normalisation.
@@ -246,22 +248,10 @@ def split_metrics(pred_m: np.ndarray, truth_m: np.ndarray,
     return out
 
 
-def _nearest_distances(tree: cKDTree, points: np.ndarray, order: np.ndarray) -> np.ndarray:
-    """(N,) distance from each of ``points`` (N, 3) to its nearest point of ``tree``.
-
-    The queries run in ``order`` (a permutation of the points: a k-d tree's ``indices``,
-    so neighbouring queries walk the same branches, about 10 % faster) and come back
-    in the input order; each distance is the one a plain query gives.
-    """
-    out = np.empty(len(points))
-    out[order] = tree.query(points[order])[0]
-    return out
-
-
 def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int = 256,
                   truth_tree=None, emd: bool = True) -> dict[str, float | None]:
-    """The figures of :func:`completion.metrics.all_metrics` from one pair of k-d tree
-    queries and one matching.
+    """The figures of :func:`completion.metrics.all_metrics` from one pair of
+    nearest-neighbour queries and one matching.
 
     The paper's normalisation is a translation and a uniform scale, so distances in its
     units are the metric distances times ``norm.scale_per_m``; computing them once in
@@ -271,7 +261,8 @@ def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int
         pred_m, truth_m: (N, 3) and (M, 3) world metres.
         norm: the :class:`completion.metrics.Normalization` of the level's partial.
         emd_points: points per cloud of the exact EMD matching.
-        truth_tree: a ``scipy.spatial.cKDTree`` of ``truth_m``, when already built.
+        truth_tree: an :class:`envs.core.nearest.NearestTree` of ``truth_m`` (or any
+            index with cKDTree's ``query``), when already built.
         emd: compute the EMD (the costliest figure: an exact matching); None without.
 
     Returns:
@@ -280,11 +271,9 @@ def level_metrics(pred_m: np.ndarray, truth_m: np.ndarray, norm, emd_points: int
     pred_m = np.asarray(pred_m, dtype=np.float64)
     truth_m = np.asarray(truth_m, dtype=np.float64)
     if truth_tree is None:
-        truth_tree = cKDTree(truth_m)
-    pred_tree = cKDTree(pred_m, balanced_tree=False)  # builds faster, same answers
-    d1 = _nearest_distances(truth_tree, pred_m, pred_tree.indices)
-    d2 = _nearest_distances(pred_tree, truth_m, truth_tree.indices
-                            if truth_tree.n == len(truth_m) else np.arange(len(truth_m)))
+        truth_tree = NearestTree(truth_m)
+    d1 = truth_tree.query(pred_m)[0]
+    d2 = NearestTree(pred_m).query(truth_m)[0]
     s = float(norm.scale_per_m)
     sq = float(np.mean(d1**2) + np.mean(d2**2))
 

@@ -32,10 +32,10 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from envs.core.io import WEIGHTS_DIR, WeightsError, write_json_atomic
 from envs.core.labels import LUMBAR
+from envs.core.nearest import NearestTree
 
 #: The shipped fit.
 ERROR_MODEL_FILE = WEIGHTS_DIR / "uncertainty.json"
@@ -51,8 +51,7 @@ POINT_FEATURES = ("bias", "log_d_obs", "log_spread", "log_n", "level_mean_log_d_
 
 def observed_distance_mm(partial_m: np.ndarray, completion_m: np.ndarray) -> np.ndarray:
     """(n_out,) distance (mm) from each completed point to the nearest partial point."""
-    d, _ = cKDTree(np.asarray(partial_m, dtype=np.float64)).query(
-        np.asarray(completion_m, dtype=np.float64))
+    d, _ = NearestTree(partial_m).query(completion_m)
     return d * 1e3
 
 

@@ -10,6 +10,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.distance import cdist
 
 from completion.metrics import F1_THRESHOLD_SQ, Normalization, level_metrics
+from envs.core.nearest import NearestTree
 
 
 def _plain(pred, truth, norm):
@@ -34,7 +35,7 @@ def test_level_metrics_equal_plain_queries_and_brute_force(n_pred, n_truth):
     pred = truth[rng.integers(0, n_truth, n_pred)] + rng.normal(0.0, 0.002, (n_pred, 3))
     norm = Normalization.from_partial(truth[: max(2, n_truth // 2)])
     want = _plain(pred, truth, norm)
-    for tree in (None, cKDTree(truth)):
+    for tree in (None, cKDTree(truth), NearestTree(truth)):
         got = level_metrics(pred, truth, norm, truth_tree=tree, emd=False)
         assert got == want  # bit-identical, key by key
     got32 = level_metrics(pred.astype(np.float32), truth.astype(np.float32), norm, emd=False)

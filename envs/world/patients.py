@@ -20,10 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from envs.core.geometry import sample_complete
 from envs.core.labels import LUMBAR
+from envs.core.nearest import NearestTree
 from envs.world.anatomy import Spine, sample_spine
 from envs.world.level_truth import LevelOracle
 from envs.world.nifti_io import read_robous_header, spine_from_nifti
@@ -61,7 +61,8 @@ class Patient:
             surface (evenly spread).
         region_m: (2, 2) [[xmin, ymin], [xmax, ymax]] world x-y (m) of the scan region.
         levels: the true level of any world point (the oracle's levels).
-        truth_tree: lumbar level name -> k-d tree of ``truth_m[level]``.
+        truth_tree: lumbar level name -> :class:`envs.core.nearest.NearestTree` of
+            ``truth_m[level]``.
     """
 
     key: str
@@ -70,7 +71,7 @@ class Patient:
     truth_m: dict[str, np.ndarray]
     region_m: np.ndarray
     levels: LevelOracle
-    truth_tree: dict[str, cKDTree]
+    truth_tree: dict[str, NearestTree]
 
     @property
     def spine(self):
@@ -120,7 +121,7 @@ def build_patient(phantom, key: str, half_x_m: float = REGION_HALF_X_M,
     return Patient(key=key, phantom=phantom, robot=robot, truth_m=truth,
                    region_m=np.stack([lo, hi]),
                    levels=LevelOracle(spine.meshes, LEVEL_SAMPLES),
-                   truth_tree={lv: cKDTree(p) for lv, p in truth.items()})
+                   truth_tree={lv: NearestTree(p) for lv, p in truth.items()})
 
 
 def landmarks_from_meshes(meshes: dict) -> dict[str, np.ndarray]:
