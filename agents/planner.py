@@ -52,7 +52,6 @@ class PlannerSettings:
     stop_gain: float = 2.0
     slack_m: float = 0.01
 
-
     def __post_init__(self) -> None:
         for name in ("unseen_gain", "explore_m", "band_m", "fan_reach_m", "fan_cost_m",
                      "stop_gain", "slack_m"):

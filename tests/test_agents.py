@@ -168,9 +168,11 @@ def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread
         assert (out / name).is_file() and (out / name).stat().st_size > 0
     md = (out / "agents.md").read_text()
     assert "| L3 |" in md and "Linear" in md and "U-shape" in md and "PPO" not in md
-    assert "Linear+fan" in md
+    assert "Linear+fan" in md and "Planner" in md
     rows = {r["policy"]: r for r in csv.DictReader((out / "agents.csv").open())}
-    assert set(rows) == {"linear", "u_shape", "linear_fan"}
+    assert set(rows) == {"linear", "u_shape", "linear_fan", "planner"}
+    # without a policy's settings the budget is the env's default path (1 m)
+    assert 0.0 < float(rows["planner"]["path_m"]) <= 1.0 + 0.012
     # the fan reference is Linear with a cranial fan first: more frames, same budget
     lin, fan = rows["linear"], rows["linear_fan"]
     assert int(fan["frames"]) > int(lin["frames"]) and int(fan["steps"]) == int(lin["steps"])
