@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 _BLOCK = 16  # voxels per block edge; 4 KiB of uint8 per block
 _KEY_BITS = 21  # per axis in the packed block key: +-2^20 blocks is far beyond any body
@@ -225,17 +226,41 @@ class Compounder:
             return empty
         origins = self.block_origins()
         slots = np.fromiter(self._keys.values(), dtype=np.int64, count=len(self._keys))
-        lo = origins.min(axis=0)
-        shape = origins.max(axis=0) - lo + _BLOCK
-        dense = np.zeros(tuple(shape), dtype=np.uint8)
-        for (x, y, z), s in zip((origins - lo).tolist(), slots.tolist(), strict=True):
-            dense[x:x + _BLOCK, y:y + _BLOCK, z:z + _BLOCK] = self._pool[s]
-        nz = np.nonzero(dense.any(axis=(1, 2)))[0], np.nonzero(dense.any(axis=(0, 2)))[0], \
-            np.nonzero(dense.any(axis=(0, 1)))[0]
-        if nz[0].size == 0:
+        lo, hi = _nonzero_box(self._pool, slots, origins)
+        if np.any(hi <= lo):
             return empty
-        a = np.array([n[0] for n in nz])
-        b = np.array([n[-1] + 1 for n in nz])
-        crop = dense[a[0]:b[0], a[1]:b[1], a[2]:b[2]]
-        return Volume(np.ascontiguousarray(crop), self.spacing_m,
-                      (lo + a).astype(np.float64) * self.spacing_m)
+        crop = np.zeros(tuple(hi - lo), dtype=np.uint8)
+        _paste_blocks(self._pool, slots, origins - lo, crop)
+        return Volume(crop, self.spacing_m, lo.astype(np.float64) * self.spacing_m)
+
+
+@njit(cache=True, nogil=True)
+def _nonzero_box(pool, slots, origins):
+    """(lo, hi): (3,) int64 voxel indices bounding the non-zero voxels of the blocks
+    ``pool[slots[b]]`` (16^3 each) whose first voxels are ``origins[b]``; hi <= lo
+    when every voxel is zero. One pass over the blocks instead of three over a dense
+    copy of their box."""
+    lo = np.full(3, np.iinfo(np.int64).max, np.int64)
+    hi = np.full(3, np.iinfo(np.int64).min, np.int64)
+    for b in range(len(slots)):
+        block, o = pool[slots[b]], origins[b]
+        for i in range(_BLOCK):
+            for j in range(_BLOCK):
+                for k in range(_BLOCK):
+                    if block[i, j, k]:
+                        lo[0], hi[0] = min(lo[0], o[0] + i), max(hi[0], o[0] + i + 1)
+                        lo[1], hi[1] = min(lo[1], o[1] + j), max(hi[1], o[1] + j + 1)
+                        lo[2], hi[2] = min(lo[2], o[2] + k), max(hi[2], o[2] + k + 1)
+    return lo, hi
+
+
+@njit(cache=True, nogil=True)
+def _paste_blocks(pool, slots, offsets, out):
+    """Copy block ``pool[slots[b]]`` into ``out`` with its first voxel at ``offsets[b]``;
+    only the part inside ``out`` is written (the blocks do not overlap)."""
+    for b in range(len(slots)):
+        block, (x0, y0, z0) = pool[slots[b]], offsets[b]
+        for i in range(max(0, -x0), min(_BLOCK, out.shape[0] - x0)):
+            for j in range(max(0, -y0), min(_BLOCK, out.shape[1] - y0)):
+                for k in range(max(0, -z0), min(_BLOCK, out.shape[2] - z0)):
+                    out[x0 + i, y0 + j, z0 + k] = block[i, j, k]

@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from envs.core.geometry import farthest_points
 from perception.compounding import Compounder, Volume
@@ -20,26 +21,53 @@ def _surface_edges(binary: np.ndarray, facing_step: np.ndarray | None
 
     Each edge comes once, from its inside end: (E, 3) int index of the inside voxel
     and (E, 3) int unit step to the outside one (the array's outside counts as
-    outside). With ``facing_step`` (a neighbour offset), only inside voxels whose
-    neighbour that way is outside count: the face of a segmented band that looks
-    towards the probe; the face behind it lies at the mask's arbitrary thickness
+    outside), grouped by step (+x, +y, +z, -x, -y, -z), each group in the voxels' C
+    order. With ``facing_step`` (a neighbour offset, components in -1..1), only inside
+    voxels whose neighbour that way is outside count: the face of a segmented band that
+    looks towards the probe; the face behind it lies at the mask's arbitrary thickness
     inside the bone.
     """
-    padded = np.zeros(tuple(n + 2 for n in binary.shape), dtype=bool)
-    padded[1:-1, 1:-1, 1:-1] = binary
-    flat = padded.reshape(-1)
-    strides = np.array([padded.shape[1] * padded.shape[2], padded.shape[2], 1])
-    inside = np.flatnonzero(flat)
-    if facing_step is not None:
-        inside = inside[~flat[inside + int(facing_step @ strides)]]
-    rows, steps = [], []
-    for d in np.concatenate([np.eye(3, dtype=np.int64), -np.eye(3, dtype=np.int64)]):
-        sel = np.flatnonzero(~flat[inside + int(d @ strides)])
-        rows.append(sel)
-        steps.append(np.broadcast_to(d, (len(sel), 3)))
-    # Indices of each inside voxel once, then one row per edge.
-    ijk = np.stack(np.unravel_index(inside, padded.shape), axis=1) - 1
-    return ijk[np.concatenate(rows)], np.concatenate(steps)
+    binary = np.ascontiguousarray(binary, dtype=np.bool_)
+    step = np.zeros(3, np.int64) if facing_step is None else np.asarray(facing_step, np.int64)
+    return _edges(binary, np.flatnonzero(binary), step, facing_step is not None)
+
+
+@njit(cache=True, nogil=True)
+def _outside(binary, i, j, k):
+    """Voxel (i, j, k) is outside: beyond the array, or False in it."""
+    nx, ny, nz = binary.shape
+    return not (0 <= i < nx and 0 <= j < ny and 0 <= k < nz and binary[i, j, k])
+
+
+@njit(cache=True, nogil=True)
+def _edges(binary, inside, facing, use_facing):
+    """:func:`_surface_edges` from the flat indices of the inside voxels, in C order."""
+    ny, nz = binary.shape[1], binary.shape[2]
+    cells = np.empty((len(inside), 3), np.int64)
+    n = 0
+    for f in inside:
+        i, j, k = f // (ny * nz), (f // nz) % ny, f % nz
+        if not use_facing or _outside(binary, i + facing[0], j + facing[1], k + facing[2]):
+            cells[n, 0], cells[n, 1], cells[n, 2] = i, j, k
+            n += 1
+    dirs = np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1], [-1, 0, 0], [0, -1, 0], [0, 0, -1]])
+    out = np.zeros((6, n), np.bool_)
+    e = 0
+    for d in range(6):
+        for c in range(n):
+            if _outside(binary, cells[c, 0] + dirs[d, 0], cells[c, 1] + dirs[d, 1],
+                        cells[c, 2] + dirs[d, 2]):
+                out[d, c] = True
+                e += 1
+    ijk, steps = np.empty((e, 3), np.int64), np.empty((e, 3), np.int64)
+    e = 0
+    for d in range(6):
+        for c in range(n):
+            if out[d, c]:
+                for a in range(3):
+                    ijk[e, a], steps[e, a] = cells[c, a], dirs[d, a]
+                e += 1
+    return ijk, steps
 
 
 def _inside(values: np.ndarray, level: float) -> np.ndarray:
