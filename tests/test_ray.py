@@ -44,7 +44,7 @@ def test_evaluation_on_ray_gives_the_local_rows(cluster, tmp_path):
     local = ev.main([*argv, "--out", str(tmp_path / "local")])
     on_ray = ev.main([*argv, "--ray", "auto", "--out", str(tmp_path / "ray")])
     got, want = _rows(tmp_path / "ray" / "agents.csv"), _rows(tmp_path / "local" / "agents.csv")
-    assert len(want) == 2 * 2  # Linear, Linear+fan on 2 patients
+    assert len(want) == 2 * 3  # Linear, Linear+fan, the planner on 2 patients
     assert got == want
     assert on_ray["best_protocol"] == local["best_protocol"] == "linear"
 

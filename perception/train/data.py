@@ -310,7 +310,8 @@ def _random_scan_actions(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = ENV_SCANS,
-                n_points: int = 4096, env=None) -> list[tuple[np.ndarray, np.ndarray]]:
+                n_points: int = 4096, env=None, population: str = "typical"
+                ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Labelled surface clouds of the env's own chain, after every step of its scans.
 
     :class:`envs.sweep.env.LumbarSweepEnv` (oracle masks, so the clouds do not
@@ -325,9 +326,12 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
         rng: generator of the reset seeds and the random scans.
         scans: which scans to run.
         n_points: surface points per cloud (the env's ``n_surface_points``).
-        env: a ``LumbarSweepEnv`` to reuse (its patients must include ``seed``); made
-            with the training settings (each scan's path budget: its protocol's path)
-            if None.
+        env: a ``LumbarSweepEnv`` to reuse (its patients must include ``seed`` of
+            ``population``); made with the training settings (each scan's path budget:
+            its protocol's path) if None.
+        population: the patient population (:mod:`envs.world.population`); ``"varied"``
+            brings curved spines, deep backs and starts palpated an interspace off, so
+            that a scan does not always begin at L1.
 
     Returns:
         a list of ``(points (N, 3) world m, classes (N,) int 0..5)``, N <= n_points.
@@ -336,10 +340,10 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
         if s not in ENV_SCANS:
             raise ValueError(f"scan must be one of {ENV_SCANS}, got {s!r}")
     if env is None:
-        env = LumbarSweepEnv(patients=SyntheticPatients([seed]), perception="oracle",
-                             protocol="linear", protocol_budget=1.0,
+        env = LumbarSweepEnv(patients=SyntheticPatients([seed], population=population),
+                             perception="oracle", protocol="linear", protocol_budget=1.0,
                              n_surface_points=n_points, uncertainty_samples=0)
-    key = f"seed-{seed}"
+    key = f"{'seed' if population == 'typical' else population}-{seed}"
     out = []
     for scan in scans:
         protocol = scan if scan in ("linear", "u_shape", "zigzag") else "linear"

@@ -7,8 +7,10 @@ simulator, the true bone masks, compounding and surface extraction (the points t
 env's pipeline produces); ``chain_unet`` uses the shipped U-Net's masks instead;
 ``raycast`` uses clean ultrasound-aware ray casts of the meshes; ``env`` runs the
 env itself (force-controlled robot, fans in place, the partial cloud after every step;
-:func:`perception.train.data.env_samples`); ``toy_raycast`` ray-casts toy spines (smoke runs
-only). Sources combine with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``).
+:func:`perception.train.data.env_samples`); ``env_varied`` the same on the ``varied``
+population (curves, deep backs, starts palpated an interspace off: scans that do not
+begin at L1); ``toy_raycast`` ray-casts toy spines (smoke runs only). Sources combine
+with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``).
 Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
 held-out seeds start at 100000; the manifest gets held-out per-point accuracy and the
 confusion matrix on each ``--eval-source`` (default: the training sources, ``chain``
@@ -53,7 +55,7 @@ from perception.train.common import (
 
 HELD_OUT_SEED0 = 100_000
 MODULE = "perception.train.levels"
-SOURCES = ("chain", "chain_unet", "raycast", "env", "toy_raycast")
+SOURCES = ("chain", "chain_unet", "raycast", "env", "env_varied", "toy_raycast")
 #: Named combinations of :data:`SOURCES`.
 ALIASES = {"mixed": "chain+raycast"}
 
@@ -116,8 +118,9 @@ def env_scans(a: Args) -> tuple[str, ...]:
 def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
     rng = np.random.default_rng([seed, 3])
     clouds, classes = [], []
-    if source == "env":
-        samples = data.env_samples(seed, rng, env_scans(a), a.n_points)
+    if source in ("env", "env_varied"):
+        samples = data.env_samples(seed, rng, env_scans(a), a.n_points,
+                                   population="varied" if source == "env_varied" else "typical")
         clouds, classes = [p for p, _ in samples], [c for _, c in samples]
     elif source in ("raycast", "toy_raycast"):
         if source == "raycast":
@@ -146,7 +149,7 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
 def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
     """The labelled clouds of one patient seed (cached outside the repo)."""
     per = (f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
-           if source == "env" else a.sweeps_per_pattern)
+           if source.startswith("env") else a.sweeps_per_pattern)
     sim = "" if "raycast" in source else f"_sim{SIMULATOR_VERSION}"
     f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}{sim}.npz",
                       lambda: _make_clouds(seed, source, a))
