@@ -162,8 +162,8 @@ def level_crops(points: np.ndarray, labels: np.ndarray, margin_m: float = 5e-3,
         own = pts[labels == level]
         if len(own) < max(1, min_points):
             continue
-        lo = np.quantile(own, quantile, axis=0) - margin_m
-        hi = np.quantile(own, 1 - quantile, axis=0) + margin_m
+        lo, hi = np.quantile(own, [quantile, 1 - quantile], axis=0)  # one partition
+        lo, hi = lo - margin_m, hi + margin_m
         inside = np.nonzero(np.all((pts >= lo) & (pts <= hi), axis=1))[0]
         crops[level] = LevelCrop(level, inside.astype(np.int64), lo, hi,
                                  int(np.sum(labels[inside] == level)))
