@@ -20,6 +20,7 @@ from pathlib import Path
 from agents.run_config import INTERNAL, opt, parse
 from agents.scripted import PROTOCOLS
 from agents.training import run_training
+from envs.world.population import POPULATIONS
 
 
 @dataclass
@@ -27,6 +28,11 @@ class TrainConfig:
     """Every knob of a training run; each field is a ``--kebab-case`` flag."""
 
     seed: int = opt(0, "seeds the policy, the env patients and the evaluation split")
+    population: str = opt("typical", "patient population of the training and validation "
+                                     "patients (envs.world.population)",
+                          choices=tuple(POPULATIONS))
+    train_patients: int = opt(16, "training patients (seeds from 2000); over 8 per env, a "
+                                  "worker rebuilds patients as its cache turns over")
     total_timesteps: int = opt(12288, "PPO environment steps (one step = one sweep segment)")
     n_envs: int = opt(2, "training environments")
     vec: str = opt("batched", "'batched': the envs over --workers processes, their network "

@@ -67,12 +67,13 @@ EVAL_COLUMNS = ("cd", "emd", "f1", "path_m", "quality", "levels_unseen")
 
 
 def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
-              actions: str = "menu"):
+              actions: str = "menu", population: str = "typical"):
     """Factory of one training env (runs in the worker process); ``actions="menu"``
     wraps it in :class:`agents.segments.SegmentActions`."""
     def thunk():
         torch.set_num_threads(1)
-        env = gym.make("RoboUS/LumbarSweep-v1", patients=SyntheticPatients(seeds),
+        env = gym.make("RoboUS/LumbarSweep-v1",
+                       patients=SyntheticPatients(seeds, population=population),
                        perception=perception, **env_kwargs)
         if actions == "menu":
             env = SegmentActions(env)
@@ -105,12 +106,22 @@ def _vec_env(cfg, fns: list):
             else DummyVecEnv(fns))
 
 
-def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS) -> list[list[int]]:
-    """Disjoint slices of the training seeds, one per worker (each fits its patient
-    cache, so no worker rebuilds a patient)."""
+def worker_seeds(n_envs: int, seeds=TRAIN_SEEDS, limit: int | None = CACHE_SIZE
+                 ) -> list[list[int]]:
+    """Disjoint slices of the training seeds, one per worker, each cut to ``limit``
+    (the patient cache: no worker rebuilds a patient; None keeps them all)."""
     if n_envs > len(seeds):
         raise ValueError(f"n_envs ({n_envs}) exceeds the {len(seeds)} training patients")
-    return [list(seeds[i::n_envs])[:CACHE_SIZE] for i in range(n_envs)]
+    return [list(seeds[i::n_envs])[:limit] for i in range(n_envs)]
+
+
+def train_seeds(cfg) -> tuple[int, ...]:
+    """The training seeds of ``cfg``: ``cfg.train_patients`` from the first of
+    :data:`agents.evaluate.TRAIN_SEEDS` (the 16 of the shipped policy by default)."""
+    n = int(cfg.train_patients)
+    if n < 1:
+        raise ValueError(f"--train-patients must be >= 1, got {n}")
+    return tuple(range(TRAIN_SEEDS[0], TRAIN_SEEDS[0] + n))
 
 
 def _atomic_save(model, path: Path, meta: dict) -> None:
@@ -152,7 +163,8 @@ class HeldOutEval(BaseCallback):
     def __init__(self, cfg, env_kwargs: dict, meta: dict) -> None:
         super().__init__()
         self.cfg, self.env_kwargs, self.meta = cfg, env_kwargs, meta
-        self.source = SyntheticPatients([VAL_SEED0 + i for i in range(cfg.eval_patients)])
+        self.source = SyntheticPatients([VAL_SEED0 + i for i in range(cfg.eval_patients)],
+                                        population=cfg.population)
         self.env = None
         self.last = -1
         past = _read_eval_csv(cfg.out / "eval.csv") if cfg.resume else []
@@ -218,7 +230,8 @@ class RecordEpisodes(BaseCallback):
     def __init__(self, cfg, env_kwargs: dict) -> None:
         super().__init__()
         self.cfg, self.env_kwargs = cfg, env_kwargs
-        self.source = SyntheticPatients([VAL_SEED0])
+        self.source = SyntheticPatients([VAL_SEED0],
+                                        population=cfg.population)
         self.last = 0
 
     def _on_training_start(self) -> None:
@@ -317,7 +330,7 @@ def final_table(cfg, env_kwargs: dict, policy_path: Path) -> Path:
     out = cfg.out / "final_eval"
     ev.main(["--policy", str(policy_path), "--patients", str(cfg.eval_patients),
              "--perception", cfg.eval_perception, "--no-phantom", "--refine-patients", "0",
-             "--seed", str(cfg.seed), "--out", str(out)])
+             "--population", cfg.population, "--seed", str(cfg.seed), "--out", str(out)])
     dst = cfg.out / "eval_table.md"
     shutil.copyfile(out / "agents.md", dst)
     return dst
@@ -357,7 +370,8 @@ def _run_meta(cfg) -> tuple[dict, dict]:
               for k, v in dataclasses.asdict(cfg).items()}
     meta = {"command": "python train.py " + " ".join(cfg.argv), "seed": cfg.seed,
             "config": config, "env_kwargs": env_kwargs, "start_protocol": cfg.start_protocol,
-            "train_seeds": list(TRAIN_SEEDS), "perception": cfg.perception,
+            "train_seeds": list(train_seeds(cfg)), "perception": cfg.perception,
+            "population": cfg.population,
             "actions": cfg.actions}
     return env_kwargs, meta
 
@@ -382,8 +396,11 @@ def _new_model(cfg, venv) -> PPO:
 
 def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
     """The PPO (resumed from ``cfg.resume`` or new) on its monitored worker envs."""
-    fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i, cfg.actions)
-           for i, s in enumerate(worker_seeds(cfg.n_envs))]
+    seeds = train_seeds(cfg)
+    fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i, cfg.actions,
+                     cfg.population)
+           for i, s in enumerate(worker_seeds(cfg.n_envs, seeds,
+                                              CACHE_SIZE if len(seeds) <= 16 else None))]
     venv = _vec_env(cfg, fns)
     model = None
     if cfg.resume is not None:

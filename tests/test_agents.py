@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import json
+from types import SimpleNamespace
 
 import gymnasium as gym
 import numpy as np
@@ -26,7 +27,7 @@ from agents.segments import (
     menu_actions,
     menu_for,
 )
-from agents.training import worker_seeds
+from agents.training import train_seeds, worker_seeds
 from envs.core.labels import LUMBAR
 from envs.sweep.maps import CHANNELS
 from envs.sweep.observation import VECTOR_FIELDS, final_figures
@@ -134,6 +135,14 @@ def test_worker_seeds_are_disjoint_and_fit_the_cache():
     assert all(0 < len(p) <= CACHE_SIZE for p in parts)
     with pytest.raises(ValueError, match="n_envs"):
         worker_seeds(100)
+    # many training patients: every seed goes to one worker, none twice
+    cfg = SimpleNamespace(train_patients=300)
+    seeds = train_seeds(cfg)
+    assert seeds[0] == 2000 and len(seeds) == 300
+    parts = worker_seeds(2, seeds, None)
+    assert sorted(parts[0] + parts[1]) == list(seeds)
+    with pytest.raises(ValueError, match="train-patients"):
+        train_seeds(SimpleNamespace(train_patients=0))
 
 
 @pytest.mark.slow
