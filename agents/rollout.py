@@ -56,7 +56,7 @@ def summarise(info: dict) -> dict[str, Any]:
 
 
 def run_episode(env, policy: str | Policy, *, patient: str | None = None, seed: int = 0,
-                start_protocol: str = "zigzag") -> dict[str, Any]:
+                start_protocol: str = "zigzag", trace: list | None = None) -> dict[str, Any]:
     """Run one episode and return its :func:`summarise` row (plus ``policy``, ``seed``).
 
     Args:
@@ -67,6 +67,9 @@ def run_episode(env, policy: str | Policy, *, patient: str | None = None, seed: 
             operator points of ``start_protocol``.
         patient: key of the patient in the env's source (default: drawn from ``seed``).
         seed: reset seed (operator error, tracking noise, sampled completions).
+        trace: if a list, gets the probe's world x-y (m) after the reset and after each
+            step, each with the step's fan tilt (the action's fifth entry; 0 at reset):
+            ``(x, y, tilt)`` tuples.
 
     Raises:
         ValueError: from the env's reset, for a protocol it does not know.
@@ -77,6 +80,8 @@ def run_episode(env, policy: str | Policy, *, patient: str | None = None, seed: 
     scripted = isinstance(policy, str)
     options["protocol"] = policy if scripted else start_protocol
     obs, info = env.reset(seed=seed, options=options)
+    if trace is not None:
+        trace.append((*np.asarray(info["probe_xy_m"], dtype=float), 0.0))
     actions = env.unwrapped.scripted_actions(policy) if scripted else None
     done, t = False, 0
     while not done:
@@ -85,6 +90,9 @@ def run_episode(env, policy: str | Policy, *, patient: str | None = None, seed: 
         else:
             action, _ = policy.predict(obs, deterministic=True)
         obs, _, terminated, truncated, info = env.step(action)
+        if trace is not None:
+            trace.append((*np.asarray(info["probe_xy_m"], dtype=float),
+                          float(np.asarray(action, dtype=float).reshape(-1)[4])))
         done = terminated or truncated
         t += 1
     row = summarise(info)

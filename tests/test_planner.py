@@ -101,3 +101,34 @@ def test_keeps_the_path_to_the_end_point_and_fans_once():
 def test_bad_settings_are_named():
     with pytest.raises(ValueError, match="fan_cost_m"):
         PlannerSettings(fan_cost_m=-1.0)
+
+
+def test_planner_runs_an_episode_and_its_path_is_traced(tiny_env_kwargs, tmp_path):
+    """On a real (tiny) env: the planner's episode ends, keeps to the budget, and the
+    rollout's trace has the reset point and one point per step; the path figure's panel
+    draws it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from agents.path_figure import draw_patient, patient_title
+    from agents.rollout import run_episode
+    from envs.sweep.env import LumbarSweepEnv
+
+    env = LumbarSweepEnv(**{**tiny_env_kwargs("oracle"), "protocol_budget": 1.0})
+    try:
+        trace: list = []
+        row = run_episode(env, GreedyPlanner(env), patient="seed-0", seed=0,
+                          start_protocol="linear", trace=trace)
+        assert len(trace) == row["steps"] + 1
+        assert row["path_m"] <= env.budget_m + 0.012
+        start = np.array(trace[0][:2])
+        assert np.allclose(start, env.start_xy, atol=0.01)
+        fig, ax = plt.subplots()
+        draw_patient(ax, env.patient, {"planner": trace},
+                     patient_title("seed-0", "typical", row["start_offset"]))
+        assert "straight" in ax.get_title() and len(ax.lines) >= 2
+        plt.close(fig)
+    finally:
+        env.close()
