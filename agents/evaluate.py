@@ -392,6 +392,26 @@ def subgroup_table(rows: list[dict], policies, groups: dict[str, list[str]]) -> 
     return [*lines, ""]
 
 
+def per_level_check(rows: list[dict], baselines: list[str], report: dict) -> list[str]:
+    """Markdown: per level, PPO's mean CD against the best baseline's for that level
+    (``report["per_level"]``; a level where PPO is over 10 % worse is flagged)."""
+    lines = ["### PPO per level against the best baseline of each level", "",
+             "| level | PPO | best baseline | its CD | PPO vs it |", "|---|---|---|---|---|"]
+    out = {}
+    for lv in LUMBAR:
+        k = f"cd_{lv}"
+        ppo = _stat(rows, "ppo", k)[0]
+        best = min(baselines, key=lambda p: _stat(rows, p, k)[0])
+        ref = _stat(rows, best, k)[0]
+        rel = ppo / ref - 1.0
+        out[lv] = {"ppo": ppo, "best": best, "best_cd": ref, "relative": rel}
+        flag = " **(> 10 % worse)**" if rel > 0.10 else ""
+        lines.append(f"| {lv} | {ppo:.2f} | {NAMES.get(best, best)} | {ref:.2f} | "
+                     f"{100 * rel:+.1f} %{flag} |")
+    report["per_level"] = out
+    return [*lines, ""]
+
+
 def _ppo_sections(rows: list[dict], policies, best: str | None, report: dict) -> list[str]:
     """Markdown on PPO against the best protocol and against Linear with a fan first;
     the tests go into ``report``."""
@@ -406,6 +426,8 @@ def _ppo_sections(rows: list[dict], policies, best: str | None, report: dict) ->
                f"p = {t['p_value']:.3g} over {t['n']} patients; path "
                f"{report[f'ppo_vs_{best}_path_m']['mean_a']:.3f} vs "
                f"{report[f'ppo_vs_{best}_path_m']['mean_b']:.3f} m.", ""]
+    if "ppo" in policies and len(policies) > 1:
+        md += per_level_check(rows, [p for p in policies if p != "ppo"], report)
     for ref, title in (("linear_fan", "Linear with a fan first (scripted reference)"),
                        ("planner", "the greedy planner (non-learned adaptive reference)")):
         if "ppo" in policies and ref in policies:

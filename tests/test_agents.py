@@ -66,6 +66,21 @@ def _rows(a_cds, b_cds):
             + [{"policy": "b", "patient": f"p{i}", "cd": v} for i, v in enumerate(b_cds)])
 
 
+def test_per_level_check_flags_a_level_over_ten_percent_worse():
+    rows = []
+    for i in range(4):
+        base = {f"cd_{lv}": 10.0 for lv in LUMBAR}
+        rows.append({"policy": "ppo", "patient": f"p{i}", **base, "cd_L5": 12.0, "cd_L1": 9.0})
+        rows.append({"policy": "linear", "patient": f"p{i}", **base, "cd_L1": 20.0})
+        rows.append({"policy": "planner", "patient": f"p{i}", **base, "cd_L1": 8.0})
+    report: dict = {}
+    md = "\n".join(ev.per_level_check(rows, ["linear", "planner"], report))
+    assert report["per_level"]["L1"]["best"] == "planner"
+    assert report["per_level"]["L1"]["relative"] == pytest.approx(9.0 / 8.0 - 1)
+    assert report["per_level"]["L5"]["relative"] == pytest.approx(0.2)
+    assert md.count("(> 10 % worse)") == 2  # L1 (+12.5 %) and L5 (+20 %)
+
+
 def test_paired_test_matches_scipy_and_the_means():
     rng = np.random.default_rng(0)
     b = rng.uniform(10, 20, 12)
