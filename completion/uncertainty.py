@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
+from numba import njit
 
 from envs.core.io import WEIGHTS_DIR, WeightsError, write_json_atomic
 from envs.core.labels import LUMBAR
@@ -100,11 +101,28 @@ def point_features(g: dict[str, np.ndarray], n_points: int) -> np.ndarray:
 
 def quadratic(x: np.ndarray) -> np.ndarray:
     """The features (first column the bias) and the products of every pair of the others
-    (squares included): (..., F) -> (..., F + (F - 1) F / 2)."""
+    (squares included), pairs (i, j) for i <= j in row-major order:
+    (..., F) -> (..., F + (F - 1) F / 2), C-contiguous."""
     x = np.asarray(x, dtype=np.float64)
-    n = x.shape[-1]
-    pairs = [x[..., i] * x[..., j] for i in range(1, n) for j in range(i, n)]
-    return np.concatenate([x, np.stack(pairs, axis=-1)], axis=-1)
+    rows = _quadratic_rows(np.ascontiguousarray(x.reshape(-1, x.shape[-1])))
+    return rows.reshape(*x.shape[:-1], rows.shape[-1])
+
+
+@njit(cache=True, nogil=True)
+def _quadratic_rows(x):
+    """:func:`quadratic` of (N, F) rows, written in place of 55 temporary columns and
+    their stack (the same products)."""
+    n, f = x.shape
+    out = np.empty((n, f + (f - 1) * f // 2))
+    for r in range(n):
+        c = f
+        for i in range(f):
+            out[r, i] = x[r, i]
+        for i in range(1, f):
+            for j in range(i, f):
+                out[r, c] = x[r, i] * x[r, j]
+                c += 1
+    return out
 
 
 def n_weights(n_features: int) -> int:

@@ -70,6 +70,16 @@ def test_quadratic_expansion_is_the_pairwise_products():
     x = np.array([[1.0, 2.0, 3.0]])
     np.testing.assert_array_equal(quadratic(x), [[1.0, 2.0, 3.0, 4.0, 6.0, 9.0]])
     assert n_weights(3) == 6
+    # The compiled expansion is the NumPy one bit for bit, any leading shape.
+    rng = np.random.default_rng(0)
+    for shape in [(300, len(POINT_FEATURES)), (len(LEVEL_FEATURES),), (2, 3, 4), (0, 5)]:
+        x = rng.normal(size=shape) * 10.0 ** rng.uniform(-3, 3, size=shape)
+        n = shape[-1]
+        want = np.concatenate([x, np.stack([x[..., i] * x[..., j] for i in range(1, n)
+                                            for j in range(i, n)], axis=-1)], axis=-1)
+        got = quadratic(x)
+        assert got.shape == want.shape and got.flags.c_contiguous
+        np.testing.assert_array_equal(got, want)
 
 
 def test_save_load_round_trip_and_clear_errors(tmp_path):
