@@ -25,6 +25,7 @@ expected distance of a completed point to the true surface
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 CHANNELS = ("coverage", "surface_depth", "completion_depth", "uncertainty")
 
@@ -84,7 +85,7 @@ class ScanMaps:
         """(H, W) float: the largest value per cell, -inf where none falls."""
         row, col, inside = self.cells(xy)
         out = np.full(self.shape, -np.inf)
-        np.maximum.at(out, (row[inside], col[inside]), np.asarray(values, np.float64)[inside])
+        _maximum_at(out, row, col, inside, np.asarray(values, np.float64).reshape(-1))
         return out
 
     def _encode(self, v: np.ndarray, scale: float) -> np.ndarray:
@@ -123,3 +124,14 @@ class ScanMaps:
     def observation(self) -> np.ndarray:
         """A fresh (4, H, W) uint8 copy of the maps."""
         return self.maps.copy()
+
+
+@njit(cache=True, nogil=True)
+def _maximum_at(out, row, col, inside, values):
+    """``np.maximum.at(out, (row[inside], col[inside]), values[inside])`` as one loop
+    (NaN wins, as in np.maximum), without its per-element dispatch."""
+    for n in range(len(values)):
+        if inside[n]:
+            v, o = values[n], out[row[n], col[n]]
+            if v > o or v != v:
+                out[row[n], col[n]] = v
