@@ -149,6 +149,23 @@ def test_augment_cloud_is_a_rigid_pose_change_plus_jitter():
     np.testing.assert_allclose(d_in, d_out, atol=1e-12)
 
 
+def test_augment_cloud_cuts_the_cranial_end():
+    """With the cut: the kept points are the input's lowest (world y), at least 10 mm
+    below its top, and ``keep`` indexes them (a rigid pose of exactly those)."""
+    rng = np.random.default_rng(1)
+    pts = np.column_stack([rng.normal(0, 0.02, 3000), rng.uniform(-0.1, 0.1, 3000),
+                           rng.normal(0, 0.01, 3000)])
+    for _ in range(5):
+        out, keep = data.augment_cloud(pts, rng, jitter_m=0.0, drop_frac=0.0,
+                                       cranial_cut_p=1.0)
+        assert 1000 <= len(keep) < 3000
+        assert pts[keep, 1].max() <= pts[:, 1].max() - 0.01 + 1e-12
+        assert not np.any(pts[np.setdiff1d(np.arange(3000), keep), 1] < pts[keep, 1].max())
+        d_in = np.linalg.norm(pts[keep][:10, None] - pts[keep][None, :10], axis=-1)
+        d_out = np.linalg.norm(out[:10, None] - out[None, :10], axis=-1)
+        np.testing.assert_allclose(d_in, d_out, atol=1e-12)
+
+
 @pytest.mark.slow
 def test_full_chain_on_a_block_phantom(level_blocks_phantom):
     """Simulated sweep -> true masks -> compounding -> points: labelled, on the bone."""

@@ -385,14 +385,26 @@ def raycast_sample(spine, rng: np.random.Generator, n_points: int = 4096,
 
 def augment_cloud(points: np.ndarray, rng: np.random.Generator, yaw_rad: float = 0.15,
                   tilt_rad: float = 0.08, shift_m: float = 0.03, jitter_m: float = 3e-4,
-                  drop_frac: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+                  drop_frac: float = 0.1, cranial_cut_p: float = 0.0,
+                  cranial_cut_m: tuple[float, float] = (0.01, 0.05)
+                  ) -> tuple[np.ndarray, np.ndarray]:
     """A random patient pose of a cloud: rotation about its centroid (yaw about z up
     to ``yaw_rad``, roll/pitch up to ``tilt_rad``), translation up to ``shift_m``,
-    point jitter, and a random fraction of points dropped.
+    point jitter, and a random fraction of points dropped. With probability
+    ``cranial_cut_p`` the cloud's cranial end is cut off first (world y more than a
+    uniform ``cranial_cut_m`` below its top): a scan that began at L2 or lower, as
+    after a start palpated an interspace caudal, so that the top of a cloud is not
+    always L1.
 
     Returns:
         (M, 3) points and the (M,) indices of the kept input points.
     """
+    base = np.arange(len(points))
+    if cranial_cut_p > 0 and rng.random() < cranial_cut_p:
+        top = points[:, 1].max() - rng.uniform(*cranial_cut_m)
+        kept = np.nonzero(points[:, 1] <= top)[0]
+        if len(kept) >= max(64, len(points) // 3):
+            points, base = points[kept], kept
     c = points.mean(axis=0)
     R = Rotation.from_euler("zyx", [rng.uniform(-yaw_rad, yaw_rad),
                                     rng.uniform(-tilt_rad, tilt_rad),
@@ -400,7 +412,7 @@ def augment_cloud(points: np.ndarray, rng: np.random.Generator, yaw_rad: float =
     out = (points - c) @ R.T + c + rng.uniform(-shift_m, shift_m, 3)
     out = out + rng.normal(0.0, jitter_m, out.shape)
     keep = np.nonzero(rng.random(len(out)) >= rng.uniform(0, drop_frac))[0]
-    return out[keep], keep
+    return out[keep], base[keep]
 
 
 # --------------------------------------------------------------------------- toy frames

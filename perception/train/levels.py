@@ -72,6 +72,7 @@ class Args:
     source: str = "chain"
     eval_source: str = ""  # default: the training sources ("chain" for "mixed")
     env_random_scans: int = 3  # random scans per patient of the "env" source
+    cranial_cut: float = 0.0  # fraction of training clouds whose cranial end is cut off
     init: str = ""  # weights to start from (fine-tuning), e.g. weights/level_pointnet.pt
     seed: int = 0
     threads: int = 0
@@ -100,6 +101,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     if not a.eval_source:
         a.eval_source = "chain" if a.source == "mixed" else a.source
     split_sources(a.eval_source, "--eval-source")
+    if not 0.0 <= a.cranial_cut <= 1.0:
+        raise ValueError(f"--cranial-cut must be in [0, 1], got {a.cranial_cut}")
     if min(a.steps, a.batch, a.n_points, a.train_patients, a.val_patients,
            a.sweeps_per_pattern) < 1 or a.env_random_scans < 0:
         raise ValueError("--steps, --batch, --n-points, --train-patients, --val-patients and "
@@ -166,12 +169,13 @@ def load_set(seeds: range, sources: tuple[str, ...], a: Args, desc: str):
     return out
 
 
-def batch_tensors(clouds, idx, n: int, rng: np.random.Generator, augment: bool):
+def batch_tensors(clouds, idx, n: int, rng: np.random.Generator, augment: bool,
+                  cranial_cut: float = 0.0):
     xs, ys = [], []
     for i in idx:
         pts, cls = clouds[i]
         if augment:
-            pts, keep = data.augment_cloud(pts, rng)
+            pts, keep = data.augment_cloud(pts, rng, cranial_cut_p=cranial_cut)
             cls = cls[keep]
         pick = rng.choice(len(pts), n, replace=len(pts) < n)
         xs.append(normalize_points(pts[pick]))
@@ -237,12 +241,13 @@ def main(argv: list[str] | None = None) -> dict:
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
-                    "source", "seed", "init", "env_random_scans")}
+                    "source", "seed", "init", "env_random_scans", "cranial_cut")}
     key["simulator"] = str(SIMULATOR_VERSION)
     state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
 
     def batch_loss() -> torch.Tensor:
-        x, y = batch_tensors(train, rng.integers(0, len(train), a.batch), a.n_points, rng, True)
+        x, y = batch_tensors(train, rng.integers(0, len(train), a.batch), a.n_points, rng, True,
+                             a.cranial_cut)
         return F.cross_entropy(model(x).reshape(-1, N_CLASSES), y.reshape(-1))
 
     step, losses, train_time = run_steps(
