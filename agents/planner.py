@@ -166,11 +166,15 @@ class GreedyPlanner:
             self._visits = np.zeros(h)
         sc = self.scores(observation)
         k = int(np.argmax(sc))
-        if not np.isfinite(sc[k]) and self._caudal_target(observation) is not None:
-            k = self._toward_end()  # no slack left: straight on to the end point
-        if k is None or not np.isfinite(sc[k]) and k != self._toward_end() \
-                or np.isfinite(sc[k]) and sc[k] < self.settings.stop_gain:
-            return self.table[-1].copy(), None  # stop
+        if np.isfinite(sc[k]):
+            if sc[k] < self.settings.stop_gain:
+                return self.table[-1].copy(), None  # nothing worth its path: stop
+        else:
+            fallback = (self._toward_end() if self._caudal_target(observation) is not None
+                        else None)
+            if fallback is None:
+                return self.table[-1].copy(), None  # nothing it can pay for: stop
+            k = fallback  # no slack left: straight on toward the end point
         region = np.asarray(self.env.patient.region_m, dtype=np.float64)
         y = float(region[0, 1] + 0.5 * (observation["vector"][_IDX["probe_y"]] + 1.0) * (
             region[1, 1] - region[0, 1]))
