@@ -360,7 +360,7 @@ def patient_groups(rows: list[dict], population: str) -> dict[str, list[str]]:
     for r in rows:
         offsets.setdefault(r["patient"], set()).add(int(r.get("start_offset", 0)))
     for key, offs in offsets.items():
-        seed = int(key.rsplit("-", 1)[1])
+        seed = SyntheticPatients.seed_of(key)
         tags = []
         if scoliosis_draw(pop, seed) is not None:
             tags.append("scoliotic")

@@ -34,7 +34,7 @@ COLOURS = {"linear_fan": "tab:blue", "planner": "tab:green", "ppo": "tab:red",
 
 def patient_title(key: str, population: str, offset: int) -> str:
     """One line on a patient: curve, drawn depth, palpation offset."""
-    pop, seed = POPULATIONS[population], int(key.rsplit("-", 1)[1])
+    pop, seed = POPULATIONS[population], SyntheticPatients.seed_of(key)
     curve = scoliosis_draw(pop, seed)
     depth = habitus_skin_to_lamina_m(pop, seed)
     bits = [key]

@@ -25,15 +25,28 @@ all imaged, a segment must leave the path to reach it (less ``slack_m``).
 
 from __future__ import annotations
 
+import argparse
 from dataclasses import dataclass
+from itertools import product
 
 import numpy as np
+import torch
 
+from agents.rollout import finite_stats, run_episode
 from envs.core.labels import LUMBAR
+from envs.sweep.env import LumbarSweepEnv
 from envs.sweep.menu import MENU, menu_actions
-from envs.sweep.observation import VECTOR_FIELDS
+from envs.sweep.observation import VECTOR_FIELDS, world_xy
+from envs.world.patients import SyntheticPatients
+from envs.world.population import POPULATIONS
 
 _IDX = {name: i for i, name in enumerate(VECTOR_FIELDS)}
+
+
+def _point(vec: np.ndarray, name: str, region: np.ndarray) -> np.ndarray:
+    """World x-y (m) of the observation vector's ``name`` point (``"probe"``,
+    ``"start"``, ``"end"``)."""
+    return world_xy(vec[[_IDX[f"{name}_x"], _IDX[f"{name}_y"]]], region)
 
 
 @dataclass(frozen=True)
@@ -85,7 +98,7 @@ class GreedyPlanner:
         maps, vec = observation["maps"], observation["vector"]
         region = np.asarray(env.patient.region_m, dtype=np.float64)
         _, h, w = maps.shape
-        px = region[0, 0] + 0.5 * (vec[_IDX["probe_x"]] + 1.0) * (region[1, 0] - region[0, 0])
+        px = _point(vec, "probe", region)[0]
         xs = region[0, 0] + (np.arange(w) + 0.5) * (region[1, 0] - region[0, 0]) / w
         band = np.abs(xs - px) <= s.band_m
         unc = maps[3][:, band].astype(np.float64) / 255.0
@@ -94,10 +107,8 @@ class GreedyPlanner:
         if self._visits is not None and len(self._visits) == h:
             gain *= 0.5 ** self._visits  # what imaging a row again still adds
 
-        def y_of(name):
-            return region[0, 1] + 0.5 * (vec[_IDX[name]] + 1.0) * (region[1, 1] - region[0, 1])
-
-        top, bottom = max(y_of("start_y"), y_of("end_y")), min(y_of("start_y"), y_of("end_y"))
+        y_start, y_end = _point(vec, "start", region)[1], _point(vec, "end", region)[1]
+        top, bottom = max(y_start, y_end), min(y_start, y_end)
         if vec[_IDX[f"points_{LUMBAR[0]}"]] <= 0:
             top += s.explore_m
         if vec[_IDX[f"points_{LUMBAR[-1]}"]] <= 0:
@@ -112,7 +123,7 @@ class GreedyPlanner:
         maps, vec = observation["maps"], observation["vector"]
         region = np.asarray(self.env.patient.region_m, dtype=np.float64)
         h = maps.shape[1]
-        y_end = region[0, 1] + 0.5 * (vec[_IDX["end_y"]] + 1.0) * (region[1, 1] - region[0, 1])
+        y_end = _point(vec, "end", region)[1]
         rows = self._rows(y_end, region[1, 1], region, h)
         todo = rows[~(maps[0][rows] > 0).any(axis=1)]
         if not len(todo):
@@ -126,7 +137,7 @@ class GreedyPlanner:
         region = np.asarray(env.patient.region_m, dtype=np.float64)
         h = observation["maps"].shape[1]
         gain = self.row_gain(observation)
-        y = region[0, 1] + 0.5 * (vec[_IDX["probe_y"]] + 1.0) * (region[1, 1] - region[0, 1])
+        y = _point(vec, "probe", region)[1]
         left = float(env.budget_m - env.path_m)
         target = self._caudal_target(observation)
         out = np.full(len(MENU), -np.inf)
@@ -176,8 +187,7 @@ class GreedyPlanner:
                 return self.table[-1].copy(), None  # nothing it can pay for: stop
             k = fallback  # no slack left: straight on toward the end point
         region = np.asarray(self.env.patient.region_m, dtype=np.float64)
-        y = float(region[0, 1] + 0.5 * (observation["vector"][_IDX["probe_y"]] + 1.0) * (
-            region[1, 1] - region[0, 1]))
+        y = float(_point(observation["vector"], "probe", region)[1])
         dy, tilt_deg = MENU[k][1], MENU[k][3]
         self._visits[self._rows(y, y + dy, region, h)] += 1
         if tilt_deg != 0:
@@ -196,10 +206,6 @@ def tune(env, patients: list[str], grid: dict | None = None, seed: int = 0,
     """The :class:`PlannerSettings` of lowest mean CD over ``patients`` (keys of
     ``env``'s source; training patients, never the evaluation's) among the
     combinations of ``grid`` (:data:`TUNE_GRID`), and one row per combination."""
-    from itertools import product
-
-    from agents.rollout import finite_stats, run_episode
-
     grid = TUNE_GRID if grid is None else grid
     names = sorted(grid)
     rows = []
@@ -217,14 +223,6 @@ def tune(env, patients: list[str], grid: dict | None = None, seed: int = 0,
 
 def main(argv: list[str] | None = None) -> dict:
     """``python -m agents.planner``: tune the settings on training patients."""
-    import argparse
-
-    import torch
-
-    from envs.sweep.env import LumbarSweepEnv
-    from envs.world.patients import SyntheticPatients
-    from envs.world.population import POPULATIONS
-
     p = argparse.ArgumentParser(description="Tune the greedy planner on training patients.")
     p.add_argument("--population", choices=sorted(POPULATIONS), default="varied")
     p.add_argument("--patients", type=int, default=6)

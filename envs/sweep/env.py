@@ -8,7 +8,6 @@ patient's right, y cranial, z up (posterior); the L3 body centre at x = y = 0.
 from __future__ import annotations
 
 import copy
-import zlib
 from typing import Any
 
 import gymnasium as gym
@@ -428,11 +427,7 @@ class LumbarSweepEnv(gym.Env):
         region = self.patient.region_m
         pop = get_population(self.patient.spine.params.get("population", "typical"))
         error = self.config.operator_error_m
-        # the palpation is the patient's as much as the episode's: drawn from both, so
-        # that patients scanned with one reset seed are not all palpated the same way
-        self.start_offset = 0 if pop.interspace_p[1] >= 1.0 else interspace_offset(
-            pop, np.random.default_rng([zlib.crc32(self.patient.key.encode()),
-                                        int(self.np_random.integers(2 ** 32))]))
+        self.start_offset = interspace_offset(pop, self.np_random, self.patient.key)
         start, end = operator_points(self.patient.spine, protocol, rng=self.np_random,
                                      error_m=pop.operator_error_m if error is None else error,
                                      interspace_offset=self.start_offset)

@@ -53,6 +53,12 @@ def normalized_xy(xy: np.ndarray, region_m: np.ndarray) -> np.ndarray:
     return 2.0 * (np.asarray(xy) - lo) / (hi - lo) - 1.0
 
 
+def world_xy(normalized: np.ndarray, region_m: np.ndarray) -> np.ndarray:
+    """The inverse of :func:`normalized_xy`: [-1, 1] over the region -> world x-y (m)."""
+    lo, hi = np.asarray(region_m, dtype=np.float64)
+    return lo + 0.5 * (np.asarray(normalized) + 1.0) * (hi - lo)
+
+
 def vector(env) -> np.ndarray:
     """(22,) float32 observation vector of ``env`` (a reset LumbarSweepEnv)."""
     cfg, est = env.config, env.estimate

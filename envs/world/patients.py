@@ -223,9 +223,14 @@ class SyntheticPatients(PatientSource):
     def _cache_id(self) -> tuple:
         return (self.tissue, self.spacing_m, self.mesh_spacing_m, self.population)
 
+    @staticmethod
+    def seed_of(key: str) -> int:
+        """The anatomy seed of a key of :meth:`keys` (``"seed-3"``, ``"varied-3"``)."""
+        return int(key.rsplit("-", 1)[1])
+
     def _build(self, key: str) -> Patient:
-        seed = int(key.rsplit("-", 1)[1])
-        spine = sample_spine(seed, spacing_m=self.mesh_spacing_m, population=self.population)
+        spine = sample_spine(self.seed_of(key), spacing_m=self.mesh_spacing_m,
+                             population=self.population)
         phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m)
         return build_patient(phantom, key)
 

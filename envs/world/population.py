@@ -29,12 +29,13 @@ in every population.
 
 from __future__ import annotations
 
+import zlib
 from dataclasses import dataclass
 
 import numpy as np
 
-#: Lumbar level names, cranial to caudal (as envs.core.labels.LUMBAR).
-_LEVELS = ("L1", "L2", "L3", "L4", "L5")
+from envs.core.labels import LUMBAR
+
 #: Stream tag of the population draws: np.random.default_rng([seed, STREAM, part]).
 STREAM = 24
 
@@ -149,7 +150,7 @@ def scoliosis_segments(curve: dict, rotation_per_cobb: float, spacing_mm: float 
     convexity."""
     cobb = float(curve["cobb_deg"])
     sign = 1.0 if curve["convex"] == "left" else -1.0
-    a = _LEVELS.index(curve["apex"])
+    a = LUMBAR.index(curve["apex"])
     idx = np.arange(5, dtype=np.float64)  # 0 = L1 .. 4 = L5
     # absolute tilt (deg): -C/2 at L1, 0 at the apex, +C/2 at L5, linear in between
     tilt = np.where(idx <= a, -0.5 * cobb * (a - idx) / max(a, 1),
@@ -165,7 +166,7 @@ def scoliosis_segments(curve: dict, rotation_per_cobb: float, spacing_mm: float 
     peak = float(np.max(np.abs(dev)))
     rot = rotation_per_cobb * cobb * (np.abs(dev) / peak if peak > 0 else np.zeros(5))
     out = {}
-    for k, name in enumerate(_LEVELS):
+    for k, name in enumerate(LUMBAR):
         below_tilt = 0.0 if k == 4 else tilt[k + 1]
         below_rot = 0.0 if k == 4 else rot[k + 1]
         out[name] = (sign * float(tilt[k] - below_tilt), sign * float(rot[k] - below_rot))
@@ -181,9 +182,16 @@ def habitus_skin_to_lamina_m(pop: Population, seed) -> float | None:
     return float(np.clip(med * np.exp(sig * pop.rng(seed, 1).standard_normal()), lo, hi))
 
 
-def interspace_offset(pop: Population, rng: np.random.Generator) -> int:
+def interspace_offset(pop: Population, rng: np.random.Generator, key: str | None = None
+                      ) -> int:
     """Interspaces (-1 caudal, 0, +1 cranial) by which the operator's palpated start
-    point is off; draws nothing from ``rng`` when ``pop`` always palpates right."""
+    point is off; draws nothing from ``rng`` when ``pop`` always palpates right.
+
+    With a patient ``key`` the draw is the patient's as much as the episode's: one
+    integer from ``rng`` and the key seed it, so that patients scanned with one reset
+    seed are not all palpated the same way."""
     if pop.interspace_p[1] >= 1.0:
         return 0
+    if key is not None:
+        rng = np.random.default_rng([zlib.crc32(key.encode()), int(rng.integers(2 ** 32))])
     return int(rng.choice([-1, 0, 1], p=np.asarray(pop.interspace_p)))

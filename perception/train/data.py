@@ -339,11 +339,12 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
     for s in scans:
         if s not in ENV_SCANS:
             raise ValueError(f"scan must be one of {ENV_SCANS}, got {s!r}")
+    source = SyntheticPatients([seed], population=population)
     if env is None:
-        env = LumbarSweepEnv(patients=SyntheticPatients([seed], population=population),
-                             perception="oracle", protocol="linear", protocol_budget=1.0,
-                             n_surface_points=n_points, uncertainty_samples=0)
-    key = f"{'seed' if population == 'typical' else population}-{seed}"
+        env = LumbarSweepEnv(patients=source, perception="oracle", protocol="linear",
+                             protocol_budget=1.0, n_surface_points=n_points,
+                             uncertainty_samples=0)
+    key = source.keys()[0]
     out = []
     for scan in scans:
         protocol = scan if scan in ("linear", "u_shape", "zigzag") else "linear"
