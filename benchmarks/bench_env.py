@@ -208,11 +208,21 @@ def rss_per_env(spacing_m: float, n: int = 4, seed0: int = 100) -> float:
 
 
 def vector_robustness(perception: str, source, steps: int, n: int, workers: int) -> dict:
+    """``steps`` random vector steps of ``n`` envs: exceptions, non-finite observations
+    or rewards, the largest contact force, and the workers' resident memory.
+
+    The memory of a worker swings by 100-200 MB within a few steps (each step's
+    temporary volumes), so one reading against another measures the swing, not a
+    trend. The workers' RSS is read every 5 steps after a warm-up of
+    ``min(50, steps // 4)`` steps; the growth is the median of the last fifth of those
+    readings less the median of the first fifth.
+    """
     venv = _make_vector(perception, source, n, workers)
     pids = [p.pid for p in getattr(venv, "_procs", [])] or [os.getpid()]
     rng = np.random.default_rng(1)
     venv.reset(seed=1)
-    errors, nonfinite, force_max, rss0, episodes = [], 0, 0.0, None, 0
+    warm = min(50, steps // 4)
+    errors, nonfinite, force_max, episodes, trace = [], 0, 0.0, 0, []
     for t in range(steps):
         try:
             obs, r, term, trunc, info = venv.step(_random_actions(rng, n))
@@ -228,15 +238,18 @@ def vector_robustness(perception: str, source, steps: int, n: int, workers: int)
         force_max = max(force_max, float(np.max(live)),
                         float(np.max(finals[ended])) if finals is not None and ended.any()
                         else 0.0)
-        if rss0 is None and t >= min(50, steps // 4):
-            rss0 = _tree_rss_mb(pids)
-    rss1 = _tree_rss_mb(pids)
+        if t >= warm and (t - warm) % 5 == 0:
+            trace.append(_tree_rss_mb(pids))
     venv.close()
+    k = max(1, len(trace) // 5)
+    growth = float(np.median(trace[-k:]) - np.median(trace[:k])) if trace else float("nan")
     return {"vector_steps": steps, "n_envs": n, "workers": min(workers, n),
             "env_steps": steps * n, "episodes_ended": episodes, "exceptions": len(errors),
             "first_errors": errors[:3], "nonfinite": nonfinite, "force_max_n": force_max,
-            "force_limit_n": 15.0,
-            "rss_growth_mb": rss1 - (rss0 if rss0 is not None else rss1)}
+            "force_limit_n": 15.0, "rss_growth_mb": growth,
+            "rss_min_max_mb": [float(np.min(trace)), float(np.max(trace))] if trace else None,
+            "rss_trace_mb": [round(v, 1) for v in trace], "rss_every_steps": 5,
+            "rss_warmup_steps": warm}
 
 
 def pusher_steps_per_s(n: int = 2000) -> float:

@@ -43,6 +43,7 @@ from gymnasium.vector.utils import (
     iterate,
 )
 
+from envs.core.memory import release_free_heap
 from envs.sweep.batching import StageBatcher
 from envs.sweep.env import LumbarSweepEnv
 from envs.sweep.menu import LumbarSweepMenuEnv
@@ -174,6 +175,10 @@ class BatchedVectorEnv(_PerEnvVectorEnv):
         results = self._run([lambda i=i, a=a: self._step_one(i, a)
                              for i, a in enumerate(actions)])
         self._autoreset = np.array([r[2] or r[3] for r in results], dtype=np.bool_)
+        if self._autoreset.any():
+            # the threads' heap arenas keep freed pages: without this a worker's memory
+            # creeps up by ~100 MB per 1,000 steps (envs.core.memory)
+            release_free_heap()
         return results
 
     def _step_one(self, i: int, action):
