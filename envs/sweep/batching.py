@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -62,8 +63,9 @@ class StageBatcher:
         self._turn: int | None = None  # the env thread that may run
         self._local = threading.local()
         self._direct = False  # True while a single job runs in the caller's thread
-        #: Batched calls run so far, by kind, and the calls they merged.
-        self.batches: dict[str, list[int]] = {}
+        #: Batched calls run so far, by kind: how many merged each number of calls
+        #: (a count per batch size, so that it stays small over a long training).
+        self.batches: dict[str, Counter[int]] = {}
         #: Wall time (s) spent in batched calls so far.
         self.serve_s = 0.0
 
@@ -182,7 +184,7 @@ class StageBatcher:
             else:
                 for c, out in zip(group, outs, strict=True):
                     c.result = out
-            self.batches.setdefault(kind[0], []).append(len(group))
+            self.batches.setdefault(kind[0], Counter())[len(group)] += 1
         with self._cond:
             for c in calls:
                 c.done = True
