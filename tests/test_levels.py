@@ -201,6 +201,18 @@ def test_env_samples_are_the_envs_clouds_step_by_step(make_tiny_env):
         data.env_samples(0, np.random.default_rng(1), ("spiral",), env=env)
 
 
+def test_linear_caudal_scan_goes_on_past_the_end_point(make_tiny_env):
+    """The ``linear_caudal`` scan is Linear and then its extra caudal segments."""
+    env = make_tiny_env(protocol="linear", protocol_budget=data.CAUDAL_BUDGET, max_steps=16,
+                        uncertainty_samples=0)
+    lin = data.env_samples(0, np.random.default_rng(1), ("linear",), n_points=512, env=env)
+    ext = data.env_samples(0, np.random.default_rng(1), ("linear_caudal",), n_points=512,
+                           env=env)
+    assert len(ext) == len(lin) + data.CAUDAL_EXTRA_SEGMENTS
+    assert env.xy[1] < env.end_xy[1] - 0.03  # the probe ended past Linear's end point
+    assert ext[-1][0][:, 1].min() < lin[-1][0][:, 1].min() - 0.01
+
+
 def test_training_sources_combine_and_bad_names_are_named():
     assert split_sources("mixed") == ("chain", "raycast")
     assert split_sources("chain+env") == ("chain", "env")

@@ -293,8 +293,16 @@ def chain_sample(phantom, pattern: str, rng: np.random.Generator, n_points: int 
 
 
 #: Scans of :func:`env_samples`: the paper's three protocols, Linear with a cranial fan
-#: first, and random walks of segments along the spine with fans in place.
-ENV_SCANS = ("linear", "u_shape", "zigzag", "linear_fan", "random")
+#: first, random walks of segments along the spine with fans in place, and Linear carried
+#: on past its end point by :data:`CAUDAL_EXTRA_SEGMENTS` 40 mm segments, over the
+#: sacrum (the protocols end at L5-S1, so their clouds hold almost no sacrum: a median
+#: of 0 sacrum points per cloud of the ``env`` source).
+ENV_SCANS = ("linear", "u_shape", "zigzag", "linear_fan", "random", "linear_caudal")
+#: 40 mm caudal segments of the ``linear_caudal`` scan after Linear's end point.
+CAUDAL_EXTRA_SEGMENTS = 2
+#: Path budget of a ``linear_caudal`` scan, in Linear's planned paths (room for the
+#: extra segments; the scan stops itself).
+CAUDAL_BUDGET = 2.0
 
 
 def _random_scan_actions(rng: np.random.Generator, n: int) -> np.ndarray:
@@ -340,9 +348,10 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
         if s not in ENV_SCANS:
             raise ValueError(f"scan must be one of {ENV_SCANS}, got {s!r}")
     source = SyntheticPatients([seed], population=population)
+    budget = CAUDAL_BUDGET if "linear_caudal" in scans else 1.0
     if env is None:
         env = LumbarSweepEnv(patients=source, perception="oracle", protocol="linear",
-                             protocol_budget=1.0, n_surface_points=n_points,
+                             protocol_budget=budget, n_surface_points=n_points,
                              uncertainty_samples=0)
     key = source.keys()[0]
     out = []
@@ -352,6 +361,10 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
                                                              "protocol": protocol})
         if scan == "random":
             actions = _random_scan_actions(rng, env.max_steps)
+        elif scan == "linear_caudal":
+            on = np.tile([0.0, -1.0, -1.0, -1.0, 0.0], (CAUDAL_EXTRA_SEGMENTS, 1))
+            actions = np.vstack([env.scripted_actions("linear", stop=False), on,
+                                 [0.0, 0.0, 0.0, 1.0, 0.0]]).astype(np.float32)
         else:
             actions = env.scripted_actions(protocol).copy()
             if scan == "linear_fan":

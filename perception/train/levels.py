@@ -9,7 +9,9 @@ env's pipeline produces); ``chain_unet`` uses the shipped U-Net's masks instead;
 env itself (force-controlled robot, fans in place, the partial cloud after every step;
 :func:`perception.train.data.env_samples`); ``env_varied`` the same on the ``varied``
 population (curves, deep backs, starts palpated an interspace off: scans that do not
-begin at L1); ``toy_raycast`` ray-casts toy spines (smoke runs only). Sources combine
+begin at L1); ``env_sacrum`` varied patients scanned by Linear carried on over the
+sacrum (the protocols stop at L5-S1, so the other sources hardly ever show the sacrum);
+``toy_raycast`` ray-casts toy spines (smoke runs only). Sources combine
 with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``).
 Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
 held-out seeds start at 100000; the manifest gets held-out per-point accuracy and the
@@ -55,7 +57,10 @@ from perception.train.common import (
 
 HELD_OUT_SEED0 = 100_000
 MODULE = "perception.train.levels"
-SOURCES = ("chain", "chain_unet", "raycast", "env", "env_varied", "toy_raycast")
+SOURCES = ("chain", "chain_unet", "raycast", "env", "env_varied", "env_sacrum", "toy_raycast")
+#: Scans per patient of the ``env_sacrum`` source (varied patients, each reset its own
+#: start): Linear carried on over the sacrum, so that the sacrum is seen in the clouds.
+SACRUM_SCANS = ("linear_caudal", "linear_caudal")
 #: Named combinations of :data:`SOURCES`.
 ALIASES = {"mixed": "chain+raycast"}
 
@@ -115,15 +120,17 @@ def parse_args(argv: list[str] | None = None) -> Args:
 def env_scans(a: Args) -> tuple[str, ...]:
     """The scans of the ``env`` source per patient: every scripted one of
     :data:`perception.train.data.ENV_SCANS` and ``a.env_random_scans`` random ones."""
-    return tuple(s for s in data.ENV_SCANS if s != "random") + ("random",) * a.env_random_scans
+    scripted = tuple(s for s in data.ENV_SCANS if s not in ("random", "linear_caudal"))
+    return scripted + ("random",) * a.env_random_scans
 
 
 def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
     rng = np.random.default_rng([seed, 3])
     clouds, classes = [], []
-    if source in ("env", "env_varied"):
-        samples = data.env_samples(seed, rng, env_scans(a), a.n_points,
-                                   population="varied" if source == "env_varied" else "typical")
+    if source in ("env", "env_varied", "env_sacrum"):
+        scans = SACRUM_SCANS if source == "env_sacrum" else env_scans(a)
+        samples = data.env_samples(seed, rng, scans, a.n_points,
+                                   population="typical" if source == "env" else "varied")
         clouds, classes = [p for p, _ in samples], [c for _, c in samples]
     elif source in ("raycast", "toy_raycast"):
         if source == "raycast":
@@ -151,7 +158,8 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
 
 def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
     """The labelled clouds of one patient seed (cached outside the repo)."""
-    per = (f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
+    per = (f"{len(SACRUM_SCANS)}c" if source == "env_sacrum"
+           else f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
            if source.startswith("env") else a.sweeps_per_pattern)
     sim = "" if "raycast" in source else f"_sim{SIMULATOR_VERSION}"
     f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}{sim}.npz",
