@@ -296,7 +296,7 @@ def chain_sample(phantom, pattern: str, rng: np.random.Generator, n_points: int 
 #: first, random walks of segments along the spine with fans in place, and Linear carried
 #: on past its end point by :data:`CAUDAL_EXTRA_SEGMENTS` 40 mm segments, over the
 #: sacrum (the protocols end at L5-S1, so their clouds hold almost no sacrum: a median
-#: of 0 sacrum points per cloud of the ``env`` source).
+#: of 0 sacrum points per cloud in the ``env`` clouds of the three patients checked).
 ENV_SCANS = ("linear", "u_shape", "zigzag", "linear_fan", "random", "linear_caudal")
 #: 40 mm caudal segments of the ``linear_caudal`` scan after Linear's end point.
 CAUDAL_EXTRA_SEGMENTS = 2
@@ -336,7 +336,8 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
         n_points: surface points per cloud (the env's ``n_surface_points``).
         env: a ``LumbarSweepEnv`` to reuse (its patients must include ``seed`` of
             ``population``); made with the training settings (each scan's path budget:
-            its protocol's path) if None.
+            its protocol's path, or :data:`CAUDAL_BUDGET` of Linear's for all scans when
+            ``linear_caudal`` is among them) if None.
         population: the patient population (:mod:`envs.world.population`); ``"varied"``
             brings curved spines, deep backs and starts palpated an interspace off, so
             that a scan does not always begin at L1.
