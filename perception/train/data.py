@@ -28,6 +28,7 @@ from envs.core import labels as lab
 from envs.core.geometry import farthest_points
 from envs.pipeline import PipelineConfig, ScanPipeline
 from envs.sweep.env import LumbarSweepEnv
+from envs.sweep.menu import MENU, menu_actions
 from envs.world.anatomy import sample_spine
 from envs.world.level_truth import LevelOracle
 from envs.world.patients import SyntheticPatients
@@ -298,7 +299,9 @@ def chain_sample(phantom, pattern: str, rng: np.random.Generator, n_points: int 
 #: sacrum (the protocols end at L5-S1, so their clouds hold almost no sacrum: a median
 #: of 0 sacrum points per cloud in the ``env`` clouds of the three patients checked).
 ENV_SCANS = ("linear", "u_shape", "zigzag", "linear_fan", "random", "linear_caudal")
-#: 40 mm caudal segments of the ``linear_caudal`` scan after Linear's end point.
+#: Segments of the ``linear_caudal`` scan after Linear's end point: the segment menu's
+#: 40 mm caudal move (:data:`envs.sweep.menu.MENU`), this many times.
+CAUDAL_SEGMENT = (0.0, -0.04, "transverse", 0.0)
 CAUDAL_EXTRA_SEGMENTS = 2
 #: Path budget of a ``linear_caudal`` scan, in Linear's planned paths (room for the
 #: extra segments; the scan stops itself).
@@ -363,9 +366,10 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
         if scan == "random":
             actions = _random_scan_actions(rng, env.max_steps)
         elif scan == "linear_caudal":
-            on = np.tile([0.0, -1.0, -1.0, -1.0, 0.0], (CAUDAL_EXTRA_SEGMENTS, 1))
-            actions = np.vstack([env.scripted_actions("linear", stop=False), on,
-                                 [0.0, 0.0, 0.0, 1.0, 0.0]]).astype(np.float32)
+            linear = env.scripted_actions("linear")  # its stop last
+            caudal = menu_actions(env.config.max_step_m)[MENU.index(CAUDAL_SEGMENT)]
+            actions = np.insert(linear, len(linear) - 1,
+                                np.tile(caudal, (CAUDAL_EXTRA_SEGMENTS, 1)), axis=0)
         else:
             actions = env.scripted_actions(protocol).copy()
             if scan == "linear_fan":
