@@ -2,6 +2,12 @@
 
 ``LevelClassifier.pretrained().predict(points) -> labels``: (N, 3) world metres to (N,)
 int labels, 1..5 for L1..L5 and 0 for anything else (T12, sacrum, noise).
+
+The network itself has a class of its own for the sacrum (:data:`SACRUM`): the bone a
+sonographer counts the lumbar levels up from, and the one a cloud that does not begin
+at L1 (a start palpated an interspace caudal) can be anchored on.
+:meth:`LevelClassifier.predict_classes` gives it; :meth:`LevelClassifier.predict` folds
+it into 0, the levels' contract.
 """
 
 from __future__ import annotations
@@ -22,8 +28,10 @@ WEIGHTS_NAME = "level_pointnet"
 WEIGHTS_FILE = WEIGHTS_DIR / f"{WEIGHTS_NAME}.pt"
 REBUILD_COMMAND = "python -m perception.train.levels"
 OTHER = 0
-N_CLASSES = 1 + len(LUMBAR)  #: 0 other, 1..5 L1..L5
-CLASS_NAMES = ("other", *LUMBAR)
+#: The network's sacrum class (after L1..L5 = 1..5).
+SACRUM = 1 + len(LUMBAR)
+CLASS_NAMES = ("other", *LUMBAR, "sacrum")
+N_CLASSES = len(CLASS_NAMES)  #: 0 other, 1..5 L1..L5, 6 sacrum
 #: Metres per network unit: a lumbar sweep spans about +-1 unit around its centroid.
 POINT_SCALE_M = 0.1
 
@@ -76,20 +84,32 @@ class LevelClassifier:
         state = {k: v.detach().cpu() for k, v in self.model.state_dict().items()}
         save_weights({"config": self.model.config, "state_dict": state, **extra}, path)
 
+    @property
+    def n_classes(self) -> int:
+        """The network's classes: :data:`N_CLASSES`, or 6 (no sacrum class) for weights
+        trained before it."""
+        return int(self.model.config["n_classes"])
+
     @torch.inference_mode()
     def predict_proba(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world metres -> (N, 6) float32 class probabilities (other, L1..L5)."""
+        """(N, 3) world metres -> (N, C) float32 class probabilities in the order of
+        :data:`CLASS_NAMES` (C = :attr:`n_classes`)."""
         pts = _as_points(points)
         if len(pts) == 0:
-            return np.zeros((0, N_CLASSES), dtype=np.float32)
+            return np.zeros((0, self.n_classes), dtype=np.float32)
         self.model.eval()
         x = torch.from_numpy(normalize_points(pts))[None].to(self.device)
         return torch.softmax(self.model(x)[0], dim=-1).cpu().numpy()
 
+    def predict_classes(self, points: np.ndarray) -> np.ndarray:
+        """(N, 3) world metres -> (N,) int64 network classes: 0 other, 1..5 L1..L5,
+        :data:`SACRUM` the sacrum."""
+        return self.predict_proba(points).argmax(axis=1).astype(np.int64)
+
     def predict(self, points: np.ndarray) -> np.ndarray:
-        """(N, 3) world metres -> (N,) int64 labels: 1..5 = L1..L5, 0 = other."""
-        proba = self.predict_proba(points)
-        return proba.argmax(axis=1).astype(np.int64)
+        """(N, 3) world metres -> (N,) int64 labels: 1..5 = L1..L5, 0 = other (the
+        sacrum included)."""
+        return lumbar_labels(self.predict_classes(points))
 
     @torch.inference_mode()
     def predict_many(self, clouds: list[np.ndarray]) -> list[np.ndarray]:
@@ -105,10 +125,16 @@ class LevelClassifier:
                 continue
             x = torch.from_numpy(np.stack([normalize_points(pts[i]) for i in idx]))
             labels = torch.softmax(self.model(x.to(self.device)), dim=-1).argmax(dim=-1)
-            labels = labels.cpu().numpy()
+            labels = lumbar_labels(labels.cpu().numpy())
             for i, lab in zip(idx, labels, strict=True):
-                out[i] = lab.astype(np.int64)
+                out[i] = lab
         return out
+
+
+def lumbar_labels(classes: np.ndarray) -> np.ndarray:
+    """Network classes -> level labels: 1..5 kept, everything else (the sacrum) 0."""
+    c = np.asarray(classes, dtype=np.int64)
+    return np.where((c >= 1) & (c <= len(LUMBAR)), c, OTHER)
 
 
 @dataclass(frozen=True)
@@ -158,7 +184,7 @@ def level_crops(points: np.ndarray, labels: np.ndarray, margin_m: float = 5e-3,
     if not 0 <= quantile < 0.5:
         raise ValueError(f"quantile must be in [0, 0.5), got {quantile}")
     crops: dict[int, LevelCrop] = {}
-    for level in range(1, N_CLASSES):
+    for level in range(1, 1 + len(LUMBAR)):
         own = pts[labels == level]
         if len(own) < max(1, min_points):
             continue

@@ -61,3 +61,25 @@ class PointNetSeg(nn.Module):
         glob = self.to_global(feat).amax(dim=2, keepdim=True)
         out = self.head(self.head_local(feat) + self.head_global(glob))
         return out.transpose(1, 2)
+
+    def with_classes(self, n_classes: int, copy_from: int = 0) -> PointNetSeg:
+        """This network with ``n_classes`` outputs, for fine-tuning onto new classes.
+
+        The existing outputs are kept and each new one starts as a copy of class
+        ``copy_from``, so the argmax (ties go to the lower index) is unchanged until
+        training separates them. Modifies and returns ``self``.
+        """
+        old = self.head[-1]
+        k = old.out_channels
+        if not k <= n_classes or not 0 <= copy_from < k:
+            raise ValueError(f"need n_classes >= {k} and 0 <= copy_from < {k}, got "
+                             f"{n_classes}, {copy_from}")
+        new = nn.Conv1d(old.in_channels, n_classes, 1).to(old.weight.device)
+        with torch.no_grad():
+            new.weight[:k] = old.weight
+            new.bias[:k] = old.bias
+            new.weight[k:] = old.weight[copy_from]
+            new.bias[k:] = old.bias[copy_from]
+        self.head[-1] = new
+        self.config["n_classes"] = n_classes
+        return self

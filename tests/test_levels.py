@@ -13,10 +13,13 @@ from envs.core import io as io_utils
 from envs.core.io import WeightsError
 from envs.world.level_truth import LevelOracle
 from perception.levels import (
+    N_CLASSES,
     REBUILD_COMMAND,
+    SACRUM,
     WEIGHTS_FILE,
     LevelClassifier,
     level_crops,
+    lumbar_labels,
     normalize_points,
 )
 from perception.pointnet import PointNetSeg
@@ -114,7 +117,64 @@ def test_point_classes_from_phantom_labels(level_blocks_phantom, block_y_centres
     on_s = [0.0, -0.08, 0.1305]
     far = [0.0, 0.0, 0.16]
     cls = data.point_classes(ph, np.array([on_l2, on_s, far]))
-    assert cls.tolist() == [2, 0, 0]
+    assert cls.tolist() == [2, SACRUM, 0]  # the sacrum is a class of its own
+
+
+def test_predict_folds_the_sacrum_into_other_and_keeps_the_levels():
+    assert lumbar_labels(np.array([0, 1, 3, 5, SACRUM])).tolist() == [0, 1, 3, 5, 0]
+    clf = LevelClassifier(device="cpu")
+    assert clf.n_classes == N_CLASSES == 7
+    pts = np.random.default_rng(2).normal(0, 0.04, (800, 3))
+    classes = clf.predict_classes(pts)
+    np.testing.assert_array_equal(clf.predict(pts), lumbar_labels(classes))
+    np.testing.assert_array_equal(clf.predict_many([pts, pts[:300]])[1], clf.predict(pts[:300]))
+
+
+def test_with_classes_adds_outputs_without_changing_the_argmax():
+    """Weights from before the sacrum class (6 outputs) get a 7th, a copy of "other":
+    the predictions stay what they were until training separates the two."""
+    torch.manual_seed(0)
+    net = PointNetSeg(n_classes=6).eval()
+    x = torch.randn(2, 400, 3)
+    with torch.no_grad():
+        before = net(x)
+        after = net.with_classes(7, copy_from=0)(x)
+    assert after.shape == (2, 400, 7) and net.config["n_classes"] == 7
+    torch.testing.assert_close(after[..., :6], before, rtol=0, atol=0)
+    torch.testing.assert_close(after[..., 6], before[..., 0], rtol=0, atol=0)
+    np.testing.assert_array_equal(after.argmax(-1).numpy(), before.argmax(-1).numpy())
+    with pytest.raises(ValueError, match="n_classes"):
+        net.with_classes(5)
+
+
+def test_level_shift_counts_levels_called_by_the_wrong_name():
+    """A cloud counted from the wrong end (L2..L5 called L1..L4, the sacrum L5) has
+    every judged level misassigned; a few stray points or a thin level do not count."""
+    cls = np.repeat([2, 3, 4, 5, SACRUM], 200)
+    shifted = np.repeat([1, 2, 3, 4, 5], 200)
+    assert train_levels.level_shift(cls, shifted) == (4, 4)
+    right = cls.copy()
+    right[::7] = 1  # stray votes
+    assert train_levels.level_shift(cls, right) == (4, 0)
+    assert train_levels.level_shift(cls[:90], shifted[:90]) == (0, 0)  # under 100 points
+
+
+def test_cranial_cut_only_where_the_sacrum_anchors_the_count():
+    """Training cuts the top off clouds that show the sacrum, never off the others."""
+    rng = np.random.default_rng(0)
+    y = np.linspace(-0.1, 0.1, 1000)
+    pts = np.column_stack([np.zeros(1000), y, np.zeros(1000)])
+    bare = np.repeat([1, 2, 3, 4, 5], 200)
+    anchored = np.repeat([2, 3, 4, 5, SACRUM], 200)
+    for cls, cut in ((bare, False), (anchored, True)):
+        seen = set()
+        for _ in range(20):
+            xb, _ = train_levels.batch_tensors([(pts, cls)], [0], 1000, rng, True,
+                                               cranial_cut=1.0)
+            span = float(xb[0, :, 1].max() - xb[0, :, 1].min())  # 2.0 units uncut
+            seen.add(span < 1.95)
+        assert seen == ({True} if cut else {False})
+
 
 
 def test_sweep_and_freehand_poses_sit_on_the_skin(level_blocks_phantom):
@@ -256,6 +316,20 @@ def test_init_provenance_names_the_shipped_run_it_fine_tunes(tmp_path, monkeypat
         "command": "python -m x --steps 5", "steps_done": 5, "held_out": {"a": 1}}
     assert init_provenance("", weights, "net") is None
     assert init_provenance(str(tmp_path / "other.pt"), weights, "net") is None
+
+
+def test_level_oracle_bones_name_the_nearest_vertebra():
+    meshes = {"L1": trimesh.creation.box([0.03, 0.02, 0.02]),
+              "S": trimesh.creation.icosphere(2, radius=0.012),
+              "T12": trimesh.creation.box([0.03, 0.02, 0.02])}
+    meshes["S"].apply_translation([0.0, -0.05, 0.0])
+    meshes["T12"].apply_translation([0.0, 0.05, 0.0])
+    oracle = LevelOracle(meshes, samples=600)
+    pts = np.array([[0.0, 0.0, 0.0105], [0.0, -0.05, 0.0125], [0.0, 0.05, -0.0105],
+                    [0.0, 0.0, 0.05]])
+    assert oracle.bones(pts).tolist() == [20, 26, 19, 0]  # VerSe: L1, sacrum, T12, none
+    assert oracle.predict(pts).tolist() == [1, 0, 0, 0]
+    assert oracle.bones(pts, max_dist_m=1e-4).tolist() == [0, 0, 0, 0]
 
 
 def test_level_oracle_lookup_matches_brute_force_nearest_sample():

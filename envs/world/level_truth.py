@@ -29,7 +29,8 @@ _SLACK_M = 1e-9
 
 
 class LevelOracle:
-    """Level 1..5 (L1..L5) of the nearest bone surface, 0 for other bones or none near.
+    """Level 1..5 (L1..L5) of the nearest bone surface, 0 for other bones or none near;
+    :meth:`bones` gives the nearest bone's VerSe label instead (the sacrum, T12, ...).
 
     Distances go to ``samples`` seeded uniform surface samples of each mesh (k-d tree),
     exact to the sample spacing (about 1 mm on a lumbar vertebra with the default) and
@@ -52,16 +53,18 @@ class LevelOracle:
             raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
         if not (np.isfinite(max_dist_m) and max_dist_m > 0):
             raise ValueError(f"max_dist_m must be positive, got {max_dist_m}")
-        pts, levels = [], []
+        pts, bones = [], []
         for name, mesh in meshes.items():
             p, _ = trimesh.sample.sample_surface(mesh, int(samples), seed=0)
             pts.append(p)
-            levels.append(np.full(len(p), _level_class(name)))
-        self._set(np.concatenate(pts), np.concatenate(levels), max_dist_m)
+            bones.append(np.full(len(p), _VERSE_OF_NAME.get(name, 0)))
+        self._set(np.concatenate(pts), np.concatenate(bones), max_dist_m)
 
-    def _set(self, points_m: np.ndarray, levels: np.ndarray, max_dist_m: float) -> None:
+    def _set(self, points_m: np.ndarray, bones: np.ndarray, max_dist_m: float) -> None:
+        """Samples (P, 3) world metres and their (P,) VerSe labels (0: not a VerSe bone)."""
         self.tree = cKDTree(points_m)
-        self.sample_levels = np.asarray(levels, dtype=np.int64)
+        self.sample_bones = np.asarray(bones, dtype=np.int64)
+        self.sample_levels = _LEVEL_OF_VERSE[self.sample_bones]
         self.max_dist_m = float(max_dist_m)
         self._lookup: _LevelLookup | None = None  # built by the first predict()
 
@@ -82,10 +85,8 @@ class LevelOracle:
         ijk = np.argwhere(edge)
         if len(ijk) == 0:
             raise ValueError("the phantom has no bone voxels and no spine meshes")
-        class_of = {lab: _level_class(name) for lab, name in VERSE_LEVELS.items()}
-        levels = np.vectorize(class_of.get)(vol[tuple(ijk.T)])
         oracle = cls.__new__(cls)
-        oracle._set(phantom.origin_m + phantom.spacing_m * ijk, levels, max_dist_m)
+        oracle._set(phantom.origin_m + phantom.spacing_m * ijk, vol[tuple(ijk.T)], max_dist_m)
         return oracle
 
     def predict(self, points_m: np.ndarray, max_dist_m: float | None = None) -> np.ndarray:
@@ -105,6 +106,17 @@ class LevelOracle:
         if len(rest):
             out[rest] = self._query(pts[rest], limit)
         return out
+
+    def bones(self, points_m: np.ndarray, max_dist_m: float | None = None) -> np.ndarray:
+        """(N,) int64 VerSe label (:data:`envs.core.labels.VERSE_LEVELS`: 19 T12, 20-24
+        L1-L5, 25 L6, 26 sacrum) of the bone nearest each (N, 3) world point; 0 beyond
+        ``max_dist_m`` (default: the oracle's) or for a mesh of another name."""
+        pts = np.asarray(points_m, dtype=np.float64).reshape(-1, 3)
+        if len(pts) == 0:
+            return np.zeros(0, dtype=np.int64)
+        limit = self.max_dist_m if max_dist_m is None else float(max_dist_m)
+        dist, idx = self.tree.query(pts)
+        return np.where(dist <= limit, self.sample_bones[idx], 0).astype(np.int64)
 
     def _query(self, pts: np.ndarray, limit: float) -> np.ndarray:
         """The k-d tree's answer: level of the nearest sample, 0 beyond ``limit`` (m)."""
@@ -185,6 +197,8 @@ class _LevelLookup:
         return out
 
 
-def _level_class(name: str) -> int:
-    """1..5 for ``"L1"``..``"L5"``, 0 for any other bone."""
-    return LUMBAR.index(name) + 1 if name in LUMBAR else 0
+#: VerSe label of each bone name; level class (1..5 for L1..L5, else 0) of each label.
+_VERSE_OF_NAME = {name: lab for lab, name in VERSE_LEVELS.items()}
+_LEVEL_OF_VERSE = np.array([LUMBAR.index(VERSE_LEVELS[lab]) + 1
+                            if VERSE_LEVELS.get(lab) in LUMBAR else 0
+                            for lab in range(max(VERSE_LEVELS) + 1)], dtype=np.int64)

@@ -30,11 +30,12 @@ from envs.pipeline import PipelineConfig, ScanPipeline
 from envs.sweep.env import LumbarSweepEnv
 from envs.sweep.menu import MENU, menu_actions
 from envs.world.anatomy import sample_spine
-from envs.world.level_truth import LevelOracle
+from envs.world.level_truth import DEFAULT_MAX_DIST_M, LevelOracle
 from envs.world.patients import SyntheticPatients
 from envs.world.phantom import Phantom
 from envs.world.ultrasound import CurvilinearProbe, simulate_bmode
 from envs.world.us_probe import TGC_PRESETS_DB_CM_MHZ
+from perception.levels import SACRUM
 
 SWEEP_PATTERNS = ("linear", "u_shape", "zigzag")
 
@@ -249,18 +250,28 @@ def segmentation_frames(seed: int, n_frames: int, kind: str | None = None,
 
 
 # --------------------------------------------------------------------------- levels
-def point_classes(phantom, points: np.ndarray, radius_m: float = 2e-3,
+def point_classes(phantom, points: np.ndarray, radius_m: float = DEFAULT_MAX_DIST_M,
                   oracle: LevelOracle | None = None) -> np.ndarray:
-    """(N,) level class (1..5 L1..L5, 0 other) of the nearest true bone to each point
-    (:class:`envs.world.level_truth.LevelOracle` of ``phantom``, or ``oracle``).
+    """(N,) network class of the nearest true bone to each point
+    (:data:`perception.levels.CLASS_NAMES`: 1..5 L1..L5, :data:`perception.levels.SACRUM`
+    the sacrum, 0 other bone), from the :class:`envs.world.level_truth.LevelOracle` of
+    ``phantom`` or ``oracle``.
 
-    Points with no bone within ``radius_m`` (noise, soft-tissue echoes) are 0.
+    Points with no bone within ``radius_m`` (noise, soft-tissue echoes) are 0. The
+    default is the oracle's own limit, the one the env's oracle perception labels with:
+    compounded surfaces lie up to 2-3 mm off the bone, and those points are the bone's.
     """
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"points must be (N, 3), got shape {pts.shape}")
     oracle = LevelOracle.from_phantom(phantom) if oracle is None else oracle
-    return oracle.predict(pts, max_dist_m=radius_m)
+    return _CLASS_OF_VERSE[oracle.bones(pts, max_dist_m=radius_m)]
+
+
+#: Network class of each VerSe label (index), for :func:`point_classes`.
+_CLASS_OF_VERSE = np.zeros(max(lab.VERSE_LEVELS) + 1, dtype=np.int64)
+_CLASS_OF_VERSE[[lab.L1 + i for i in range(len(lab.LUMBAR))]] = np.arange(1, 1 + len(lab.LUMBAR))
+_CLASS_OF_VERSE[lab.SACRUM] = SACRUM
 
 
 @dataclass(frozen=True)
@@ -395,8 +406,8 @@ def raycast_sample(spine, rng: np.random.Generator, n_points: int = 4096,
     """
     o, d = sweep_rays(spine.meshes, random_sweep(rng), rng=rng)
     hits = first_hits(spine.meshes, o, d, max_range_m=0.17)
-    cls_of_name = np.array([lab.LUMBAR.index(nm) + 1 if nm in lab.LUMBAR else 0
-                            for nm in hits.names])
+    verse_of_name = {name: k for k, name in lab.VERSE_LEVELS.items()}
+    cls_of_name = _CLASS_OF_VERSE[[verse_of_name.get(nm, 0) for nm in hits.names]]
     pts = hits.points_m + rng.normal(0.0, noise_m, hits.points_m.shape)
     idx = farthest_points(pts, n_points) if len(pts) else np.zeros(0, np.int64)
     return pts[idx], cls_of_name[hits.level[idx]]

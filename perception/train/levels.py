@@ -13,12 +13,14 @@ begin at L1); ``env_sacrum`` varied patients scanned by Linear carried on over t
 sacrum (the protocols stop at L5-S1, so the other sources hardly ever show the sacrum);
 ``toy_raycast`` ray-casts toy spines (smoke runs only). Sources combine
 with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``).
-Each point is labelled 1..5 (L1..L5) or 0 (other). Training seeds are 0..N-1,
-held-out seeds start at 100000; the manifest gets held-out per-point accuracy and the
-confusion matrix on each ``--eval-source`` (default: the training sources, ``chain``
-for ``mixed``). ``--init`` fine-tunes shipped weights; ``--eval-only`` scores the
-weights at ``--out`` on more sources (e.g. ``chain_unet``) and adds them to their
-manifest entry. Seeded and resumable.
+Each point is labelled by its nearest bone within the level oracle's 4 mm: 1..5
+(L1..L5), 6 the sacrum, 0 other (T12, L6, none near). Training seeds are 0..N-1,
+held-out seeds start at 100000; the manifest gets held-out per-point accuracy, the
+confusion matrix and the level-shift rate (:func:`level_shift`) on each
+``--eval-source`` (default: the training sources, ``chain`` for ``mixed``). ``--init``
+fine-tunes shipped weights (weights from before the sacrum class get its output,
+started as a copy of "other"); ``--eval-only`` scores the weights at ``--out`` on more
+sources (e.g. ``chain_unet``) and adds them to their manifest entry. Seeded and resumable.
 """
 
 from __future__ import annotations
@@ -38,6 +40,8 @@ from envs.world.ultrasound import SIMULATOR_VERSION
 from perception.levels import (
     CLASS_NAMES,
     N_CLASSES,
+    OTHER,
+    SACRUM,
     WEIGHTS_FILE,
     WEIGHTS_NAME,
     LevelClassifier,
@@ -61,6 +65,11 @@ SOURCES = ("chain", "chain_unet", "raycast", "env", "env_varied", "env_sacrum", 
 #: Scans per patient of the ``env_sacrum`` source (varied patients, each reset its own
 #: start): Linear carried on over the sacrum, so that the sacrum is seen in the clouds.
 SACRUM_SCANS = ("linear_caudal", "linear_caudal")
+#: Version of the point labels in the cached clouds (2: the sacrum its own class, and
+#: the oracle's 4 mm limit instead of 2 mm).
+LABEL_VERSION = 2
+#: Least points of a true level in a cloud for :func:`level_shift` to judge it.
+SHIFT_MIN_POINTS = 100
 #: Named combinations of :data:`SOURCES`.
 ALIASES = {"mixed": "chain+raycast"}
 
@@ -77,7 +86,7 @@ class Args:
     source: str = "chain"
     eval_source: str = ""  # default: the training sources ("chain" for "mixed")
     env_random_scans: int = 3  # random scans per patient of the "env" source
-    cranial_cut: float = 0.0  # fraction of training clouds whose cranial end is cut off
+    cranial_cut: float = 0.0  # chance that a training cloud showing the sacrum is cut at the top
     init: str = ""  # weights to start from (fine-tuning), e.g. weights/level_pointnet.pt
     seed: int = 0
     threads: int = 0
@@ -162,7 +171,8 @@ def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np
            else f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
            if source.startswith("env") else a.sweeps_per_pattern)
     sim = "" if "raycast" in source else f"_sim{SIMULATOR_VERSION}"
-    f = cached_arrays(cache_dir("levels") / f"{source}_{seed}_{per}_{a.n_points}{sim}.npz",
+    name = f"{source}_{seed}_{per}_{a.n_points}{sim}_lab{LABEL_VERSION}.npz"
+    f = cached_arrays(cache_dir("levels") / name,
                       lambda: _make_clouds(seed, source, a))
     bounds = np.concatenate([[0], np.cumsum(f["sizes"])])
     return [(f["points"][s:e].astype(np.float64), f["classes"][s:e].astype(np.int64))
@@ -179,11 +189,18 @@ def load_set(seeds: range, sources: tuple[str, ...], a: Args, desc: str):
 
 def batch_tensors(clouds, idx, n: int, rng: np.random.Generator, augment: bool,
                   cranial_cut: float = 0.0):
+    """A batch of ``n``-point clouds (network input) and their classes. With
+    ``augment``, each cloud gets a random pose (:func:`perception.train.data.augment_cloud`)
+    and, with probability ``cranial_cut``, its cranial end cut off when it shows the
+    sacrum: a scan begun below L1 that can still be counted up from the sacrum (a cut
+    cloud without that anchor would teach a guess)."""
     xs, ys = [], []
     for i in idx:
         pts, cls = clouds[i]
         if augment:
-            pts, keep = data.augment_cloud(pts, rng, cranial_cut_p=cranial_cut)
+            anchored = np.count_nonzero(cls == SACRUM) >= SHIFT_MIN_POINTS
+            pts, keep = data.augment_cloud(pts, rng,
+                                           cranial_cut_p=cranial_cut if anchored else 0.0)
             cls = cls[keep]
         pick = rng.choice(len(pts), n, replace=len(pts) < n)
         xs.append(normalize_points(pts[pick]))
@@ -191,19 +208,44 @@ def batch_tensors(clouds, idx, n: int, rng: np.random.Generator, augment: bool,
     return torch.from_numpy(np.stack(xs)), torch.from_numpy(np.stack(ys))
 
 
+def level_shift(classes: np.ndarray, pred: np.ndarray,
+                min_points: int = SHIFT_MIN_POINTS) -> tuple[int, int]:
+    """(levels judged, levels misassigned) of one cloud: a true lumbar level with at
+    least ``min_points`` points is misassigned when the most common lumbar label
+    predicted on its points is another level (the failure that moves a completion a
+    whole vertebra: a cloud counted from the wrong end). Points predicted other or
+    sacrum do not vote."""
+    judged = wrong = 0
+    for level in range(1, SACRUM):
+        votes = pred[classes == level]
+        if len(votes) < min_points:
+            continue
+        counts = np.bincount(votes, minlength=SACRUM)[1:SACRUM]
+        judged += 1
+        wrong += bool(counts.any() and int(counts.argmax()) + 1 != level)
+    return judged, wrong
+
+
 def evaluate(clf: LevelClassifier, clouds) -> dict:
-    """Per-point accuracy and the confusion matrix (rows true, columns predicted)."""
+    """Per-point accuracy, the confusion matrix (rows true, columns predicted, in
+    :data:`CLASS_NAMES`), and the level shift (:func:`level_shift`): the fraction of
+    judged levels misassigned and of clouds with two or more misassigned."""
     conf = np.zeros((N_CLASSES, N_CLASSES), dtype=np.int64)
-    per_cloud = []
+    per_cloud, judged, wrong, shifted = [], 0, 0, 0
     for pts, cls in clouds:
-        pred = clf.predict(pts)
+        pred = clf.predict_classes(pts)
         np.add.at(conf, (cls, pred), 1)
         per_cloud.append(float(np.mean(pred == cls)))
+        j, w = level_shift(cls, pred)
+        judged, wrong, shifted = judged + j, wrong + w, shifted + (w >= 2)
     total = conf.sum()
     recall = conf.diagonal() / np.maximum(conf.sum(axis=1), 1)
     return {"accuracy": float(conf.trace() / max(total, 1)),
             "accuracy_per_cloud_min": float(min(per_cloud)) if per_cloud else float("nan"),
             "recall": dict(zip(CLASS_NAMES, recall.round(4).tolist(), strict=True)),
+            "sacrum_as_l5": float(conf[SACRUM, SACRUM - 1] / max(conf[SACRUM].sum(), 1)),
+            "levels_misassigned": float(wrong / max(judged, 1)),
+            "clouds_shifted": float(shifted / max(len(clouds), 1)),
             "confusion_matrix": {"classes": list(CLASS_NAMES), "rows_true_cols_pred":
                                  conf.tolist()},
             "clouds": len(clouds), "points": int(total)}
@@ -244,13 +286,14 @@ def main(argv: list[str] | None = None) -> dict:
         raise RuntimeError("no usable clouds (the sweeps saw too little bone)")
 
     init_from = init_provenance(a.init, WEIGHTS_FILE, WEIGHTS_NAME)
-    model = (LevelClassifier.pretrained(a.init, device="cpu").model.train() if a.init
-             else PointNetSeg(n_classes=N_CLASSES))
+    model = (LevelClassifier.pretrained(a.init, device="cpu").model.with_classes(
+        N_CLASSES, copy_from=OTHER).train() if a.init else PointNetSeg(n_classes=N_CLASSES))
     opt = torch.optim.AdamW(model.parameters(), lr=a.lr, weight_decay=1e-4)
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
                     "source", "seed", "init", "env_random_scans", "cranial_cut")}
     key["simulator"] = str(SIMULATOR_VERSION)
+    key["labels"] = str(LABEL_VERSION)
     state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
 
     def batch_loss() -> torch.Tensor:
