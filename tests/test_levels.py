@@ -276,6 +276,9 @@ def test_linear_caudal_scan_goes_on_past_the_end_point(make_tiny_env):
 def test_training_sources_combine_and_bad_names_are_named():
     assert split_sources("mixed") == ("chain", "raycast")
     assert split_sources("chain+env") == ("chain", "env")
+    assert split_sources("env_sacrum_learned+env") == ("env_sacrum_learned", "env")
+    with pytest.raises(ValueError, match="'chain_learned'"):
+        split_sources("chain_learned")
     with pytest.raises(ValueError, match="'spline'"):
         split_sources("chain+spline")
     with pytest.raises(ValueError, match="twice"):

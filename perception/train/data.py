@@ -332,12 +332,12 @@ def _random_scan_actions(rng: np.random.Generator, n: int) -> np.ndarray:
 
 
 def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = ENV_SCANS,
-                n_points: int = 4096, env=None, population: str = "typical"
-                ) -> list[tuple[np.ndarray, np.ndarray]]:
+                n_points: int = 4096, env=None, population: str = "typical",
+                perception: str = "oracle") -> list[tuple[np.ndarray, np.ndarray]]:
     """Labelled surface clouds of the env's own chain, after every step of its scans.
 
-    :class:`envs.sweep.env.LumbarSweepEnv` (oracle masks, so the clouds do not
-    depend on the classifier being trained) scans patient ``seed`` under force control
+    :class:`envs.sweep.env.LumbarSweepEnv` (oracle masks by default, so the clouds do
+    not depend on the classifier being trained) scans patient ``seed`` under force control
     with each of ``scans`` (:data:`ENV_SCANS`; each protocol from its own operator
     points, the rest from Linear's): the robot's real poses, fans in place included,
     and the partial clouds an episode shows the classifier step by step. Each point is
@@ -355,6 +355,10 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
         population: the patient population (:mod:`envs.world.population`); ``"varied"``
             brings curved spines, deep backs and starts palpated an interspace off, so
             that a scan does not always begin at L1.
+        perception: the env's perception when it makes ``env``: ``"oracle"`` (true
+            masks) or ``"learned"`` (the shipped U-Net's masks, so the clouds carry its
+            false echoes; the shipped PointNet labels the env's levels, which the clouds
+            do not depend on).
 
     Returns:
         a list of ``(points (N, 3) world m, classes (N,) int 0..5)``, N <= n_points.
@@ -365,7 +369,7 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
     source = SyntheticPatients([seed], population=population)
     budget = CAUDAL_BUDGET if "linear_caudal" in scans else 1.0
     if env is None:
-        env = LumbarSweepEnv(patients=source, perception="oracle", protocol="linear",
+        env = LumbarSweepEnv(patients=source, perception=perception, protocol="linear",
                              protocol_budget=budget, n_surface_points=n_points,
                              uncertainty_samples=0)
     key = source.keys()[0]

@@ -11,6 +11,8 @@ env itself (force-controlled robot, fans in place, the partial cloud after every
 population (curves, deep backs, starts palpated an interspace off: scans that do not
 begin at L1); ``env_sacrum`` varied patients scanned by Linear carried on over the
 sacrum (the protocols stop at L5-S1, so the other sources hardly ever show the sacrum);
+each env source with ``_learned`` (``env_varied_learned``) runs the env's learned chain
+(U-Net masks) instead of oracle masks, so the clouds carry the U-Net's false echoes;
 ``toy_raycast`` ray-casts toy spines (smoke runs only). Sources combine
 with ``+`` (``chain+env``; ``mixed`` is ``chain+raycast``).
 Each point is labelled by its nearest bone within the level oracle's 4 mm: 1..5
@@ -61,7 +63,13 @@ from perception.train.common import (
 
 HELD_OUT_SEED0 = 100_000
 MODULE = "perception.train.levels"
-SOURCES = ("chain", "chain_unet", "raycast", "env", "env_varied", "env_sacrum", "toy_raycast")
+#: Env sources: the env's own clouds with oracle masks; each also comes with
+#: :data:`LEARNED_SUFFIX`, the clouds of the env's learned chain (U-Net masks: its false
+#: echoes, skin-level ones included, labelled other as they lie off the bone).
+ENV_SOURCES = ("env", "env_varied", "env_sacrum")
+LEARNED_SUFFIX = "_learned"
+SOURCES = ("chain", "chain_unet", "raycast", *ENV_SOURCES,
+           *(s + LEARNED_SUFFIX for s in ENV_SOURCES), "toy_raycast")
 #: Scans per patient of the ``env_sacrum`` source (varied patients, each reset its own
 #: start): Linear carried on over the sacrum, so that the sacrum is seen in the clouds.
 SACRUM_SCANS = ("linear_caudal", "linear_caudal")
@@ -136,10 +144,12 @@ def env_scans(a: Args) -> tuple[str, ...]:
 def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
     rng = np.random.default_rng([seed, 3])
     clouds, classes = [], []
-    if source in ("env", "env_varied", "env_sacrum"):
-        scans = SACRUM_SCANS if source == "env_sacrum" else env_scans(a)
-        samples = data.env_samples(seed, rng, scans, a.n_points,
-                                   population="typical" if source == "env" else "varied")
+    base = source.removesuffix(LEARNED_SUFFIX)
+    if base in ENV_SOURCES:
+        scans = SACRUM_SCANS if base == "env_sacrum" else env_scans(a)
+        samples = data.env_samples(
+            seed, rng, scans, a.n_points, population="typical" if base == "env" else "varied",
+            perception="learned" if source.endswith(LEARNED_SUFFIX) else "oracle")
         clouds, classes = [p for p, _ in samples], [c for _, c in samples]
     elif source in ("raycast", "toy_raycast"):
         if source == "raycast":
@@ -167,7 +177,7 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
 
 def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
     """The labelled clouds of one patient seed (cached outside the repo)."""
-    per = (f"{len(SACRUM_SCANS)}c" if source == "env_sacrum"
+    per = (f"{len(SACRUM_SCANS)}c" if source.startswith("env_sacrum")
            else f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
            if source.startswith("env") else a.sweeps_per_pattern)
     sim = "" if "raycast" in source else f"_sim{SIMULATOR_VERSION}"
