@@ -280,7 +280,10 @@ def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
         entry["held_out_by_source"] = {**entry.get("held_out_by_source", {}), **by_source}
         entry["eval_command"] = command_line(MODULE, argv)
         update_manifest(WEIGHTS_NAME, entry, created=entry.pop("created", None))
-    print({src: round(s["accuracy"], 4) for src, s in by_source.items()})
+    for src, s in by_source.items():
+        print(src, {k: round(s[k], 4) for k in ("accuracy", "levels_misassigned",
+                                                "clouds_shifted", "sacrum_as_l5")},
+              {"recall": s["recall"]})
     return by_source
 
 
