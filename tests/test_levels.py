@@ -367,3 +367,16 @@ def test_level_oracle_lookup_matches_brute_force_nearest_sample():
     table = oracle._lookup.state
     assert (table >= 0).sum() > 0 and (table == -1).sum() > 0  # both kinds of voxel
     assert oracle.predict(np.zeros((0, 3))).shape == (0,)
+
+
+def test_learned_clouds_are_cached_per_unet_weights(tmp_path, monkeypatch):
+    """Clouds made from the U-Net's masks are keyed by its weights: a retrained U-Net
+    makes new clouds; the oracle-mask sources do not depend on it."""
+    w = tmp_path / "unet.pt"
+    monkeypatch.setattr(train_levels, "SEGMENTER_WEIGHTS", w)
+    w.write_bytes(b"one")
+    first = train_levels._unet_tag("env_varied_learned")
+    assert first.startswith("_unet") and train_levels._unet_tag("chain_unet") == first
+    assert train_levels._unet_tag("env_varied") == "" == train_levels._unet_tag("chain")
+    w.write_bytes(b"two")
+    assert train_levels._unet_tag("env_varied_learned") != first

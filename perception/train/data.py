@@ -276,7 +276,8 @@ _CLASS_OF_VERSE[lab.SACRUM] = SACRUM
 
 @dataclass(frozen=True)
 class LevelSample:
-    """A labelled surface cloud: points (N, 3) world metres, classes (N,) int 0..5."""
+    """A labelled surface cloud: points (N, 3) world metres, classes (N,) int 0..6
+    (:func:`point_classes`)."""
 
     points: np.ndarray
     classes: np.ndarray
@@ -361,7 +362,8 @@ def env_samples(seed: int, rng: np.random.Generator, scans: tuple[str, ...] = EN
             do not depend on).
 
     Returns:
-        a list of ``(points (N, 3) world m, classes (N,) int 0..5)``, N <= n_points.
+        a list of ``(points (N, 3) world m, classes (N,) int 0..6)``, N <= n_points
+        (:func:`point_classes`).
     """
     for s in scans:
         if s not in ENV_SCANS:

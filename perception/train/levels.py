@@ -27,6 +27,7 @@ sources (e.g. ``chain_unet``) and adds them to their manifest entry. Seeded and 
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -50,6 +51,7 @@ from perception.levels import (
     normalize_points,
 )
 from perception.pointnet import PointNetSeg
+from perception.segmentation import WEIGHTS_FILE as SEGMENTER_WEIGHTS
 from perception.segmentation import BoneSegmenter
 from perception.train import data
 from perception.train.common import (
@@ -175,13 +177,22 @@ def _make_clouds(seed: int, source: str, a: Args) -> dict[str, np.ndarray]:
             "classes": np.concatenate(classes).astype(np.int8), "sizes": sizes}
 
 
+def _unet_tag(source: str) -> str:
+    """Cache-key part of the sources whose clouds come from the U-Net's masks: the
+    first 8 hex digits of the SHA-256 of its weights, so that a retrained U-Net makes
+    new clouds ("" for the other sources)."""
+    if source != "chain_unet" and not source.endswith(LEARNED_SUFFIX):
+        return ""
+    return "_unet" + hashlib.sha256(SEGMENTER_WEIGHTS.read_bytes()).hexdigest()[:8]
+
+
 def patient_clouds(seed: int, source: str, a: Args) -> list[tuple[np.ndarray, np.ndarray]]:
     """The labelled clouds of one patient seed (cached outside the repo)."""
     per = (f"{len(SACRUM_SCANS)}c" if source.startswith("env_sacrum")
            else f"{len(env_scans(a)) - a.env_random_scans}p{a.env_random_scans}r"
            if source.startswith("env") else a.sweeps_per_pattern)
     sim = "" if "raycast" in source else f"_sim{SIMULATOR_VERSION}"
-    name = f"{source}_{seed}_{per}_{a.n_points}{sim}_lab{LABEL_VERSION}.npz"
+    name = f"{source}_{seed}_{per}_{a.n_points}{sim}{_unet_tag(source)}_lab{LABEL_VERSION}.npz"
     f = cached_arrays(cache_dir("levels") / name,
                       lambda: _make_clouds(seed, source, a))
     bounds = np.concatenate([[0], np.cumsum(f["sizes"])])
