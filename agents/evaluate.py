@@ -1,7 +1,7 @@
 """Evaluate the scripted protocols and the PPO policy on the same held-out patients and
 write the paper's tables.
 
-    python -m agents.evaluate                        # 20 held-out patients + the gel phantom
+    python -m agents.evaluate                        # 50 held-out patients + the gel phantom
     python -m agents.evaluate --patients 4 --policy runs/ppo/best.zip --out results/quick
     python -m agents.evaluate --config results/quick/config.toml   # the same again
 
@@ -324,7 +324,7 @@ class EvalConfig:
 
     policy: Path = opt(POLICY_FILE, "PPO checkpoint (.zip); 'none' evaluates the protocols only")
     protocols: str = opt(",".join(PROTOCOLS), "comma-separated scripted protocols")
-    patients: int = opt(20, "held-out synthetic patients")
+    patients: int = opt(50, "held-out synthetic patients")
     population: str = opt("typical", "patient population of the held-out patients "
                                      "(envs.world.population: 'typical' or 'varied')",
                           choices=tuple(POPULATIONS))

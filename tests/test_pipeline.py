@@ -12,11 +12,13 @@ from completion.model import ShapeCompleter
 from completion.partial import RaySweep
 from completion.synthetic import toy_spine
 from completion.train.chain import chain_partials, sweep_poses
+from envs.core import labels
 from envs.core.labels import LUMBAR
 from envs.pipeline import PipelineConfig, ScanPipeline, completed_points
 from envs.sweep.config import SweepConfig
 from envs.world.level_truth import LevelOracle
 from envs.world.phantom import Phantom
+from perception.levels import SACRUM, lumbar_labels
 from perception.train import data
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -125,8 +127,9 @@ def test_chain_partials_are_the_pipelines_crops(toy_phantom, poses):
 def test_perception_data_labels_come_from_the_oracle(toy_phantom):
     pts, cls = data.chain_sample(toy_phantom, "linear", np.random.default_rng(0), n_points=512)
     assert len(pts) == len(cls) > 100
-    ref = LevelOracle.from_phantom(toy_phantom).predict(pts, max_dist_m=2e-3)
-    np.testing.assert_array_equal(cls, ref)
+    oracle = LevelOracle.from_phantom(toy_phantom)
+    np.testing.assert_array_equal(lumbar_labels(cls), oracle.predict(pts))  # its own 4 mm
+    np.testing.assert_array_equal(cls == SACRUM, oracle.bones(pts) == labels.SACRUM)
 
 
 def test_env_estimate_is_the_pipelines(make_tiny_env):
