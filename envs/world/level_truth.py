@@ -14,7 +14,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from envs.core.labels import LUMBAR, VERSE_LEVELS
+from envs.core.labels import LEVEL_LABELS, LUMBAR, VERSE_LEVELS
 
 #: Surface samples per bone mesh of the nearest-bone lookup.
 DEFAULT_SAMPLES = 6000
@@ -57,7 +57,7 @@ class LevelOracle:
         for name, mesh in meshes.items():
             p, _ = trimesh.sample.sample_surface(mesh, int(samples), seed=0)
             pts.append(p)
-            bones.append(np.full(len(p), _VERSE_OF_NAME.get(name, 0)))
+            bones.append(np.full(len(p), LEVEL_LABELS.get(name, 0)))
         self._set(np.concatenate(pts), np.concatenate(bones), max_dist_m)
 
     def _set(self, points_m: np.ndarray, bones: np.ndarray, max_dist_m: float) -> None:
@@ -115,13 +115,15 @@ class LevelOracle:
         if len(pts) == 0:
             return np.zeros(0, dtype=np.int64)
         limit = self.max_dist_m if max_dist_m is None else float(max_dist_m)
-        dist, idx = self.tree.query(pts)
-        return np.where(dist <= limit, self.sample_bones[idx], 0).astype(np.int64)
+        return self._query(pts, limit, self.sample_bones)
 
-    def _query(self, pts: np.ndarray, limit: float) -> np.ndarray:
-        """The k-d tree's answer: level of the nearest sample, 0 beyond ``limit`` (m)."""
+    def _query(self, pts: np.ndarray, limit: float,
+               values: np.ndarray | None = None) -> np.ndarray:
+        """The k-d tree's answer: ``values`` (default: the level) of the nearest sample,
+        0 beyond ``limit`` (m)."""
         dist, idx = self.tree.query(pts)
-        return np.where(dist <= limit, self.sample_levels[idx], 0).astype(np.int64)
+        values = self.sample_levels if values is None else values
+        return np.where(dist <= limit, values[idx], 0).astype(np.int64)
 
 
 class _LevelLookup:
@@ -197,8 +199,7 @@ class _LevelLookup:
         return out
 
 
-#: VerSe label of each bone name; level class (1..5 for L1..L5, else 0) of each label.
-_VERSE_OF_NAME = {name: lab for lab, name in VERSE_LEVELS.items()}
+#: Level class (1..5 for L1..L5, else 0) of each VerSe label.
 _LEVEL_OF_VERSE = np.array([LUMBAR.index(VERSE_LEVELS[lab]) + 1
                             if VERSE_LEVELS.get(lab) in LUMBAR else 0
                             for lab in range(max(VERSE_LEVELS) + 1)], dtype=np.int64)

@@ -412,8 +412,7 @@ def raycast_sample(spine, rng: np.random.Generator, n_points: int = 4096,
     """
     o, d = sweep_rays(spine.meshes, random_sweep(rng), rng=rng)
     hits = first_hits(spine.meshes, o, d, max_range_m=0.17)
-    verse_of_name = {name: k for k, name in lab.VERSE_LEVELS.items()}
-    cls_of_name = _CLASS_OF_VERSE[[verse_of_name.get(nm, 0) for nm in hits.names]]
+    cls_of_name = _CLASS_OF_VERSE[[lab.LEVEL_LABELS.get(nm, 0) for nm in hits.names]]
     pts = hits.points_m + rng.normal(0.0, noise_m, hits.points_m.shape)
     idx = farthest_points(pts, n_points) if len(pts) else np.zeros(0, np.int64)
     return pts[idx], cls_of_name[hits.level[idx]]
