@@ -28,6 +28,7 @@ from envs.world.anatomy import Spine, sample_spine
 from envs.world.level_truth import LevelOracle
 from envs.world.nifti_io import read_robous_header, spine_from_nifti
 from envs.world.phantom import Phantom
+from envs.world.phantom_cache import cached_phantom
 from envs.world.population import POPULATIONS, get_population
 from envs.world.robot import RobotSim
 from envs.world.spine_estimate import estimate_spine, with_estimates
@@ -229,10 +230,16 @@ class SyntheticPatients(PatientSource):
         return int(key.rsplit("-", 1)[1])
 
     def _build(self, key: str) -> Patient:
-        spine = sample_spine(self.seed_of(key), spacing_m=self.mesh_spacing_m,
-                             population=self.population)
-        phantom = Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m)
-        return build_patient(phantom, key)
+        seed = self.seed_of(key)
+
+        def phantom() -> Phantom:
+            spine = sample_spine(seed, spacing_m=self.mesh_spacing_m,
+                                 population=self.population)
+            return Phantom.from_spine(spine, kind=self.tissue, spacing_m=self.spacing_m)
+
+        # the disk cache (envs.world.phantom_cache) skips the second of meshing
+        parts = ("synthetic", seed, *self._cache_id())
+        return build_patient(cached_phantom(parts, phantom), key)
 
 
 class GelPhantom(SyntheticPatients):
