@@ -57,7 +57,13 @@ from agents.rollout import finite_stats, run_episode
 from agents.run_config import write_config
 from agents.segments import MenuPolicy, SegmentActions
 from agents.vec_env import SB3VecEnv
-from envs.core.io import atomic_path, save_figure, update_manifest, write_json_atomic
+from envs.core.io import (
+    atomic_path,
+    save_figure,
+    update_manifest,
+    write_json_atomic,
+    write_text_atomic,
+)
 from envs.sweep.rerun_recorder import RerunRecorder
 from envs.sweep.vector import ProcessVectorEnv
 from envs.world.patients import CACHE_SIZE, SyntheticPatients
@@ -418,16 +424,23 @@ def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
     return model, venv
 
 
-def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> HeldOutEval:
+def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> tuple[HeldOutEval, dict]:
     """Train to ``cfg.total_timesteps``, save ``last.zip`` and evaluate the final policy
-    (unless just evaluated); closes ``venv``. Returns the evaluation callback."""
+    (unless just evaluated); closes ``venv``. Returns the evaluation callback and the
+    throughput of this (re)start: env steps, seconds of ``learn`` (rollouts, updates
+    and the periodic held-out evaluations) and env steps per second of it."""
     remaining = cfg.total_timesteps - model.num_timesteps
     callbacks = _callbacks(cfg, env_kwargs, meta)
     held_out = callbacks[1]
+    start_step, t0 = int(model.num_timesteps), time.perf_counter()
     try:
         if remaining > 0:
             model.learn(remaining, callback=callbacks, progress_bar=cfg.progress_bar,
                         reset_num_timesteps=cfg.resume is None, tb_log_name="ppo")
+        learn_s = time.perf_counter() - t0
+        steps = int(model.num_timesteps) - start_step
+        speed = {"env_steps": steps, "learn_s": round(learn_s, 1),
+                 "env_steps_per_s": round(steps / learn_s, 2) if steps else None}
         _atomic_save(model, cfg.out / "checkpoints" / "last.zip",
                      {**meta, "num_timesteps": int(model.num_timesteps)})
         if held_out.last != model.num_timesteps:
@@ -436,7 +449,16 @@ def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> HeldOutEval:
             held_out.run()
     finally:
         venv.close()
-    return held_out
+    return held_out, speed
+
+
+def _log_throughput(out: Path, start_step: int, speed: dict) -> None:
+    """Add this (re)start's row to ``<out>/throughput.csv``: first step, env steps,
+    seconds of learning and env steps per second (the file is rewritten atomically)."""
+    path = out / "throughput.csv"
+    old = path.read_text() if path.exists() else "start_step,env_steps,learn_s,env_steps_per_s\n"
+    row = f"{start_step},{speed['env_steps']},{speed['learn_s']},{speed['env_steps_per_s']}\n"
+    write_text_atomic(path, old + row)
 
 
 def run_training(cfg) -> dict:
@@ -451,13 +473,14 @@ def run_training(cfg) -> dict:
     torch.set_num_threads(max(1, cfg.torch_threads))
     env_kwargs, meta = _run_meta(cfg)
     model, venv = _model_and_env(cfg, env_kwargs)
-    held_out = _learn(cfg, model, venv, env_kwargs, meta)
+    held_out, speed = _learn(cfg, model, venv, env_kwargs, meta)
+    _log_throughput(cfg.out, int(model.num_timesteps) - speed["env_steps"], speed)
     plot_curve(cfg.out, cfg.perception)
     best = cfg.out / "best.zip"
     table = final_table(cfg, env_kwargs, best) if cfg.final_eval else None
     result = {"num_timesteps": int(model.num_timesteps), "best": str(best),
               "best_eval_quality": held_out.best, "table": str(table) if table else None,
-              "wall_s": round(time.perf_counter() - t_start, 1)}
+              **speed, "wall_s": round(time.perf_counter() - t_start, 1)}
     if cfg.ship:
         ship(cfg, best, {**meta, "train_wall_s": result["wall_s"]})
         result["shipped"] = str(POLICY_FILE)

@@ -179,6 +179,10 @@ def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
     assert len(list(out.glob("monitor_*.monitor.csv"))) == 2
     assert (out / "best.zip").is_file() and (out / "curve.png").is_file()
     assert len((out / "eval.csv").read_text().splitlines()) >= 3  # header, start, end
+    # one throughput row per (re)start, the second starting where the first stopped
+    rows = list(csv.DictReader((out / "throughput.csv").open()))
+    assert [(int(r["start_step"]), int(r["env_steps"])) for r in rows] == [(0, 8), (8, 8)]
+    assert all(float(r["env_steps_per_s"]) > 0 for r in rows)
 
 
 @pytest.mark.slow
