@@ -427,8 +427,9 @@ def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
 def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> tuple[HeldOutEval, dict]:
     """Train to ``cfg.total_timesteps``, save ``last.zip`` and evaluate the final policy
     (unless just evaluated); closes ``venv``. Returns the evaluation callback and the
-    throughput of this (re)start: env steps, seconds of ``learn`` (rollouts, updates
-    and the periodic held-out evaluations) and env steps per second of it."""
+    throughput of this (re)start: its first step, env steps, seconds of ``learn``
+    (rollouts, updates and the periodic held-out evaluations) and env steps per second
+    of it."""
     remaining = cfg.total_timesteps - model.num_timesteps
     callbacks = _callbacks(cfg, env_kwargs, meta)
     held_out = callbacks[1]
@@ -439,7 +440,7 @@ def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> tuple[HeldOut
                         reset_num_timesteps=cfg.resume is None, tb_log_name="ppo")
         learn_s = time.perf_counter() - t0
         steps = int(model.num_timesteps) - start_step
-        speed = {"env_steps": steps, "learn_s": round(learn_s, 1),
+        speed = {"start_step": start_step, "env_steps": steps, "learn_s": round(learn_s, 1),
                  "env_steps_per_s": round(steps / learn_s, 2) if steps else None}
         _atomic_save(model, cfg.out / "checkpoints" / "last.zip",
                      {**meta, "num_timesteps": int(model.num_timesteps)})
@@ -452,13 +453,12 @@ def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> tuple[HeldOut
     return held_out, speed
 
 
-def _log_throughput(out: Path, start_step: int, speed: dict) -> None:
-    """Add this (re)start's row to ``<out>/throughput.csv``: first step, env steps,
-    seconds of learning and env steps per second (the file is rewritten atomically)."""
+def _log_throughput(out: Path, speed: dict) -> None:
+    """Add this (re)start's row (:func:`_learn`'s throughput) to ``<out>/throughput.csv``
+    (the file is rewritten atomically)."""
     path = out / "throughput.csv"
-    old = path.read_text() if path.exists() else "start_step,env_steps,learn_s,env_steps_per_s\n"
-    row = f"{start_step},{speed['env_steps']},{speed['learn_s']},{speed['env_steps_per_s']}\n"
-    write_text_atomic(path, old + row)
+    old = path.read_text() if path.exists() else ",".join(speed) + "\n"
+    write_text_atomic(path, old + ",".join(str(v) for v in speed.values()) + "\n")
 
 
 def run_training(cfg) -> dict:
@@ -474,7 +474,7 @@ def run_training(cfg) -> dict:
     env_kwargs, meta = _run_meta(cfg)
     model, venv = _model_and_env(cfg, env_kwargs)
     held_out, speed = _learn(cfg, model, venv, env_kwargs, meta)
-    _log_throughput(cfg.out, int(model.num_timesteps) - speed["env_steps"], speed)
+    _log_throughput(cfg.out, speed)
     plot_curve(cfg.out, cfg.perception)
     best = cfg.out / "best.zip"
     table = final_table(cfg, env_kwargs, best) if cfg.final_eval else None
