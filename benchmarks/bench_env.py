@@ -2,7 +2,8 @@
 stage, gymnasium's Pusher-v5 in the same run for scale, and an optional robustness run.
 
 ``python -m benchmarks.bench_env [--out results/bench] [--repeats 5] [--robustness N]
-[--vector-sizes 1,2,4,8,16] [--vector-steps 12] [--workers 2] [--vector-robustness N]``
+[--vector-sizes 1,2,4,8,16] [--vector-steps 12] [--workers 2] [--vector-robustness N]
+[--churn-patients K]``
 
 Each repeat resets the env on the same patient and drives the Zig-Zag protocol from
 the episode's operator points (about twenty segments of up to 40 mm), one env step per
@@ -16,7 +17,10 @@ batching its envs' network calls) runs ``--vector-steps`` vector steps of random
 per size N of ``--vector-sizes`` and mode (learned up to N = 8), reporting env steps per
 second in total and the resident memory per env (in one process, N = 4).
 ``--vector-robustness N`` drives N random vector steps of 8 envs and counts exceptions,
-non-finite values, the largest force and the growth of the workers' memory.
+non-finite values, the largest force and the growth of the workers' memory; with
+``--churn-patients K`` its episodes draw from K patients of the varied population
+(seeds 2000 on, the training patients) instead of the one benchmark patient, so that
+each worker keeps dropping and loading patients as a training run does.
 
 ``--robustness N`` also runs N random actions per mode (episodes restart when they
 end; the stop channel keeps its random value in 5 % of them, else it says "go on")
@@ -278,6 +282,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=2, help="processes of the vector env")
     p.add_argument("--vector-robustness", type=int, default=0, metavar="N",
                    help="also run N random vector steps of 8 oracle envs")
+    p.add_argument("--churn-patients", type=int, default=0, metavar="K",
+                   help="the robustness run's episodes draw from K varied patients "
+                        "(0: the benchmark patient only)")
     p.add_argument("--robustness", type=int, default=0, metavar="N",
                    help="also run N random actions per mode")
     p.add_argument("--seed", type=int, default=0, help="anatomy seed of the patient")
@@ -308,10 +315,18 @@ def main(argv: list[str] | None = None) -> int:
         figures["rss_per_env_mb"] = rss_per_env(sp)
         print(f"RSS per env {figures['rss_per_env_mb']:.0f} MB")
         figures["pusher_v5_steps_per_s_after"] = pusher_steps_per_s()
+    if args.churn_patients < 0:
+        p.error(f"--churn-patients must be >= 0, got {args.churn_patients}")
     if args.vector_robustness:
-        figures["vector_robustness_oracle"] = vector_robustness(
-            "oracle", source, args.vector_robustness, 8, args.workers)
-        print(figures["vector_robustness_oracle"])
+        key, rsource = "vector_robustness_oracle", source
+        if args.churn_patients:
+            key += "_churn"
+            rsource = SyntheticPatients(range(2000, 2000 + args.churn_patients),
+                                        population="varied", spacing_m=sp, mesh_spacing_m=sp)
+        figures[key] = vector_robustness("oracle", rsource, args.vector_robustness, 8,
+                                         args.workers)
+        figures[key]["patients"] = len(rsource.keys())
+        print(figures[key])
     if args.robustness:
         for mode in ("oracle", "learned"):
             figures[f"robustness_{mode}"] = robustness(mode, source, args.robustness)

@@ -23,6 +23,7 @@ import numpy as np
 
 from envs.core.geometry import sample_complete
 from envs.core.labels import LUMBAR
+from envs.core.mesh_refs import weak_helpers_all
 from envs.core.nearest import NearestTree
 from envs.world.anatomy import Spine, sample_spine
 from envs.world.level_truth import LevelOracle
@@ -110,6 +111,8 @@ def build_patient(phantom, key: str, half_x_m: float = REGION_HALF_X_M,
     lumbar = [lv for lv in LUMBAR if lv in spine.meshes]
     if not lumbar:
         raise ValueError(f"the spine has no lumbar level (levels: {sorted(spine.meshes)})")
+    # a patient's meshes go with it, not at the next full garbage collection
+    weak_helpers_all([phantom.back_surface, *spine.meshes.values()])
     robot = RobotSim(phantom, **robot_kwargs)
     truth = {lv: sample_complete(spine.meshes[lv], TRUTH_POINTS, seed=0) for lv in lumbar}
     c = _lumbar_center(spine)[:2]

@@ -1,0 +1,72 @@
+"""Trimesh meshes that reference counting can free: their helpers refer to them weakly.
+
+A ``trimesh.Trimesh`` builds helpers that point back at it: its ray intersector
+(``mesh.ray``, whose cache also holds a bound method of the mesh), ``mesh.permutate``,
+``mesh.nearest`` and ``mesh.visual``. Every mesh is therefore a reference cycle, freed
+only by Python's cyclic garbage collector, and a full collection runs seldom once a
+process holds a few hundred thousand objects. A patient holds about eight meshes (the
+vertebrae, the skin) and, once ray-cast, their Embree scenes in native memory, so under
+patient churn (a training worker cycling through hundreds of patients) every dropped
+patient's meshes stayed resident until the next full collection: measured +50 MB per
+episode of one env over 300 patients, 1.1 to 3.5 GB in 150 episodes, falling back only
+at the collector's rare full passes (and flat with a ``gc.collect()`` after each
+episode, which costs about 170 ms there).
+
+:func:`weak_helpers` rewires those back references to weak ones, so a mesh goes as soon
+as its last outside reference does. The helpers keep working while the mesh lives; a
+helper used after its mesh has gone raises ``ReferenceError``.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import trimesh
+
+#: Helper attributes of a ``trimesh.Trimesh`` that may refer back to the mesh.
+HELPERS = ("ray", "permutate", "nearest", "_visual")
+
+
+class _WeakMethod:
+    """A callable standing in for the bound method ``method`` of an object it holds
+    weakly (raises ReferenceError once the object is gone)."""
+
+    __slots__ = ("_ref",)
+
+    def __init__(self, method) -> None:
+        self._ref = weakref.WeakMethod(method)
+
+    def __call__(self, *args, **kwargs):
+        method = self._ref()
+        if method is None:
+            raise ReferenceError("the mesh of this trimesh helper has been freed")
+        return method(*args, **kwargs)
+
+
+def weak_helpers(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
+    """``mesh`` with every back reference of its helpers (:data:`HELPERS`, and the
+    caches they hold) to it made weak; returns ``mesh`` (changed in place). Idempotent.
+
+    Raises:
+        ValueError: ``mesh`` is not a ``trimesh.Trimesh``.
+    """
+    if not isinstance(mesh, trimesh.Trimesh):
+        raise ValueError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
+    proxy = weakref.proxy(mesh)
+    for name in HELPERS:
+        helper = vars(mesh).get(name)
+        if helper is None:
+            continue
+        for attr, value in list(vars(helper).items()):
+            if value is mesh:
+                setattr(helper, attr, proxy)
+            elif getattr(getattr(value, "_id_function", None), "__self__", None) is mesh:
+                value._id_function = _WeakMethod(value._id_function)
+    return mesh
+
+
+def weak_helpers_all(meshes) -> None:
+    """:func:`weak_helpers` on each mesh of an iterable (None entries skipped)."""
+    for m in meshes:
+        if m is not None:
+            weak_helpers(m)
