@@ -12,9 +12,14 @@ and left, the operator's points, which levels have points), plus the env's setti
 Gain of a map row (cranio-caudal position y): the mean calibrated uncertainty of the
 completed shape in the band of columns the probe images (``band_m`` about the probe
 line), plus ``unseen_gain`` where that band has never been imaged and lies in the
-stretch where the lumbar spine is expected: between the operator's points, widened
-cranially by ``explore_m`` while L1 has no points and caudally while L5 has none (a
-start palpated an interspace off leaves L1 or L5 outside the operator's points).
+stretch where the lumbar spine may lie: between the operator's points, widened by
+``explore_m`` beyond each. The widening is unconditional, a prior on palpation: a start
+palpated an interspace caudal leaves L1 outside the operator's points, and the scan
+cannot tell at first, because the level classifier names the first vertebra it meets L1
+(with points and a narrow spread) and relabels only once the cloud reaches the sacrum,
+when the path left can no longer buy a detour. Widening only while L1 (or L5) had no
+points, or while its completed shape's spread was wide, scored far worse on the training
+patients (see :class:`PlannerSettings`).
 A move images the rows it passes; a fan of 30 deg images about ``fan_reach_m`` ahead
 of (cranial fan) or behind (caudal fan) the probe and costs ``fan_cost_m`` of path
 equivalent; a fan is not repeated in the same 10 mm cell and direction in an episode,
@@ -33,7 +38,6 @@ import numpy as np
 import torch
 
 from agents.rollout import finite_stats, run_episode
-from envs.core.labels import LUMBAR
 from envs.sweep.env import LumbarSweepEnv
 from envs.sweep.menu import MENU, menu_actions
 from envs.sweep.observation import VECTOR_FIELDS, world_xy
@@ -53,15 +57,19 @@ def _point(vec: np.ndarray, name: str, region: np.ndarray) -> np.ndarray:
 class PlannerSettings:
     """The planner's settings (metres; gains in units of the uncertainty map's scale).
 
-    The defaults are the best of :data:`TUNE_GRID` on four training patients of the
-    ``varied`` population (``python -m agents.planner --patients 4 --perception
-    oracle``, 2026-12-23: mean CD 6.68, against 6.80 for the worst combination)."""
+    ``fan_cost_m`` and ``explore_m`` are the best of :data:`TUNE_GRID` on the first 30
+    training patients of the ``varied`` population, through the learned chain
+    (``python -m agents.planner --patients 30 --perception learned``, 2026-12-24): mean CD
+    16.33 at a fan cost of 0.01 m (16.38 at 0.005, 48.54 at 0.03, whatever
+    ``explore_m``). With the widening only while L1 or L5 had no points (the rule
+    before), the same grid point scored 263.13. The other defaults come from an earlier
+    grid (four training patients, oracle perception, 2026-12-23)."""
 
     unseen_gain: float = 0.5
     explore_m: float = 0.02
     band_m: float = 0.025
     fan_reach_m: float = 0.025
-    fan_cost_m: float = 0.03
+    fan_cost_m: float = 0.01
     stop_gain: float = 2.0
     slack_m: float = 0.01
 
@@ -109,10 +117,7 @@ class GreedyPlanner:
 
         y_start, y_end = _point(vec, "start", region)[1], _point(vec, "end", region)[1]
         top, bottom = max(y_start, y_end), min(y_start, y_end)
-        if vec[_IDX[f"points_{LUMBAR[0]}"]] <= 0:
-            top += s.explore_m
-        if vec[_IDX[f"points_{LUMBAR[-1]}"]] <= 0:
-            bottom -= s.explore_m
+        top, bottom = top + s.explore_m, bottom - s.explore_m
         span = self._rows(bottom, top, region, h)
         gain[span] += s.unseen_gain * (1.0 - covered[span])
         return gain
@@ -198,7 +203,7 @@ class GreedyPlanner:
 
 
 #: The settings grid of :func:`tune` (every combination is run).
-TUNE_GRID = {"unseen_gain": (0.5, 1.0, 2.0), "explore_m": (0.02, 0.04), "fan_cost_m": (0.01, 0.03)}
+TUNE_GRID = {"fan_cost_m": (0.005, 0.01, 0.03), "explore_m": (0.02, 0.03)}
 
 
 def tune(env, patients: list[str], grid: dict | None = None, seed: int = 0,
@@ -229,13 +234,30 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--first-seed", type=int, default=2000,
                    help="first training seed (PPO's training seeds start at 2000)")
     p.add_argument("--perception", choices=("learned", "oracle"), default="learned")
+    p.add_argument("--grid", nargs="+", metavar="NAME=V1,V2", default=None,
+                   help="settings to try (every combination; the others at their "
+                        "defaults), e.g. fan_cost_m=0.005,0.01 explore_m=0.02,0.04; "
+                        "default TUNE_GRID")
     a = p.parse_args(argv)
+    grid = None
+    if a.grid:
+        grid = {}
+        names = set(PlannerSettings.__dataclass_fields__)
+        for item in a.grid:
+            name, _, values = item.partition("=")
+            if name not in names or not values:
+                p.error(f"--grid entries are NAME=V1,V2 with NAME one of {sorted(names)}, "
+                        f"got {item!r}")
+            try:
+                grid[name] = tuple(float(v) for v in values.split(","))
+            except ValueError:
+                p.error(f"--grid {name}: values must be numbers, got {values!r}")
     torch.set_num_threads(1)
     src = SyntheticPatients(range(a.first_seed, a.first_seed + a.patients),
                             population=a.population)
     env = LumbarSweepEnv(patients=src, perception=a.perception, protocol="linear",
                          path_cost_per_m=0.5, protocol_budget=1.0)
-    best, rows = tune(env, src.keys())
+    best, rows = tune(env, src.keys(), grid)
     print(f"best: {best}")
     return {"best": best, "rows": rows}
 

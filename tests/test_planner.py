@@ -56,15 +56,24 @@ def test_goes_where_the_shape_is_uncertain():
     assert k < len(MENU) and (MENU[k][1] < 0 or MENU[k][3] < 0)  # caudal (move or fan)
 
 
-def test_explores_beyond_the_start_while_l1_is_unseen():
-    pl = GreedyPlanner(_env(), PlannerSettings(explore_m=0.04, unseen_gain=1.0))
+def test_explores_beyond_the_operator_points_whatever_the_levels_show():
+    """A start palpated an interspace off leaves L1 outside the operator's points, and
+    the classifier's counts cannot tell at first: the stretch beyond is always worth
+    imaging, with points on L1 or without."""
     covered = [(-0.1, 0.1)]  # the operator's stretch is done
-    seen = pl.row_gain(_obs(probe_y=0.1, covered=covered))
-    unseen = pl.row_gain(_obs(probe_y=0.1, covered=covered, points=(0, 1, 1, 1, 1)))
     centres = REGION[1, 1] - (np.arange(H) + 0.5) * 0.28 / H
     beyond = (centres > 0.105) & (centres < 0.14)
-    assert np.all(unseen[beyond] > seen[beyond] + 0.5)
-    k = _entry(pl.predict(_obs(probe_y=0.1, covered=covered, points=(0, 1, 1, 1, 1)))[0], pl)
+    below = (centres < -0.105) & (centres > -0.14)
+    wide = GreedyPlanner(_env(), PlannerSettings(explore_m=0.04, unseen_gain=1.0))
+    narrow = GreedyPlanner(_env(), PlannerSettings(explore_m=0.0, unseen_gain=1.0))
+    for points in ((1, 1, 1, 1, 1), (0, 1, 1, 1, 0)):
+        obs = _obs(probe_y=0.1, covered=covered, points=points)
+        g, g0 = wide.row_gain(obs), narrow.row_gain(obs)
+        assert np.all(g[beyond] > g0[beyond] + 0.5) and np.all(g[below] > g0[below] + 0.5)
+    np.testing.assert_array_equal(
+        wide.row_gain(_obs(probe_y=0.1, covered=covered)),
+        wide.row_gain(_obs(probe_y=0.1, covered=covered, points=(0, 1, 1, 1, 0))))
+    k = _entry(wide.predict(_obs(probe_y=0.1, covered=covered))[0], wide)
     assert MENU[k][1] > 0 or MENU[k][3] > 0  # cranial: a move or a cranial fan
 
 
