@@ -141,3 +141,13 @@ def test_planner_runs_an_episode_and_its_path_is_traced(tiny_env_kwargs, tmp_pat
         plt.close(fig)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("item, named", [("bogus=1,2", "bogus"), ("fan_cost_m=", "fan_cost_m"),
+                                         ("fan_cost_m=a,b", "fan_cost_m")])
+def test_a_bad_grid_is_named(item, named, capsys):
+    from agents.planner import main
+
+    with pytest.raises(SystemExit):
+        main(["--grid", item])
+    assert named in capsys.readouterr().err
