@@ -20,12 +20,16 @@ cannot tell at first, because the level classifier names the first vertebra it m
 when the path left can no longer buy a detour. Widening only while L1 (or L5) had no
 points, or while its completed shape's spread was wide, scored far worse on the training
 patients (see :class:`PlannerSettings`).
+
 A move images the rows it passes; a fan of 30 deg images about ``fan_reach_m`` ahead
 of (cranial fan) or behind (caudal fan) the probe and costs ``fan_cost_m`` of path
 equivalent; a fan is not repeated in the same 10 mm cell and direction in an episode,
 and a row's uncertainty gain halves with every segment of the planner that imaged it
-(imaging it again adds less). While the operator's stretch down to the end point is not
-all imaged, a segment must leave the path to reach it (less ``slack_m``).
+(imaging it again adds less). While the operator's stretch down to the end point is
+not all imaged, a segment must leave the path to reach it (less ``slack_m``). The
+planner does not stop while L1 or L5 has no points and some entry can still run (with
+L5 missing and nothing scoring, it moves on caudally, if need be by the last
+millimetres of path that no menu move fits).
 """
 
 from __future__ import annotations
@@ -38,6 +42,7 @@ import numpy as np
 import torch
 
 from agents.rollout import finite_stats, run_episode
+from envs.core.labels import LUMBAR
 from envs.sweep.env import LumbarSweepEnv
 from envs.sweep.menu import MENU, menu_actions
 from envs.sweep.observation import VECTOR_FIELDS, world_xy
@@ -171,6 +176,16 @@ class GreedyPlanner:
                  if tilt == 0 and dy < 0 and -dy <= left + 1e-9]
         return min(moves)[1] if moves else None
 
+    def _rest_caudally(self) -> np.ndarray | None:
+        """The env action moving the probe caudally by all the path left (more than
+        1 mm, less than the menu's shortest move), or None."""
+        left = float(self.env.budget_m - self.env.path_m)
+        if left <= 1e-3:
+            return None
+        action = self.table[0].copy()  # a plain caudal move of the menu, shortened
+        action[1] = -min(left, self.env.config.max_step_m) / self.env.config.max_step_m
+        return action
+
     @staticmethod
     def _fan_key(y_m: float, tilt_deg: float) -> tuple[int, int]:
         return int(np.floor(y_m / 0.01)), int(np.sign(tilt_deg))
@@ -182,14 +197,21 @@ class GreedyPlanner:
             self._visits = np.zeros(h)
         sc = self.scores(observation)
         k = int(np.argmax(sc))
+        vec = observation["vector"]
+        no_l5 = vec[_IDX[f"points_{LUMBAR[-1]}"]] <= 0
         if np.isfinite(sc[k]):
-            if sc[k] < self.settings.stop_gain:
+            if sc[k] < self.settings.stop_gain and not (
+                    no_l5 or vec[_IDX[f"points_{LUMBAR[0]}"]] <= 0):
                 return self.table[-1].copy(), None  # nothing worth its path: stop
         else:
-            fallback = (self._toward_end() if self._caudal_target(observation) is not None
-                        else None)
+            fallback = (self._toward_end() if no_l5 or self._caudal_target(observation)
+                        is not None else None)
             if fallback is None:
-                return self.table[-1].copy(), None  # nothing it can pay for: stop
+                rest = self._rest_caudally() if no_l5 or self._caudal_target(
+                    observation) is not None else None
+                # the menu's shortest move is over the path left: the rest of it
+                # caudally, else nothing it can pay for: stop
+                return (self.table[-1].copy() if rest is None else rest), None
             k = fallback  # no slack left: straight on toward the end point
         region = np.asarray(self.env.patient.region_m, dtype=np.float64)
         y = float(_point(observation["vector"], "probe", region)[1])

@@ -84,8 +84,11 @@ def test_stops_when_nothing_is_left_or_the_budget_is_spent():
     env = _env(path_m=0.3 - 0.005)
     broke = GreedyPlanner(env)
     obs = _obs(uncertain=[(-0.14, 0.14)])
-    assert np.all(~np.isfinite(broke.scores(obs)))  # nothing it can pay for
-    assert broke.predict(obs)[0][3] == 1.0
+    assert np.all(~np.isfinite(broke.scores(obs)))  # no menu entry it can pay for
+    rest = broke.predict(obs)[0]  # the stretch to the end point is not imaged:
+    assert rest[3] != 1.0 and rest[1] * 0.04 == pytest.approx(-0.005, abs=1e-6)  # 5 mm
+    spent = GreedyPlanner(_env(path_m=0.3 - 0.0005))
+    assert spent.predict(obs)[0][3] == 1.0  # under a millimetre left: stop
 
 
 def test_keeps_the_path_to_the_end_point_and_fans_once():
@@ -151,3 +154,25 @@ def test_a_bad_grid_is_named(item, named, capsys):
     with pytest.raises(SystemExit):
         main(["--grid", item])
     assert named in capsys.readouterr().err
+
+
+def test_does_not_stop_while_l5_has_no_points():
+    """Nothing worth its path by the gains, but L5 unseen: it goes on, and when the menu's
+    shortest move is over the path left, it spends the rest of the path caudally."""
+    pl = GreedyPlanner(_env(), PlannerSettings(stop_gain=1e9))
+    done = _obs(covered=[(-0.14, 0.14)], points=(1, 1, 1, 1, 0))
+    assert pl.predict(done)[0][3] != 1.0  # not the stop entry
+    assert pl.predict(_obs(covered=[(-0.14, 0.14)]))[0][3] == 1.0  # all seen: stops
+    env = _env(path_m=0.3 - 0.006)  # 6 mm left, the shortest move is 10 mm
+    pl = GreedyPlanner(env)
+    obs = _obs(probe_y=-0.05, covered=[(-0.14, 0.14)], points=(1, 1, 1, 1, 0))
+    action = pl.predict(obs)[0]
+    env.steps = 1
+    for _ in range(3):  # the free fans first, once each
+        if action[4] == 0.0:
+            break
+        action = pl.predict(obs)[0]
+    assert action[3] != 1.0 and action[4] == 0.0
+    assert action[1] * 0.04 == pytest.approx(-0.006, abs=1e-6)  # dy (m): the path left
+    seen = GreedyPlanner(env, PlannerSettings(stop_gain=1e9))
+    assert seen.predict(_obs(probe_y=-0.05, covered=[(-0.14, 0.14)]))[0][3] == 1.0
