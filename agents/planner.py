@@ -67,8 +67,10 @@ class PlannerSettings:
     (``python -m agents.planner --patients 30 --perception learned``, 2026-12-24): mean CD
     16.33 at a fan cost of 0.01 m (16.38 at 0.005, 48.54 at 0.03, whatever
     ``explore_m``). With the widening only while L1 or L5 had no points (the rule
-    before), the same grid point scored 263.13. The other defaults come from an earlier
-    grid (four training patients, oracle perception, 2026-12-23)."""
+    before), the same grid point scored 263.13. With the two end rules added after that
+    grid (no stop while L1 or L5 has no points; the last millimetres of path spent
+    caudally) the chosen point scores 14.61 on the same patients. The other defaults
+    come from an earlier grid (four training patients, oracle perception, 2026-12-23)."""
 
     unseen_gain: float = 0.5
     explore_m: float = 0.02
