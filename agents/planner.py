@@ -206,15 +206,15 @@ class GreedyPlanner:
                     no_l5 or vec[_IDX[f"points_{LUMBAR[0]}"]] <= 0):
                 return self.table[-1].copy(), None  # nothing worth its path: stop
         else:
-            fallback = (self._toward_end() if no_l5 or self._caudal_target(observation)
-                        is not None else None)
+            # nothing scores: straight on toward the end point while its stretch is not
+            # all imaged or L5 has no points (by the rest of the path when no menu move
+            # fits), else nothing it can pay for: stop
+            onward = no_l5 or self._caudal_target(observation) is not None
+            fallback = self._toward_end() if onward else None
             if fallback is None:
-                rest = self._rest_caudally() if no_l5 or self._caudal_target(
-                    observation) is not None else None
-                # the menu's shortest move is over the path left: the rest of it
-                # caudally, else nothing it can pay for: stop
+                rest = self._rest_caudally() if onward else None
                 return (self.table[-1].copy() if rest is None else rest), None
-            k = fallback  # no slack left: straight on toward the end point
+            k = fallback
         region = np.asarray(self.env.patient.region_m, dtype=np.float64)
         y = float(_point(observation["vector"], "probe", region)[1])
         dy, tilt_deg = MENU[k][1], MENU[k][3]
@@ -250,6 +250,24 @@ def tune(env, patients: list[str], grid: dict | None = None, seed: int = 0,
     return PlannerSettings(**{n: best[n] for n in names}), rows
 
 
+def parse_grid(items: list[str]) -> dict[str, tuple[float, ...]]:
+    """``["NAME=V1,V2", ...]`` -> ``{NAME: (V1, V2)}`` for :func:`tune`; ValueError naming
+    an entry whose NAME is not a :class:`PlannerSettings` field or whose values are not
+    numbers."""
+    names = set(PlannerSettings.__dataclass_fields__)
+    grid = {}
+    for item in items:
+        name, _, values = item.partition("=")
+        if name not in names or not values:
+            raise ValueError(f"--grid entries are NAME=V1,V2 with NAME one of "
+                             f"{sorted(names)}, got {item!r}")
+        try:
+            grid[name] = tuple(float(v) for v in values.split(","))
+        except ValueError:
+            raise ValueError(f"--grid {name}: values must be numbers, got {values!r}") from None
+    return grid
+
+
 def main(argv: list[str] | None = None) -> dict:
     """``python -m agents.planner``: tune the settings on training patients."""
     p = argparse.ArgumentParser(description="Tune the greedy planner on training patients.")
@@ -263,19 +281,10 @@ def main(argv: list[str] | None = None) -> dict:
                         "defaults), e.g. fan_cost_m=0.005,0.01 explore_m=0.02,0.04; "
                         "default TUNE_GRID")
     a = p.parse_args(argv)
-    grid = None
-    if a.grid:
-        grid = {}
-        names = set(PlannerSettings.__dataclass_fields__)
-        for item in a.grid:
-            name, _, values = item.partition("=")
-            if name not in names or not values:
-                p.error(f"--grid entries are NAME=V1,V2 with NAME one of {sorted(names)}, "
-                        f"got {item!r}")
-            try:
-                grid[name] = tuple(float(v) for v in values.split(","))
-            except ValueError:
-                p.error(f"--grid {name}: values must be numbers, got {values!r}")
+    try:
+        grid = parse_grid(a.grid) if a.grid else None
+    except ValueError as exc:
+        p.error(str(exc))
     torch.set_num_threads(1)
     src = SyntheticPatients(range(a.first_seed, a.first_seed + a.patients),
                             population=a.population)
