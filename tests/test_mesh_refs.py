@@ -2,6 +2,7 @@
 meshes go at once, not at the next full garbage collection."""
 
 import gc
+import pickle
 import weakref
 from contextlib import contextmanager
 
@@ -58,6 +59,8 @@ def test_the_helpers_still_work_and_see_edits():
     assert dist[0] == pytest.approx(1.0, abs=2e-2)
     assert len(mesh.visual.face_colors) == len(mesh.faces)
     assert mesh.permutate.transform().vertices.shape == mesh.vertices.shape
+    again = pickle.loads(pickle.dumps(mesh))  # the phantom cache pickles meshes
+    np.testing.assert_allclose(_hits(again), [0.0, 2.0], atol=1e-6)
 
 
 def test_a_helper_used_after_its_mesh_is_gone_says_so():
