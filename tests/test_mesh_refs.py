@@ -1,6 +1,7 @@
 """Meshes freed by reference counting (envs.core.mesh_refs): a dropped patient's
 meshes go at once, not at the next full garbage collection."""
 
+import copy
 import gc
 import pickle
 import weakref
@@ -61,6 +62,8 @@ def test_the_helpers_still_work_and_see_edits():
     assert mesh.permutate.transform().vertices.shape == mesh.vertices.shape
     again = pickle.loads(pickle.dumps(mesh))  # the phantom cache pickles meshes
     np.testing.assert_allclose(_hits(again), [0.0, 2.0], atol=1e-6)
+    assert again.ray.mesh is again  # a plain trimesh again
+    np.testing.assert_allclose(_hits(copy.deepcopy(mesh)), [0.0, 2.0], atol=1e-6)
 
 
 def test_a_helper_used_after_its_mesh_is_gone_says_so():

@@ -14,7 +14,8 @@ episode, which costs about 170 ms there).
 
 :func:`weak_helpers` rewires those back references to weak ones, so a mesh goes as soon
 as its last outside reference does. The helpers keep working while the mesh lives; a
-helper used after its mesh has gone raises ``ReferenceError``.
+helper used after its mesh has gone raises ``ReferenceError``. A wired mesh pickles as a
+plain one (its copy's helpers hold the copy strongly again).
 """
 
 from __future__ import annotations
@@ -25,6 +26,45 @@ import trimesh
 
 #: Helper attributes of a ``trimesh.Trimesh`` that may refer back to the mesh.
 HELPERS = ("ray", "permutate", "nearest", "_visual")
+
+
+def _same(obj):
+    """Unpickling helper: the object itself (see :meth:`_MeshRef.__reduce__`)."""
+    return obj
+
+
+class _MeshRef:
+    """A weak stand-in for a mesh: attribute reads and writes go to the mesh while it
+    lives (ReferenceError after). Pickled, it is the mesh itself, so an unpickled copy's
+    helpers point at that copy (as a plain trimesh's do; ``weakref.proxy`` would pickle
+    as a second, broken copy)."""
+
+    __slots__ = ("_ref", "__weakref__")
+
+    def __init__(self, mesh) -> None:
+        object.__setattr__(self, "_ref", weakref.ref(mesh))
+
+    def _mesh(self):
+        mesh = self._ref()
+        if mesh is None:
+            raise ReferenceError("the mesh of this trimesh helper has been freed")
+        return mesh
+
+    @property
+    def __class__(self):  # trimesh names classes by obj.__class__ (util.type_named)
+        return type(self._mesh())
+
+    def __hash__(self) -> int:  # a trimesh's hash is its data's (the caches' key)
+        return hash(self._mesh())
+
+    def __getattr__(self, name):
+        return getattr(self._mesh(), name)
+
+    def __setattr__(self, name, value) -> None:
+        setattr(self._mesh(), name, value)
+
+    def __reduce__(self):
+        return _same, (self._mesh(),)
 
 
 class _WeakMethod:
@@ -42,6 +82,12 @@ class _WeakMethod:
             raise ReferenceError("the mesh of this trimesh helper has been freed")
         return method(*args, **kwargs)
 
+    def __reduce__(self):
+        method = self._ref()
+        if method is None:
+            raise ReferenceError("the mesh of this trimesh helper has been freed")
+        return _same, (method,)
+
 
 def weak_helpers(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """``mesh`` with every back reference of its helpers (:data:`HELPERS`, and the
@@ -52,14 +98,14 @@ def weak_helpers(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
     """
     if not isinstance(mesh, trimesh.Trimesh):
         raise ValueError(f"mesh must be a trimesh.Trimesh, got {type(mesh).__name__}")
-    proxy = weakref.proxy(mesh)
+    ref = _MeshRef(mesh)
     for name in HELPERS:
         helper = vars(mesh).get(name)
         if helper is None:
             continue
         for attr, value in list(vars(helper).items()):
             if value is mesh:
-                setattr(helper, attr, proxy)
+                setattr(helper, attr, ref)
             elif getattr(getattr(value, "_id_function", None), "__self__", None) is mesh:
                 value._id_function = _WeakMethod(value._id_function)
     return mesh
