@@ -150,7 +150,7 @@ class GreedyPlanner:
         h = observation["maps"].shape[1]
         gain = self.row_gain(observation)
         y = _point(vec, "probe", region)[1]
-        left = float(env.budget_m - env.path_m)
+        left = self._path_left()
         target = self._caudal_target(observation)
         out = np.full(len(MENU), -np.inf)
         for k, (_, dy, _, tilt_deg) in enumerate(MENU):
@@ -171,9 +171,13 @@ class GreedyPlanner:
                 out[k] = float(gain[sorted(rows)].sum()) / cost
         return out
 
+    def _path_left(self) -> float:
+        """Path (m) the episode's budget has left."""
+        return float(self.env.budget_m - self.env.path_m)
+
     def _toward_end(self) -> int | None:
         """The longest plain caudal move of the menu the path left pays for, or None."""
-        left = float(self.env.budget_m - self.env.path_m)
+        left = self._path_left()
         moves = [(dy, k) for k, (_, dy, _, tilt) in enumerate(MENU)
                  if tilt == 0 and dy < 0 and -dy <= left + 1e-9]
         return min(moves)[1] if moves else None
@@ -181,7 +185,7 @@ class GreedyPlanner:
     def _rest_caudally(self) -> np.ndarray | None:
         """The env action moving the probe caudally by all the path left (more than
         1 mm, less than the menu's shortest move), or None."""
-        left = float(self.env.budget_m - self.env.path_m)
+        left = self._path_left()
         if left <= 1e-3:
             return None
         action = self.table[0].copy()  # a plain caudal move of the menu, shortened
@@ -216,7 +220,7 @@ class GreedyPlanner:
                 return (self.table[-1].copy() if rest is None else rest), None
             k = fallback
         region = np.asarray(self.env.patient.region_m, dtype=np.float64)
-        y = float(_point(observation["vector"], "probe", region)[1])
+        y = float(_point(vec, "probe", region)[1])
         dy, tilt_deg = MENU[k][1], MENU[k][3]
         self._visits[self._rows(y, y + dy, region, h)] += 1
         if tilt_deg != 0:

@@ -290,6 +290,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0, help="anatomy seed of the patient")
     p.add_argument("--spacing-mm", type=float, default=1.0, help="phantom and mesh spacing")
     args = p.parse_args(argv)
+    if args.churn_patients < 0:
+        p.error(f"--churn-patients must be >= 0, got {args.churn_patients}")
     import torch
 
     torch.set_num_threads(1)
@@ -315,8 +317,6 @@ def main(argv: list[str] | None = None) -> int:
         figures["rss_per_env_mb"] = rss_per_env(sp)
         print(f"RSS per env {figures['rss_per_env_mb']:.0f} MB")
         figures["pusher_v5_steps_per_s_after"] = pusher_steps_per_s()
-    if args.churn_patients < 0:
-        p.error(f"--churn-patients must be >= 0, got {args.churn_patients}")
     if args.vector_robustness:
         key, rsource = "vector_robustness_oracle", source
         if args.churn_patients:

@@ -33,6 +33,14 @@ def _same(obj):
     return obj
 
 
+def _alive(ref):
+    """The referent of the weak reference ``ref``; ReferenceError once it is gone."""
+    obj = ref()
+    if obj is None:
+        raise ReferenceError("the mesh of this trimesh helper has been freed")
+    return obj
+
+
 class _MeshRef:
     """A weak stand-in for a mesh: attribute reads and writes go to the mesh while it
     lives (ReferenceError after). Pickled, it is the mesh itself, so an unpickled copy's
@@ -45,10 +53,7 @@ class _MeshRef:
         object.__setattr__(self, "_ref", weakref.ref(mesh))
 
     def _mesh(self):
-        mesh = self._ref()
-        if mesh is None:
-            raise ReferenceError("the mesh of this trimesh helper has been freed")
-        return mesh
+        return _alive(self._ref)
 
     @property
     def __class__(self):  # trimesh names classes by obj.__class__ (util.type_named)
@@ -77,16 +82,10 @@ class _WeakMethod:
         self._ref = weakref.WeakMethod(method)
 
     def __call__(self, *args, **kwargs):
-        method = self._ref()
-        if method is None:
-            raise ReferenceError("the mesh of this trimesh helper has been freed")
-        return method(*args, **kwargs)
+        return _alive(self._ref)(*args, **kwargs)
 
     def __reduce__(self):
-        method = self._ref()
-        if method is None:
-            raise ReferenceError("the mesh of this trimesh helper has been freed")
-        return _same, (method,)
+        return _same, (_alive(self._ref),)
 
 
 def weak_helpers(mesh: trimesh.Trimesh) -> trimesh.Trimesh:
