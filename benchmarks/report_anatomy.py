@@ -19,11 +19,12 @@ from benchmarks._common import DEFAULT_OUT, write_report
 from envs.core.labels import LUMBAR
 from envs.world.anatomy import sample_spine
 from envs.world.morphometry import (
+    ANGLES,
     MEASURES,
-    REFERENCE,
     disc_gaps_mm,
     lamina_overlap_mm,
     measure_spine,
+    reference,
 )
 from envs.world.phantom import Phantom
 
@@ -91,7 +92,7 @@ def main() -> None:
     for i, lev in enumerate(LUMBAR):
         for m in MEASURES:
             x = np.asarray(vals[lev][m], dtype=float)
-            ref, sd = REFERENCE[m][0][i], REFERENCE[m][1]
+            ref, sd = reference(m, i)
             mean = float(np.nanmean(x))
             row = {"ref": ref, "sd_ref": sd, "mean": mean, "sd": float(np.nanstd(x)),
                    "min": float(np.nanmin(x)), "max": float(np.nanmax(x)),
@@ -101,7 +102,8 @@ def main() -> None:
                 out = int(np.sum(~np.isfinite(x) | (np.abs(x - ref) > 3 * sd)))
                 n_checked += 1
                 n_out_sd += abs(z) > 1.0
-                n_out_mean += abs(mean - ref) / ref > 0.15
+                # (a relative error means nothing for angles near 0 deg)
+                n_out_mean += m not in ANGLES and abs(mean - ref) / abs(ref) > 0.15
                 n_out_range += out
                 row.update(z=float(z), mean_error=float((mean - ref) / ref), outside_3sd=out)
                 cells = f"{ref:.1f} | {sd:.1f}", f"{z:+.2f}", str(out)
@@ -153,11 +155,12 @@ summarised in FACTS.md (typical SD 2-4 mm); canal area from Panjabi et al. 1992 
 L2 281, L3 280, L5 330 mm^2; L4 not in our sources; SD 50 mm^2 typical of CT series,
 Griffith et al. 2016).
 
-Drawn from published means but not measured here: the transverse pedicle angle (Zindrick
-et al. 1987, Spine 12:160: 10.9, 12.0, 14.4, 17.7, 29.8 deg at L1-L5) and the sagittal
-pedicle angle (Zindrick: L1 2.4, L5 -1.8 deg). The pedicles are short between the body
-and the laminae (7-11 mm), and their walls are blended at both ends, so no straight
-stretch of wall is left to measure an angle on.
+Pedicle angles, measured on the meshes (envs.world.morphometry: the medial wall's slope
+and the lower border's, over the wall's straight stretch): Zindrick et al. 1987 (Spine
+12:160) transverse angle 10.9, 12.0, 14.4, 17.7, 29.8 deg at L1-L5, with the SDs of the
+generator's draw (4-6 deg); sagittal angle L1 2.4, L5 -1.8 deg (L2-L4 interpolated for
+the draw, not checked), SD 3 deg. Angles are in degrees; the 15 % criterion is not
+applied to them.
 
 Modelled without a per-level published mean in our sources (Bogduk, Clinical anatomy of
 the lumbar spine and sacrum, 2005, describes each): the lamina inclination (25 +- 4 deg,

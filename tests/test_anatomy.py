@@ -10,11 +10,11 @@ from envs.core.labels import LUMBAR
 from envs.world.anatomy import main, sample_spine
 from envs.world.morphometry import (
     MEASURES,
-    REFERENCE,
     check_against_reference,
     disc_gaps_mm,
     lamina_overlap_mm,
     measure_spine,
+    reference,
 )
 
 LANDMARKS = ("body_center", "spinous_tip", "lamina_center", "tp_right", "tp_left",
@@ -99,11 +99,28 @@ def test_morphometry_in_published_range(spine0):
     for i, lev in enumerate(LUMBAR):
         for m in MEASURES:
             mean = np.mean([v[lev][m] for v in values])
-            ref, sd = REFERENCE[m][0][i], REFERENCE[m][1]
+            ref, sd = reference(m, i)
             # a mean of 3 spines: its own SD is 0.58 of the population's, hence 1.5 SD
             # (benchmarks/report_anatomy.py checks 1 SD over 100 spines)
             if np.isfinite(ref):
                 assert abs(mean - ref) <= max(0.15 * ref, 1.5 * sd), (lev, m, mean, ref)
+
+
+def test_pedicle_angles_measured_on_the_mesh_follow_the_draw():
+    """The pedicle angles measured on 0.5 mm meshes (the medial wall and the lower
+    border, envs.world.morphometry) against the angles the generator drew: every level
+    of two spines within 4 deg (transverse) and 5 deg (sagittal; the 0.5 mm lattice
+    is a large step over a 2-5 mm stretch). Before the pedicles were blended into the
+    body with a 1 mm radius (2.5 mm like the other parts), no straight wall was left:
+    L1-L3 measured 4-9 deg off on average."""
+    for seed in (0, 5):
+        spine = sample_spine(seed, spacing_m=0.5e-3)
+        values = measure_spine(spine)
+        for lev in LUMBAR:
+            P = spine.params["levels"][lev]
+            drawn = 0.5 * (P["ped_angle_r"] + P["ped_angle_l"])
+            assert abs(values[lev]["pedicle_transverse"] - drawn) < 4.0, (seed, lev, values[lev])
+            assert abs(values[lev]["pedicle_sagittal"] - P["ped_sag"]) < 5.0, (seed, lev)
 
 
 def test_laminae_overlap_like_shingles(spine0):

@@ -17,6 +17,14 @@ inside the body or the canal and the first surface crossing is used. Millimetres
   frame at the height of the narrowest interpedicular width. Not a sampled size: it
   follows from the canal's width, depth and shape, so it checks the shape of the
   arch against Panjabi 1992 independently of the draws.
+- ``pedicle_transverse`` / ``pedicle_sagittal`` (degrees, mean of both sides): the
+  slope of the pedicle's medial wall (the canal's lateral wall, seen by rays from the
+  midline) in the axial plane, positive where the pedicles converge anteriorly; and
+  the slope of the pedicle's lower border along that wall (2 mm lateral of it),
+  positive where the front end is cranial (Zindrick et al. 1987's transverse and
+  sagittal angles). Each is taken over the straight stretch of the medial wall between
+  the body's posterolateral corner and the lamina's root, in three axial sections
+  1.5 mm apart about the narrowest interpedicular chord (median of the three).
 """
 
 from __future__ import annotations
@@ -28,10 +36,16 @@ from envs.core.labels import LUMBAR
 from envs.world.soft_tissue import estimate_frames
 
 MEASURES = ("body_width", "body_depth", "body_height", "interpedicular", "canal_depth",
-            "tp_span", "sp_length", "canal_area")
+            "tp_span", "sp_length", "canal_area", "pedicle_transverse", "pedicle_sagittal")
+#: A medial-wall stretch steeper than this (deg) is the body's corner, not a pedicle: the
+#: steepest published lumbar pedicles (L5, Zindrick et al. 1987) converge by under 45.
+MAX_PEDICLE_DEG = 60.0
+#: Measures in degrees (the others are mm or mm^2).
+ANGLES = ("pedicle_transverse", "pedicle_sagittal")
 
-#: FACTS.md section 4: per-level means L1..L5 (mm) and a typical SD (mm).
-REFERENCE: dict[str, tuple[tuple[float, ...], float]] = {
+#: FACTS.md section 4: per-level means L1..L5 (mm) and a typical SD (mm), or one SD per
+#: level.
+REFERENCE: dict[str, tuple[tuple[float, ...], float | tuple[float, ...]]] = {
     "body_width": ((40.0, 42.0, 45.0, 47.0, 49.0), 3.0),
     "body_depth": ((31.0, 33.0, 34.0, 35.0, 35.0), 2.5),
     "body_height": ((26.0, 26.0, 26.0, 25.0, 25.0), 2.0),
@@ -43,7 +57,19 @@ REFERENCE: dict[str, tuple[tuple[float, ...], float]] = {
     # mm^2; L4 is not in our sources (NaN: not checked). SD: typical of CT series
     # (Griffith et al. 2016, 1,080 adults), Panjabi's SEMs are not in our sources.
     "canal_area": ((320.0, 281.0, 280.0, float("nan"), 330.0), 50.0),
+    # Zindrick et al. 1987 (Spine 12:160): transverse angle L1..L5, with the SDs of the
+    # generator's draw (envs.world.anatomy); sagittal angle L1 2.4, L5 -1.8 deg, L2-L4
+    # interpolated (not checked there: NaN), SD 3 deg.
+    "pedicle_transverse": ((10.9, 12.0, 14.4, 17.7, 29.8), (4.0, 4.0, 4.5, 5.0, 6.0)),
+    "pedicle_sagittal": ((2.4, float("nan"), float("nan"), float("nan"), -1.8), 3.0),
 }
+
+
+def reference(measure: str, level_index: int) -> tuple[float, float]:
+    """(published mean, SD) of ``measure`` at lumbar level ``level_index`` (0: L1); the
+    mean is NaN where our sources give none."""
+    means, sd = REFERENCE[measure]
+    return float(means[level_index]), float(sd[level_index] if isinstance(sd, tuple) else sd)
 
 
 def _first_hits(mesh: trimesh.Trimesh, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
@@ -117,9 +143,13 @@ def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[st
     out["canal_area"] = _canal_area(mesh, fr, ys, ipw, z_post)
     v = fr.local(np.asarray(mesh.vertices))
     out["tp_span"] = float(v[:, 0].max() - v[:, 0].min())
+    out["pedicle_transverse"] = out["pedicle_sagittal"] = np.nan
     if np.any(np.isfinite(back)):
         best = np.nanmin(back)
         out["canal_depth"] = float(best + 0.5)
+        if np.any(np.isfinite(ipw)):
+            out["pedicle_transverse"], out["pedicle_sagittal"] = _pedicle_angles(
+                mesh, fr, float(ys[np.nanargmin(ipw)]), z_post, zc2 + best)
         # the spinous length from the laminae's front at mid height: the middle of the
         # run of rays that meet it (the inclined front recedes from its upper edge down)
         yf = np.arange(-25.0, 20.01, 1.0)
@@ -176,6 +206,80 @@ def _canal_area(mesh, fr: _Frame, ys: np.ndarray, ipw: np.ndarray, z_post: float
             a = _polygon_area(xz)
             best = a if not np.isfinite(best) or a < best else best
     return best
+
+
+def _straight_wall(zs: np.ndarray, x: np.ndarray, tol_mm: float = 0.06,
+                   end_mm: float = 1.5) -> tuple[int, int] | None:
+    """Index range (inclusive) of the pedicle's medial wall in a profile ``x`` (mm, the
+    distance from the midline to the canal's wall at depths ``zs``, NaN where no wall):
+    the longest stretch that ends ``end_mm`` in front of the wall's most lateral point
+    (where the lamina turns back to the midline) and stays within ``tol_mm`` of its own
+    line. A stretch steeper than ``MAX_PEDICLE_DEG`` is the body's posterolateral
+    corner, not a pedicle wall (None)."""
+    ok = np.isfinite(x)
+    if ok.sum() < 6:
+        return None
+    i0 = int(np.argmax(ok))
+    peak = int(np.argmax(np.where(ok, x, -np.inf)))
+    b = int(np.searchsorted(zs, zs[peak] - end_mm))
+    a = b - 4
+    if a < i0 or not ok[a:b + 1].all():
+        return None
+
+    def straight(a: int) -> bool:
+        k = np.polyfit(zs[a:b + 1], x[a:b + 1], 1)
+        return bool(np.abs(np.polyval(k, zs[a:b + 1]) - x[a:b + 1]).max() <= tol_mm)
+
+    if not straight(a):
+        return None
+    while a > i0 and ok[a - 1] and straight(a - 1):
+        a -= 1
+    if np.degrees(np.arctan(np.polyfit(zs[a:b + 1], x[a:b + 1], 1)[0])) > MAX_PEDICLE_DEG:
+        return None
+    return a, b
+
+
+def _pedicle_angles(mesh, fr: _Frame, y0: float, z_post: float, z_back: float
+                    ) -> tuple[float, float]:
+    """(transverse, sagittal) pedicle angle (deg, mean of the two sides; see the module
+    doc) from axial sections about height ``y0`` (mm), between the posterior wall
+    ``z_post`` and the back of the canal on the midline ``z_back`` (mm; behind it the
+    rays would start in bone)."""
+    zs = np.arange(z_post + 0.5, z_back - 0.5, 0.25)
+    sides = []
+    for s in (1, -1):
+        per_height = []
+        for y in (y0 - 1.5, y0, y0 + 1.5):
+            o = np.c_[np.zeros_like(zs), np.full_like(zs, y), zs]
+            xm = _ray(mesh, fr, o, [s, 0, 0])
+            xm[xm > 25.0] = np.nan
+            run = _straight_wall(zs, xm)
+            if run is None:
+                continue
+            a, b = run
+            z, x = zs[a:b + 1], xm[a:b + 1]
+            transverse = np.degrees(np.arctan(np.polyfit(z, x, 1)[0]))
+            # the pedicle's lower border (the inferior vertebral notch: nothing below
+            # it, while the articular process and, at L5, the transverse process sit
+            # on its upper border) seen from 2 mm inside its medial wall
+            inside = np.c_[s * (x + 2.0), np.full_like(z, y), z]
+            down = _ray(mesh, fr, inside, [0, -1, 0])
+            keep = np.isfinite(down) & (down < 15.0)
+            sagittal = (np.degrees(np.arctan(np.polyfit(z[keep], down[keep], 1)[0]))
+                        if keep.sum() >= 3 else np.nan)
+            per_height.append((transverse, sagittal))
+        if per_height:
+            sides.append([_finite_stat(np.median, col) for col in np.asarray(per_height).T])
+    if not sides:
+        return float("nan"), float("nan")
+    t, g = (_finite_stat(np.mean, col) for col in np.asarray(sides).T)
+    return t, g
+
+
+def _finite_stat(stat, values: np.ndarray) -> float:
+    """``stat`` of the finite ``values``; NaN when there are none."""
+    v = values[np.isfinite(values)]
+    return float(stat(v)) if len(v) else float("nan")
 
 
 def measure_spine(spine) -> dict[str, dict[str, float]]:
@@ -254,10 +358,11 @@ def check_against_reference(values: dict[str, dict[str, float]]) -> list[str]:
         if lev not in values:
             continue
         for m in MEASURES:
-            mean, sd = REFERENCE[m][0][i], REFERENCE[m][1]
+            mean, sd = reference(m, i)
             if not np.isfinite(mean):
                 continue
             v = values[lev][m]
+            unit = "deg" if m in ANGLES else "mm"
             if not np.isfinite(v) or abs(v - mean) > 3 * sd:
-                bad.append(f"{lev} {m} = {v:.1f} mm (reference {mean} +- 3 x {sd})")
+                bad.append(f"{lev} {m} = {v:.1f} {unit} (reference {mean} +- 3 x {sd})")
     return bad

@@ -29,6 +29,10 @@ import numpy as np
 from envs.world import sdf
 
 BLEND_MM = 2.5  #: smooth-union radius between parts
+#: smooth-union radius of the pedicles with the body: smaller, so the pedicle keeps a
+#: straight medial wall between the body and the lamina (its waist on axial CT) over
+#: which its angles can be measured (envs.world.morphometry)
+PEDICLE_BLEND_MM = 1.0
 #: how far the blend of the two laminae fills the front of their midline junction (mm,
 #: measured); the laminae are set back by it so the canal keeps its sampled depth
 LAMINA_FILL_MM = 0.8
@@ -198,7 +202,7 @@ def vertebra_program(P: dict, joint_up: dict[int, Joint] | None,
         lo, hi = _box_of([front, back], max(hx, hy) + 1.0)
         rows.append(sdf.part_row(sdf.ELLCYL,
                                  sdf.cylinder_params(front, back, (0, 1, 0), hx, hy, 1.5),
-                                 lo, hi, BLEND_MM))
+                                 lo, hi, PEDICLE_BLEND_MM))
         # Lamina: from the back of the pedicle to the midline, a little past it.
         J = np.array([_lamina_root_x(P, s, PW), g["lam_y"],
                       lam_z(b + P["Lp"] - 1.0, g["lam_y"]) - 0.5 * g["lam_shift"]])
