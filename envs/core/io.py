@@ -24,8 +24,8 @@ MANIFEST = WEIGHTS_DIR / "manifest.json"
 #: their output changes, so cached training data of an older version is never reused.
 # 2: TGC preset per phantom kind; 3: skin level above L1; 4: vertebra shape features
 # (pedicle angles, inclined laminae, curved facets, ...); 5: their final shapes and the
-# soft-tissue layers
-DATA_VERSION = 5
+# soft-tissue layers; 6: pedicles blended into the body with a 1 mm radius
+DATA_VERSION = 6
 
 
 def cache_root() -> Path:
