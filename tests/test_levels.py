@@ -25,7 +25,7 @@ from perception.levels import (
 from perception.pointnet import PointNetSeg
 from perception.train import data
 from perception.train import levels as train_levels
-from perception.train.common import init_provenance
+from perception.train.common import init_provenance, world_tag
 from perception.train.levels import parse_args, split_sources
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -290,7 +290,8 @@ def test_training_sources_combine_and_bad_names_are_named():
 
 def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, monkeypatch):
     """A tiny run on toy ray casts writes weights and a manifest entry; --eval-only
-    scores those weights again and adds the scores to the same entry."""
+    scores those weights again and adds the scores to the same entry, under the world
+    version they were measured on."""
     monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
     monkeypatch.setattr(io_utils, "MANIFEST", tmp_path / "manifest.json")
     out = tmp_path / "level_pointnet.pt"
@@ -302,9 +303,10 @@ def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, m
     assert entry["file"] == out.name and "held_out_by_source" not in entry
     scores = train_levels.main([*common, "--eval-only", "--eval-source", "toy_raycast"])
     after = json.loads((tmp_path / "manifest.json").read_text())["level_pointnet"]
-    assert after["held_out_by_source"]["toy_raycast"]["accuracy"] == pytest.approx(
+    rescored = after["rescored"][world_tag()]
+    assert rescored["scores"]["toy_raycast"]["accuracy"] == pytest.approx(
         scores["toy_raycast"]["accuracy"])
-    assert after["created"] == entry["created"] and "--eval-only" in after["eval_command"]
+    assert after["created"] == entry["created"] and "--eval-only" in rescored["command"]
     assert not list(tmp_path.glob("*.tmp"))
 
 

@@ -186,3 +186,31 @@ def test_training_state_resumes_and_cache_heals(tmp_path):
     assert cached_arrays(npz, make)["a"].tolist() == [0, 1, 2] and len(made) == 1
     npz.write_bytes(b"broken")
     assert cached_arrays(npz, make)["a"].tolist() == [0, 1, 2] and len(made) == 2
+
+
+def test_train_segmentation_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path,
+                                                                           monkeypatch):
+    """A tiny run on procedural frames writes weights and a manifest entry; --eval-only
+    scores those weights on the same held-out frames (the same Dice) and records it
+    under the world version, keeping the training entry."""
+    import json
+
+    from envs.core import io as io_utils
+    from perception.train import segmentation as train_seg
+    from perception.train.common import world_tag
+
+    monkeypatch.setenv("ROBOUS_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(io_utils, "MANIFEST", tmp_path / "manifest.json")
+    out = tmp_path / "bone_unet.pt"
+    common = ["--source", "synthetic", "--train-patients", "1", "--val-patients", "1",
+              "--frames-per-patient", "4", "--crop", "32", "--out", str(out),
+              "--figure", str(tmp_path / "heldout.png")]
+    report = train_seg.main([*common, "--steps", "2", "--batch", "2"])
+    entry = json.loads((tmp_path / "manifest.json").read_text())["bone_unet"]
+    assert out.is_file() and entry["steps_done"] == 2 and "rescored" not in entry
+    scores = train_seg.main([*common, "--eval-only"])
+    assert scores["dice_pooled"] == pytest.approx(report["held_out"]["dice_pooled"], abs=1e-6)
+    after = json.loads((tmp_path / "manifest.json").read_text())["bone_unet"]
+    assert after["held_out"] == entry["held_out"] and after["created"] == entry["created"]
+    assert "--eval-only" in after["rescored"][world_tag()]["command"]
+    assert not list(tmp_path.glob("*.tmp"))

@@ -14,7 +14,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs.core.io import atomic_path, read_manifest, save_weights
+from envs.core.io import DATA_VERSION, atomic_path, read_manifest, save_weights, update_manifest
+from envs.world.ultrasound import SIMULATOR_VERSION
 
 
 def cached_arrays(path: Path, make: Callable[[], dict[str, np.ndarray]]) -> dict[str, np.ndarray]:
@@ -37,6 +38,27 @@ def command_line(module: str, argv: list[str] | None = None) -> str:
     arguments ``main`` was given, or the process's own)."""
     args = sys.argv[1:] if argv is None else argv
     return " ".join(["python", "-m", module, *map(shlex.quote, args)])
+
+
+def world_tag() -> str:
+    """The generators' version as a manifest key: ``data<DATA_VERSION>_sim<SIMULATOR_VERSION>``."""
+    return f"data{DATA_VERSION}_sim{SIMULATOR_VERSION}"
+
+
+def record_rescore(weights_name: str, file_name: str, scores: dict[str, Any], command: str
+                   ) -> None:
+    """Add held-out ``scores`` of already trained weights, measured on the current world,
+    to their manifest entry under ``rescored[world_tag()]`` (with the ``command``).
+
+    Raises:
+        ValueError: when the manifest has no entry for ``file_name``.
+    """
+    entry = read_manifest().get(weights_name)
+    if entry is None or entry.get("file") != file_name:
+        raise ValueError(f"the manifest has no entry for {file_name}; train it first")
+    entry["rescored"] = {**entry.get("rescored", {}),
+                         world_tag(): {"command": command, "scores": scores}}
+    update_manifest(weights_name, entry, created=entry.pop("created", None))
 
 
 def save_state(path: Path, model: torch.nn.Module, opt: torch.optim.Optimizer, step: int,

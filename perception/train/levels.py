@@ -37,7 +37,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from completion.synthetic import toy_spine
-from envs.core.io import cache_dir, read_manifest, update_manifest, write_json_atomic
+from envs.core.io import cache_dir, update_manifest, write_json_atomic
 from envs.world.anatomy import sample_spine
 from envs.world.ultrasound import SIMULATOR_VERSION
 from perception.levels import (
@@ -59,6 +59,7 @@ from perception.train.common import (
     command_line,
     init_provenance,
     parse_dataclass_args,
+    record_rescore,
     run_steps,
     seed_run,
 )
@@ -281,16 +282,11 @@ def held_out_sets(a: Args) -> dict[str, list]:
 
 def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
     """Score the weights at ``a.out`` on the held-out clouds of every ``--eval-source``
-    and add the scores to their manifest entry (``held_out_by_source``)."""
+    and add the scores to their manifest entry (``rescored``, by world version)."""
     clf = LevelClassifier.pretrained(a.out, device="cpu")
     by_source = {src: evaluate(clf, clouds) for src, clouds in held_out_sets(a).items()}
     if not a.no_manifest:
-        entry = read_manifest().get(WEIGHTS_NAME)
-        if entry is None or entry.get("file") != a.out.name:
-            raise ValueError(f"the manifest has no entry for {a.out.name}; train it first")
-        entry["held_out_by_source"] = {**entry.get("held_out_by_source", {}), **by_source}
-        entry["eval_command"] = command_line(MODULE, argv)
-        update_manifest(WEIGHTS_NAME, entry, created=entry.pop("created", None))
+        record_rescore(WEIGHTS_NAME, a.out.name, by_source, command_line(MODULE, argv))
     for src, s in by_source.items():
         print(src, {k: round(s[k], 4) for k in ("accuracy", "levels_misassigned",
                                                 "clouds_shifted", "sacrum_as_l5")},

@@ -40,6 +40,7 @@ from perception.train.common import (
     command_line,
     init_provenance,
     parse_dataclass_args,
+    record_rescore,
     run_steps,
     seed_run,
 )
@@ -70,6 +71,7 @@ class Args:
     figure: Path = WEIGHTS_FILE.with_name(f"{WEIGHTS_NAME}_heldout.png")
     no_manifest: bool = False
     no_randomise: bool = False  # no domain randomisation of the scanner settings
+    eval_only: bool = False  # score the weights at --out on the held-out frames, add to manifest
 
 
 def parse_args(argv: list[str] | None = None) -> Args:
@@ -171,19 +173,48 @@ def heldout_figure(path: Path, images: np.ndarray, pred: np.ndarray, truth: np.n
     save_figure(fig, path, dpi=80)
 
 
+def held_out(a: Args) -> tuple[tuple[np.ndarray, np.ndarray], tuple | None]:
+    """The held-out (images, masks), and those at the env probe (None without
+    ``--env-frames-per-patient``)."""
+    seeds = range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients)
+    val = load_set(seeds, a, "held-out frames")
+    env_val = (load_set(seeds, a, "held-out frames (env probe)", env=True)
+               if a.env_frames_per_patient else None)
+    return val, env_val
+
+
+def score(seg: BoneSegmenter, a: Args, val: tuple, env_val: tuple | None) -> dict:
+    """Held-out scores of ``seg`` (see :func:`evaluate`), the env probe's under
+    ``"env_probe"``."""
+    scores = evaluate(seg, *val, pixel_spacing_m(a))
+    if env_val is not None:
+        scores["env_probe"] = evaluate(seg, *env_val, pixel_spacing_m(a, env=True))
+    return scores
+
+
+def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
+    """Score the weights at ``a.out`` on the held-out frames of the current world and add
+    the scores to their manifest entry (``rescored``, by world version)."""
+    seg = BoneSegmenter.pretrained(a.out, device="cpu")
+    scores = score(seg, a, *held_out(a))
+    if not a.no_manifest:
+        record_rescore(WEIGHTS_NAME, a.out.name, scores, command_line(MODULE, argv))
+    print(scores)
+    return scores
+
+
 def main(argv: list[str] | None = None) -> dict:
     a = parse_args(argv)
     rng = seed_run(a.seed, a.threads)
+    if a.eval_only:
+        return evaluate_only(a, argv)
     train_x, train_y = load_set(range(a.train_patients), a, "train frames")
-    val_x, val_y = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
-                            "held-out frames")
+    (val_x, val_y), env_val = held_out(a)
     train_x, train_y = pad_to_multiple(train_x, train_y)
     env_sets = None
     if a.env_frames_per_patient:
         env_sets = pad_to_multiple(*load_set(range(a.train_patients), a,
                                              "train frames (env probe)", env=True))
-        env_val = load_set(range(HELD_OUT_SEED0, HELD_OUT_SEED0 + a.val_patients), a,
-                           "held-out frames (env probe)", env=True)
 
     init_from = init_provenance(a.init, WEIGHTS_FILE, WEIGHTS_NAME)
     model = (BoneSegmenter.pretrained(a.init, device="cpu").model.train() if a.init
@@ -221,9 +252,7 @@ def main(argv: list[str] | None = None) -> dict:
         model, opt, batch_loss, steps=a.steps, lr=a.lr, max_minutes=a.max_minutes,
         ckpt_every=a.ckpt_every, state_path=state_path, rng=rng, key=key, desc="train U-Net")
     seg = BoneSegmenter(model.eval(), device="cpu")
-    scores = evaluate(seg, val_x, val_y, pixel_spacing_m(a))
-    if env_sets is not None:
-        scores["env_probe"] = evaluate(seg, *env_val, pixel_spacing_m(a, env=True))
+    scores = score(seg, a, (val_x, val_y), env_val)
     pick = np.linspace(0, len(val_x) - 1, 8).astype(int)
     heldout_figure(a.figure, val_x[pick], seg.predict(val_x[pick]), val_y[pick])
     report = {"file": str(a.out.name), "command": command_line(MODULE, argv), "source": a.source,
