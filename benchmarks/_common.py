@@ -22,7 +22,9 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from envs.core.io import write_json_atomic
+import torch
+
+from envs.core.io import WeightsError, write_json_atomic
 
 DEFAULT_OUT = Path("results") / "bench"
 
@@ -48,6 +50,17 @@ def machine_info() -> dict[str, Any]:
     except Exception:  # noqa: BLE001
         pass
     return info
+
+
+def pretrained_or_fresh(cls, **kw) -> tuple[Any, bool]:
+    """``(cls.pretrained(**kw), False)`` where the shipped weights exist, else a fresh
+    network seeded with ``torch.manual_seed(0)`` and True: the cost of a forward pass
+    does not depend on the weights."""
+    try:
+        return cls.pretrained(**kw), False
+    except WeightsError:
+        torch.manual_seed(0)
+        return (cls(**kw) if kw else cls().eval()), True
 
 
 def median_time(fn: Callable[[], Any], repeats: int = 5, warmup: int = 1) -> float:

@@ -45,9 +45,8 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 import envs  # noqa: E402, F401 - registers the env id
-from benchmarks._common import DEFAULT_OUT, write_report  # noqa: E402
+from benchmarks._common import DEFAULT_OUT, pretrained_or_fresh, write_report  # noqa: E402
 from completion.model import ShapeCompleter  # noqa: E402
-from envs.core.io import WeightsError  # noqa: E402
 from envs.sweep.env import STAGES, LumbarSweepEnv  # noqa: E402
 from envs.sweep.vector import make_vector_env  # noqa: E402
 from envs.world.patients import SyntheticPatients  # noqa: E402
@@ -60,17 +59,14 @@ STOP_SHARE = 0.05
 
 def _components(perception: str) -> dict:
     """The shipped networks where their weights exist, else fresh ones (seeded)."""
-    torch.manual_seed(0)
     out, fresh = {}, []
     for name, cls, kw in (("completer", ShapeCompleter, {}),
                           ("segmenter", BoneSegmenter, {"device": "cpu"}),
                           ("level_classifier", LevelClassifier, {"device": "cpu"})):
         if name != "completer" and perception == "oracle":
             continue
-        try:
-            out[name] = cls.pretrained(**kw)
-        except WeightsError:
-            out[name] = cls(**kw) if kw else cls().eval()
+        out[name], is_fresh = pretrained_or_fresh(cls, **kw)
+        if is_fresh:
             fresh.append(name)
     return {"components": out, "fresh": fresh}
 
@@ -296,8 +292,6 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.churn_patients < 0:
         p.error(f"--churn-patients must be >= 0, got {args.churn_patients}")
-    import torch
-
     torch.set_num_threads(1)
     sp = args.spacing_mm * 1e-3
     source = SyntheticPatients([args.seed], spacing_m=sp, mesh_spacing_m=sp)

@@ -21,10 +21,9 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before NumPy loads it
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks._common import median_time, parse_args, write_report  # noqa: E402
+from benchmarks._common import median_time, parse_args, pretrained_or_fresh, write_report  # noqa: E402
 from completion.model import ShapeCompleter  # noqa: E402
 from envs.core.inference import openvino_available  # noqa: E402
-from envs.core.io import WeightsError  # noqa: E402
 from envs.world.us_probe import env_probe  # noqa: E402
 from perception.levels import LevelClassifier  # noqa: E402
 from perception.segmentation import BoneSegmenter  # noqa: E402
@@ -33,12 +32,10 @@ BACKENDS = ("torch", "openvino")
 
 
 def _load(cls, fresh: list[str], **kw):
-    try:
-        return cls.pretrained(**kw)
-    except WeightsError:
+    net, is_fresh = pretrained_or_fresh(cls, **kw)
+    if is_fresh:
         fresh.append(cls.__name__)
-        torch.manual_seed(0)
-        return cls(**kw) if kw else cls().eval()
+    return net
 
 
 def _compare(name: str, calls: dict, repeats: int) -> dict:
