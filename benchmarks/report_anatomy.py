@@ -53,6 +53,27 @@ def geometry_problems(spine) -> list[str]:
     return bad
 
 
+def drawn_angles(P: dict) -> dict[str, float]:
+    """The pedicle angles the generator drew for one level (deg, mean of the sides)."""
+    return {"pedicle_transverse": 0.5 * (P["ped_angle_r"] + P["ped_angle_l"]),
+            "pedicle_sagittal": float(P["ped_sag"])}
+
+
+def angle_tracking(vals: dict, drawn: dict) -> dict[str, dict[str, float]]:
+    """Per level and angle: the mean and SD of measured - drawn (deg), their correlation,
+    and how many spines were measured (the measurement can miss a wall: NaN)."""
+    out = {}
+    for lev in LUMBAR:
+        for m in ANGLES:
+            x, d = np.asarray(vals[lev][m], float), np.asarray(drawn[lev][m], float)
+            ok = np.isfinite(x)
+            err = x[ok] - d[ok]
+            out[f"{lev}/{m}"] = {"bias": float(err.mean()), "sd": float(err.std()),
+                                 "r": float(np.corrcoef(x[ok], d[ok])[0, 1]),
+                                 "n": int(ok.sum())}
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=100)
@@ -67,12 +88,15 @@ def main() -> None:
     depth = []
     lordosis = []
     overlap: dict[str, dict[str, list]] = {}
+    drawn = {lev: {m: [] for m in ANGLES} for lev in LUMBAR}
     t0 = time.perf_counter()
     for seed in range(a.seeds):
         spine = sample_spine(seed, spacing_m=a.spacing_mm * 1e-3)
         for lev, d in measure_spine(spine).items():
             for m in MEASURES:
                 vals[lev][m].append(d[m])
+            for m, v in drawn_angles(spine.params["levels"][lev]).items():
+                drawn[lev][m].append(v)
         for pair, d in lamina_overlap_mm(spine).items():
             for k, v in d.items():
                 overlap.setdefault(pair, {}).setdefault(k, []).append(v)
@@ -115,6 +139,13 @@ def main() -> None:
     shingles = {pair: {k: {"mean": float(np.nanmean(v)), "sd": float(np.nanstd(v)),
                            "min": float(np.nanmin(v)), "max": float(np.nanmax(v))}
                        for k, v in d.items()} for pair, d in overlap.items()}
+    tracking = angle_tracking(vals, drawn)
+    lines += ["", "| level | angle | measured - drawn (deg), mean +- SD | correlation | "
+              "spines measured |", "|---|---|---|---|---|"]
+    for key, t in tracking.items():
+        lev, m = key.split("/")
+        lines.append(f"| {lev} | {m} | {t['bias']:+.2f} +- {t['sd']:.2f} | {t['r']:.2f} | "
+                     f"{t['n']} |")
     lines += ["", "| laminae | lower edge behind the next upper edge (mm) | vertical gap (mm) |",
               "|---|---|---|"]
     for pair, d in shingles.items():
@@ -128,6 +159,7 @@ def main() -> None:
         "means_more_than_1sd_off": int(n_out_sd),
         "means_off_by_more_than_15pct": int(n_out_mean),
         "laminae_paramedian": shingles,
+        "pedicle_angles_measured_vs_drawn": tracking,
         "samples_outside_3sd": int(n_out_range),
         "spines_with_geometry_problems": len(problems), "problems": problems,
         "skin_to_lamina_L3_mm": {"mean": float(np.mean(depth)), "min": float(np.min(depth)),
@@ -193,11 +225,12 @@ def write_doc(path: Path, figures: dict, lines: list[str], a) -> None:
         f"Skin to lamina at L3: {sk['mean']:.1f} mm mean ({sk['min']:.1f}-{sk['max']:.1f}). "
         f"Lordosis L1-S1: {ld['mean']:.1f} +- {ld['sd']:.1f} deg "
         f"({ld['min']:.1f}-{ld['max']:.1f}).", ""]
-    tail = ["", "Caveat: the seven sizes of the first rows are drawn around their published "
-            "means, so for them the table shows that the meshes realise the draws and stay "
-            "in range. The canal area is not drawn: it follows from the shape of the arch, "
-            "so it is the independent check here; real CT of many spines would be the next "
-            "one.", "", SOURCES, ""]
+    tail = ["", "Caveat: the seven sizes of the first rows and the pedicle angles are drawn "
+            "around their published means, so for them the table shows that the meshes "
+            "realise the draws and stay in range (for the angles, the table of measured "
+            "against drawn shows how closely). The canal area is not drawn: it follows from "
+            "the shape of the arch, so it is the independent check here; real CT of many "
+            "spines would be the next one.", "", SOURCES, ""]
     with atomic_path(path) as tmp:
         Path(tmp).write_text("\n".join(head + lines + tail))
 
