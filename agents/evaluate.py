@@ -337,6 +337,9 @@ class EvalConfig:
     policy: Path = opt(POLICY_FILE, "PPO checkpoint (.zip); 'none' evaluates the protocols only")
     protocols: str = opt(",".join(PROTOCOLS), "comma-separated scripted protocols")
     patients: int = opt(50, "held-out synthetic patients")
+    patient_seed0: int = opt(EVAL_SEED0, "seed of the first patient (the default set is held "
+                                         "out from every training; other seeds make a "
+                                         "validation set)")
     population: str = opt("typical", "patient population of the held-out patients "
                                      "(envs.world.population: 'typical' or 'varied')",
                           choices=tuple(POPULATIONS))
@@ -522,9 +525,9 @@ def main(argv: list[str] | None = None) -> dict:
         protocols = check_protocols(args.protocols.split(","))
     except ValueError as exc:
         parser.error(str(exc))
-    if args.patients < 1 or args.refine_patients < 0:
-        parser.error(f"--patients must be >= 1 and --refine-patients >= 0, got "
-                     f"{args.patients} and {args.refine_patients}")
+    if args.patients < 1 or args.refine_patients < 0 or args.patient_seed0 < 0:
+        parser.error(f"--patients must be >= 1, --refine-patients and --patient-seed0 >= 0, "
+                     f"got {args.patients}, {args.refine_patients} and {args.patient_seed0}")
     torch.set_num_threads(1)
     t_start = time.perf_counter()
     meta: dict[str, Any] = {}
@@ -538,7 +541,7 @@ def main(argv: list[str] | None = None) -> dict:
     start = meta.get("start_protocol", "linear")
     if args.ray:
         connect(args.ray)
-    source = SyntheticPatients([EVAL_SEED0 + i for i in range(args.patients)],
+    source = SyntheticPatients([args.patient_seed0 + i for i in range(args.patients)],
                                population=args.population)
     env, names, rows = run_rows(args, source, protocols, env_kwargs, start, policy_path,
                                 args.fan_reference)

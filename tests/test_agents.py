@@ -219,8 +219,8 @@ def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
 def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread):
     out = tmp_path / "eval"
     report = ev.main(["--policy", "none", "--protocols", "linear,u_shape", "--patients", "1",
-                      "--perception", "oracle", "--no-phantom", "--refine-patients", "0",
-                      "--out", str(out)])
+                      "--patient-seed0", "280000", "--perception", "oracle", "--no-phantom",
+                      "--refine-patients", "0", "--out", str(out)])
     assert report["best_protocol"] in ("linear", "u_shape")
     for name in ("agents.md", "agents.csv", "agents.png", "agents.json"):
         assert (out / name).is_file() and (out / name).stat().st_size > 0
@@ -229,6 +229,7 @@ def test_evaluate_cli_writes_tables_for_the_protocols(tmp_path, one_torch_thread
     assert "Linear+fan" in md and "Planner" in md
     rows = {r["policy"]: r for r in csv.DictReader((out / "agents.csv").open())}
     assert set(rows) == {"linear", "u_shape", "linear_fan", "planner"}
+    assert {r["patient"] for r in rows.values()} == {"seed-280000"}
     # without a policy's settings the budget is the env's default path (1 m)
     assert 0.0 < float(rows["planner"]["path_m"]) <= 1.0 + 0.012
     # the fan reference is Linear with a cranial fan first: more frames, same budget

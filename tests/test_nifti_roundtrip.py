@@ -38,15 +38,15 @@ def _digest(a: np.ndarray) -> str:
 #: Hashes of generated patients made before the NIfTI path changed (commit 7cb410a;
 #: label hashes re-recorded when the soft-tissue layers came, tissue_layers.py, and
 #: all re-recorded with the vertebra shape features and the skin at the drawn depth
-#: behind every lamina, DATA_VERSION 5):
+#: behind every lamina, DATA_VERSION 5, and with the pedicles' 1 mm blend, 6):
 #: (seed, voxel m, mesh m) -> label volume, truth points (rounded to 1 um), landmarks
 #: (1 um) and the soft-tissue draw. A change here changes what the shipped networks
 #: were trained on.
 GENERATED = {
-    (5, 2e-3, 2e-3): ("df339979edd39f53", "7fd6e9ff5dd15b7e", (101, 125, 66),
+    (5, 2e-3, 2e-3): ("5a0d9851905eb412", "904b71d809fe3552", (101, 125, 66),
                       {"skin_m": 0.0020124898348706528, "fat_m": 0.005,
                        "skin_to_lamina_m": 0.032}),
-    (300000, 1e-3, 1e-3): ("f305308072e2bde1", "b412dd44b6276e99", (201, 264, 139),
+    (300000, 1e-3, 1e-3): ("503d96caf706f6da", "7e5be2bd097461e8", (201, 264, 139),
                            {"skin_m": 0.002317080853917949, "fat_m": 0.005,
                             "skin_to_lamina_m": 0.036938958292569386}),
 }
