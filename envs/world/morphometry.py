@@ -108,7 +108,8 @@ def _ray(mesh, fr: _Frame, o_mm, d_local) -> np.ndarray:
 
 
 def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[str, float]:
-    """Morphometry (mm) of one lumbar vertebra mesh (world metres).
+    """Morphometry of one lumbar vertebra mesh (world metres): mm, mm^2 for the canal
+    area, degrees for the pedicle angles (see the module doc).
 
     ``T_world_body``: 4x4 body frame (origin inside the body; local x lateral, y
     cranial, z posterior). NaN for a measure whose rays found no surface.
@@ -283,7 +284,8 @@ def _finite_stat(stat, values: np.ndarray) -> float:
 
 
 def measure_spine(spine) -> dict[str, dict[str, float]]:
-    """Morphometry (mm) of every lumbar level of ``spine``: level -> measure -> value."""
+    """Morphometry of every lumbar level of ``spine`` (units as in
+    :func:`measure_vertebra`): level -> measure -> value."""
     frames = spine.params.get("frames")
     if frames is None:
         est = estimate_frames(spine.meshes)
