@@ -210,8 +210,9 @@ def _canal_area(mesh, fr: _Frame, ys: np.ndarray, ipw: np.ndarray, z_post: float
 
 
 def _straight_wall(zs: np.ndarray, x: np.ndarray, tol_mm: float = 0.06,
-                   end_mm: float = 1.5) -> tuple[int, int] | None:
-    """Index range (inclusive) of the pedicle's medial wall in a profile ``x`` (mm, the
+                   end_mm: float = 1.5) -> tuple[int, int, float] | None:
+    """Index range (inclusive) and slope (mm / mm) of the pedicle's medial wall in a
+    profile ``x`` (mm, the
     distance from the midline to the canal's wall at depths ``zs``, NaN where no wall):
     the longest stretch that ends ``end_mm`` in front of the wall's most lateral point
     (where the lamina turns back to the midline) and stays within ``tol_mm`` of its own
@@ -227,17 +228,19 @@ def _straight_wall(zs: np.ndarray, x: np.ndarray, tol_mm: float = 0.06,
     if a < i0 or not ok[a:b + 1].all():
         return None
 
-    def straight(a: int) -> bool:
+    def line(a: int) -> np.ndarray | None:
+        """The fitted line of ``a..b`` where it stays within ``tol_mm``, else None."""
         k = np.polyfit(zs[a:b + 1], x[a:b + 1], 1)
-        return bool(np.abs(np.polyval(k, zs[a:b + 1]) - x[a:b + 1]).max() <= tol_mm)
+        return k if np.abs(np.polyval(k, zs[a:b + 1]) - x[a:b + 1]).max() <= tol_mm else None
 
-    if not straight(a):
+    k = line(a)
+    if k is None:
         return None
-    while a > i0 and ok[a - 1] and straight(a - 1):
-        a -= 1
-    if np.degrees(np.arctan(np.polyfit(zs[a:b + 1], x[a:b + 1], 1)[0])) > MAX_PEDICLE_DEG:
+    while a > i0 and ok[a - 1] and (wider := line(a - 1)) is not None:
+        a, k = a - 1, wider
+    if np.degrees(np.arctan(k[0])) > MAX_PEDICLE_DEG:
         return None
-    return a, b
+    return a, b, float(k[0])
 
 
 def _pedicle_angles(mesh, fr: _Frame, y0: float, z_post: float, z_back: float
@@ -257,9 +260,9 @@ def _pedicle_angles(mesh, fr: _Frame, y0: float, z_post: float, z_back: float
             run = _straight_wall(zs, xm)
             if run is None:
                 continue
-            a, b = run
+            a, b, slope = run
             z, x = zs[a:b + 1], xm[a:b + 1]
-            transverse = np.degrees(np.arctan(np.polyfit(z, x, 1)[0]))
+            transverse = np.degrees(np.arctan(slope))
             # the pedicle's lower border (the inferior vertebral notch: nothing below
             # it, while the articular process and, at L5, the transverse process sit
             # on its upper border) seen from 2 mm inside its medial wall
