@@ -53,18 +53,25 @@ def geometry_problems(spine) -> list[str]:
     return bad
 
 
-def drawn_angles(P: dict) -> dict[str, float]:
-    """The pedicle angles the generator drew for one level (deg, mean of the sides)."""
+#: measures of the pedicle compared with what the generator drew
+PEDICLE = (*ANGLES, "pedicle_width", "pedicle_height")
+
+
+def drawn_pedicle(P: dict) -> dict[str, float]:
+    """The pedicle the generator drew for one level: angles (deg) and width (mm), means
+    of the sides, and height (mm)."""
     return {"pedicle_transverse": 0.5 * (P["ped_angle_r"] + P["ped_angle_l"]),
-            "pedicle_sagittal": float(P["ped_sag"])}
+            "pedicle_sagittal": float(P["ped_sag"]),
+            "pedicle_width": 0.5 * (P["PW_r"] + P["PW_l"]), "pedicle_height": float(P["PH"])}
 
 
-def angle_tracking(vals: dict, drawn: dict) -> dict[str, dict[str, float]]:
-    """Per level and angle: the mean and SD of measured - drawn (deg), their correlation,
-    and how many spines were measured (the measurement can miss a wall: NaN)."""
+def pedicle_tracking(vals: dict, drawn: dict) -> dict[str, dict[str, float]]:
+    """Per level and pedicle measure: the mean and SD of measured - drawn (deg or mm),
+    their correlation, and how many spines were measured (the measurement can miss a
+    wall: NaN)."""
     out = {}
     for lev in LUMBAR:
-        for m in ANGLES:
+        for m in PEDICLE:
             x, d = np.asarray(vals[lev][m], float), np.asarray(drawn[lev][m], float)
             ok = np.isfinite(x)
             err = x[ok] - d[ok]
@@ -88,14 +95,14 @@ def main() -> None:
     depth = []
     lordosis = []
     overlap: dict[str, dict[str, list]] = {}
-    drawn = {lev: {m: [] for m in ANGLES} for lev in LUMBAR}
+    drawn = {lev: {m: [] for m in PEDICLE} for lev in LUMBAR}
     t0 = time.perf_counter()
     for seed in range(a.seeds):
         spine = sample_spine(seed, spacing_m=a.spacing_mm * 1e-3)
         for lev, d in measure_spine(spine).items():
             for m in MEASURES:
                 vals[lev][m].append(d[m])
-            for m, v in drawn_angles(spine.params["levels"][lev]).items():
+            for m, v in drawn_pedicle(spine.params["levels"][lev]).items():
                 drawn[lev][m].append(v)
         for pair, d in lamina_overlap_mm(spine).items():
             for k, v in d.items():
@@ -139,8 +146,8 @@ def main() -> None:
     shingles = {pair: {k: {"mean": float(np.nanmean(v)), "sd": float(np.nanstd(v)),
                            "min": float(np.nanmin(v)), "max": float(np.nanmax(v))}
                        for k, v in d.items()} for pair, d in overlap.items()}
-    tracking = angle_tracking(vals, drawn)
-    lines += ["", "| level | angle | measured - drawn (deg), mean +- SD | correlation | "
+    tracking = pedicle_tracking(vals, drawn)
+    lines += ["", "| level | pedicle | measured - drawn (deg or mm), mean +- SD | correlation | "
               "spines measured |", "|---|---|---|---|---|"]
     for key, t in tracking.items():
         lev, m = key.split("/")
@@ -159,7 +166,7 @@ def main() -> None:
         "means_more_than_1sd_off": int(n_out_sd),
         "means_off_by_more_than_15pct": int(n_out_mean),
         "laminae_paramedian": shingles,
-        "pedicle_angles_measured_vs_drawn": tracking,
+        "pedicle_measured_vs_drawn": tracking,
         "samples_outside_3sd": int(n_out_range),
         "spines_with_geometry_problems": len(problems), "problems": problems,
         "skin_to_lamina_L3_mm": {"mean": float(np.mean(depth)), "min": float(np.min(depth)),
@@ -192,7 +199,11 @@ and the lower border's, over the wall's straight stretch): Zindrick et al. 1987 
 12:160) transverse angle 10.9, 12.0, 14.4, 17.7, 29.8 deg at L1-L5, with the SDs of the
 generator's draw (4-6 deg); sagittal angle L1 2.4, L5 -1.8 deg (L2-L4 interpolated for
 the draw, not checked), SD 3 deg. Angles are in degrees; the 15 % criterion is not
-applied to them.
+applied to them. Pedicle width and height at the isthmus, measured on the meshes (the
+shortest chord across the pedicle perpendicular to its medial wall, and the shortest
+vertical chord through the middle of that width): width L1-L4 8, 9, 10, 12 mm (FACTS.md
+section 4, typical SD 2 mm), L5 width 16.1 and height 12.9 mm (CT, n = 196); L1-L4
+heights are not in our sources (not checked).
 
 Modelled without a per-level published mean in our sources (Bogduk, Clinical anatomy of
 the lumbar spine and sacrum, 2005, describes each): the lamina inclination (25 +- 4 deg,
@@ -225,10 +236,10 @@ def write_doc(path: Path, figures: dict, lines: list[str], a) -> None:
         f"Skin to lamina at L3: {sk['mean']:.1f} mm mean ({sk['min']:.1f}-{sk['max']:.1f}). "
         f"Lordosis L1-S1: {ld['mean']:.1f} +- {ld['sd']:.1f} deg "
         f"({ld['min']:.1f}-{ld['max']:.1f}).", ""]
-    tail = ["", "Caveat: the seven sizes of the first rows and the pedicle angles are drawn "
-            "around their published means, so for them the table shows that the meshes "
-            "realise the draws and stay in range (for the angles, the table of measured "
-            "against drawn shows how closely). The canal area is not drawn: it follows from "
+    tail = ["", "Caveat: the seven sizes of the first rows and the pedicle's angles and "
+            "sizes are drawn around their published means, so for them the table shows "
+            "that the meshes realise the draws and stay in range (for the pedicle, the "
+            "table of measured against drawn shows how closely). The canal area is not drawn: it follows from "
             "the shape of the arch, so it is the independent check here; real CT of many "
             "spines would be the next one.", "", SOURCES, ""]
     with atomic_path(path) as tmp:

@@ -106,13 +106,15 @@ def test_morphometry_in_published_range(spine0):
                 assert abs(mean - ref) <= max(0.15 * ref, 1.5 * sd), (lev, m, mean, ref)
 
 
-def test_pedicle_angles_measured_on_the_mesh_follow_the_draw():
-    """The pedicle angles measured on 0.5 mm meshes (the medial wall and the lower
-    border, envs.world.morphometry) against the angles the generator drew: every level
-    of two spines within 4 deg (transverse) and 5 deg (sagittal; the 0.5 mm lattice
-    is a large step over a 2-5 mm stretch). Before the pedicles were blended into the
-    body with a 1 mm radius (2.5 mm like the other parts), no straight wall was left:
-    L1-L3 measured 4-9 deg off on average."""
+def test_pedicle_measured_on_the_mesh_follows_the_draw():
+    """The pedicle angles and isthmus measured on 0.5 mm meshes (the medial wall, the
+    lower border, the chords across, envs.world.morphometry) against what the generator
+    drew: every level of two spines within 4 deg (transverse) and 5 deg (sagittal; the
+    0.5 mm lattice is a large step over a 2-5 mm stretch), width within 1 mm, height
+    within 1 mm at L1-L4 and 2.5 mm at L5 (its stout transverse process springs from
+    the pedicle and the body and thickens it). Before the pedicles were blended into
+    the body with a 1 mm radius (2.5 mm like the other parts), no straight wall was
+    left: L1-L3 measured 4-9 deg off on average."""
     for seed in (0, 5):
         spine = sample_spine(seed, spacing_m=0.5e-3)
         values = measure_spine(spine)
@@ -121,6 +123,10 @@ def test_pedicle_angles_measured_on_the_mesh_follow_the_draw():
             drawn = 0.5 * (P["ped_angle_r"] + P["ped_angle_l"])
             assert abs(values[lev]["pedicle_transverse"] - drawn) < 4.0, (seed, lev, values[lev])
             assert abs(values[lev]["pedicle_sagittal"] - P["ped_sag"]) < 5.0, (seed, lev)
+            width = 0.5 * (P["PW_r"] + P["PW_l"])
+            assert abs(values[lev]["pedicle_width"] - width) < 1.0, (seed, lev, width)
+            tall = 2.5 if lev == "L5" else 1.0
+            assert abs(values[lev]["pedicle_height"] - P["PH"]) < tall, (seed, lev, P["PH"])
 
 
 def test_laminae_overlap_like_shingles(spine0):

@@ -25,6 +25,12 @@ inside the body or the canal and the first surface crossing is used. Millimetres
   sagittal angles). Each is taken over the straight stretch of the medial wall between
   the body's posterolateral corner and the lamina's root, in three axial sections
   1.5 mm apart about the narrowest interpedicular chord (median of the three).
+- ``pedicle_width`` / ``pedicle_height`` (mean of both sides): the isthmus of the
+  pedicle, from the same straight stretch of its medial wall. The width is the shortest
+  chord across the pedicle perpendicular to that wall (Zindrick et al. 1987's width,
+  measured at right angles to the pedicle's axis; chords that run into the transverse
+  process are longer), the widest of the three sections (the one nearest the pedicle's
+  middle); the height is the shortest vertical chord through the middle of that width.
 """
 
 from __future__ import annotations
@@ -36,10 +42,16 @@ from envs.core.labels import LUMBAR
 from envs.world.soft_tissue import estimate_frames
 
 MEASURES = ("body_width", "body_depth", "body_height", "interpedicular", "canal_depth",
-            "tp_span", "sp_length", "canal_area", "pedicle_transverse", "pedicle_sagittal")
+            "tp_span", "sp_length", "canal_area", "pedicle_transverse", "pedicle_sagittal",
+            "pedicle_width", "pedicle_height")
 #: A medial-wall stretch steeper than this (deg) is the body's corner, not a pedicle: the
 #: steepest published lumbar pedicles (L5, Zindrick et al. 1987) converge by under 45.
 MAX_PEDICLE_DEG = 60.0
+#: A chord across a pedicle longer than this (mm) found no lateral wall (the widest
+#: published lumbar pedicles, at L5, are under 20 mm wide).
+MAX_PEDICLE_MM = 25.0
+#: the chords across a pedicle start this far inside its medial wall (mm)
+ISTHMUS_INSET_MM = 0.3
 #: Measures in degrees (the others are mm or mm^2).
 ANGLES = ("pedicle_transverse", "pedicle_sagittal")
 
@@ -62,6 +74,11 @@ REFERENCE: dict[str, tuple[tuple[float, ...], float | tuple[float, ...]]] = {
     # interpolated (not checked there: NaN), SD 3 deg.
     "pedicle_transverse": ((10.9, 12.0, 14.4, 17.7, 29.8), (4.0, 4.0, 4.5, 5.0, 6.0)),
     "pedicle_sagittal": ((2.4, float("nan"), float("nan"), float("nan"), -1.8), 3.0),
+    # FACTS.md section 4: pedicle width L1 7-9, L2 ~9, L3 ~10, L4 ~12 (Panjabi 1992 and
+    # later CT studies, typical SD 2-4 mm: 2 here), L5 16.1 and height 12.9 (CT, n=196);
+    # the heights of L1-L4 are not in our sources (NaN: not checked).
+    "pedicle_width": ((8.0, 9.0, 10.0, 12.0, 16.1), 2.0),
+    "pedicle_height": ((float("nan"),) * 4 + (12.9,), 2.0),
 }
 
 
@@ -145,11 +162,13 @@ def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[st
     v = fr.local(np.asarray(mesh.vertices))
     out["tp_span"] = float(v[:, 0].max() - v[:, 0].min())
     out["pedicle_transverse"] = out["pedicle_sagittal"] = np.nan
+    out["pedicle_width"] = out["pedicle_height"] = np.nan
     if np.any(np.isfinite(back)):
         best = np.nanmin(back)
         out["canal_depth"] = float(best + 0.5)
         if np.any(np.isfinite(ipw)):
-            out["pedicle_transverse"], out["pedicle_sagittal"] = _pedicle_angles(
+            (out["pedicle_transverse"], out["pedicle_sagittal"], out["pedicle_width"],
+             out["pedicle_height"]) = _pedicle_measures(
                 mesh, fr, float(ys[np.nanargmin(ipw)]), z_post, zc2 + best)
         # the spinous length from the laminae's front at mid height: the middle of the
         # run of rays that meet it (the inclined front recedes from its upper edge down)
@@ -243,12 +262,12 @@ def _straight_wall(zs: np.ndarray, x: np.ndarray, tol_mm: float = 0.06,
     return a, b, float(k[0])
 
 
-def _pedicle_angles(mesh, fr: _Frame, y0: float, z_post: float, z_back: float
-                    ) -> tuple[float, float]:
-    """(transverse, sagittal) pedicle angle (deg, mean of the two sides; see the module
-    doc) from axial sections about height ``y0`` (mm), between the posterior wall
-    ``z_post`` and the back of the canal on the midline ``z_back`` (mm; behind it the
-    rays would start in bone)."""
+def _pedicle_measures(mesh, fr: _Frame, y0: float, z_post: float, z_back: float
+                      ) -> tuple[float, float, float, float]:
+    """(transverse, sagittal) pedicle angle (deg) and (width, height) of the pedicle
+    isthmus (mm), means of the two sides (see the module doc), from axial sections about
+    height ``y0`` (mm), between the posterior wall ``z_post`` and the back of the canal
+    on the midline ``z_back`` (mm; behind it the rays would start in bone)."""
     zs = np.arange(z_post + 0.5, z_back - 0.5, 0.25)
     sides = []
     for s in (1, -1):
@@ -271,13 +290,40 @@ def _pedicle_angles(mesh, fr: _Frame, y0: float, z_post: float, z_back: float
             keep = np.isfinite(down) & (down < 15.0)
             sagittal = (np.degrees(np.arctan(np.polyfit(z[keep], down[keep], 1)[0]))
                         if keep.sum() >= 3 else np.nan)
-            per_height.append((transverse, sagittal))
+            width, height = _isthmus(mesh, fr, s, y, z, x, slope)
+            per_height.append((transverse, sagittal, width, height))
         if per_height:
-            sides.append([_finite_stat(np.median, col) for col in np.asarray(per_height).T])
+            cols = np.asarray(per_height).T
+            sides.append([*(_finite_stat(np.median, c) for c in cols[:2]),
+                          *(_finite_stat(np.max, c) for c in cols[2:])])
     if not sides:
+        return (float("nan"),) * 4
+    return tuple(_finite_stat(np.mean, col) for col in np.asarray(sides).T)
+
+
+def _isthmus(mesh, fr: _Frame, s: int, y: float, z: np.ndarray, x: np.ndarray,
+             slope: float) -> tuple[float, float]:
+    """Width and height (mm) of side ``s``'s pedicle at its isthmus, from its straight
+    medial wall (distance ``x`` from the midline at depths ``z``, mm, in the axial
+    section at height ``y``; ``slope`` dx/dz): chords from the wall across the pedicle,
+    perpendicular to the wall, and the shortest of them (the isthmus; chords that run
+    into the transverse process are longer); the height is the vertical chord through
+    the middle of that width, the shortest along the wall. NaN where no chord ends
+    within ``MAX_PEDICLE_MM``."""
+    n = np.array([s * 1.0, 0.0, -slope]) / np.hypot(1.0, slope)  # lateral, across the axis
+    wall = np.c_[s * x, np.full_like(z, y), z]
+    start = wall + ISTHMUS_INSET_MM * n
+    chord = _ray(mesh, fr, start, n) + ISTHMUS_INSET_MM
+    chord[~(chord < MAX_PEDICLE_MM)] = np.nan
+    if not np.any(np.isfinite(chord)):
         return float("nan"), float("nan")
-    t, g = (_finite_stat(np.mean, col) for col in np.asarray(sides).T)
-    return t, g
+    width = float(np.nanmin(chord))
+    mid = wall + 0.5 * width * n
+    up = _ray(mesh, fr, mid, [0, 1, 0])
+    down = _ray(mesh, fr, mid, [0, -1, 0])
+    tall = up + down
+    tall[~(tall < MAX_PEDICLE_MM)] = np.nan
+    return width, _finite_stat(np.min, tall)
 
 
 def _finite_stat(stat, values: np.ndarray) -> float:
