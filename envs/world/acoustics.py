@@ -128,8 +128,16 @@ TISSUES: dict[int, Tissue] = {
     labels.FLAVUM: Tissue(1.85, 1.5, 0.0060, 1.0, speed_m_s=1630.0),
     # Epidural fat: as subcutaneous fat (Duck 1990: c 1450-1470 m/s, Z 1.39).
     labels.EPIDURAL_FAT: Tissue(1.39, 0.7, 0.0030, 0.25, speed_m_s=1460.0),
-    # Dura mater: dense collagen like ligament (Z 1.80, c 1600 m/s), a thin bright line.
-    labels.DURA: Tissue(1.80, 1.5, 0.0060, 1.0, speed_m_s=1600.0),
+    # Dura mater: dense collagen like ligament (Z 1.80, c 1600 m/s). A membrane of
+    # 0.3-0.6 mm: its echo is that of its two interfaces (specular, in the narrow lobe
+    # of soft sheets), which makes the posterior and anterior complexes. Its diffuse
+    # backscatter is anisotropic like tendon's, falling to the surrounding tissue's
+    # within degrees of perpendicular (Crass et al. 1988), so where the beam grazes
+    # it (the sac's sides in a transverse view, which clinical images do not show)
+    # it is set to the epidural fat's mean backscattered power around it (0.003 at
+    # density 0.25: 0.0015 at density 1). With ligament's 0.006 the sac showed as a
+    # full bright ring.
+    labels.DURA: Tissue(1.80, 1.5, 0.0015, 1.0, speed_m_s=1600.0),
     **{lab: CORTICAL_BONE for lab in labels.BONE_LABELS},
 }
 

@@ -114,7 +114,8 @@ __all__ = ["BModeResult", "CurvilinearProbe", "env_probe", "line_points_world",
 #: alters what it produces must bump it. 2: elevation rays, time of flight, RF echo
 #: formation, side lobes, reverberation, clutter, visibility-gated masks. 3: the narrow
 #: specular lobe of soft-tissue interfaces, no incidence angle at the skin under the face.
-SIMULATOR_VERSION = 3
+#: 4: the dura's diffuse backscatter as the epidural fat's (the thecal sac no ring).
+SIMULATOR_VERSION = 4
 
 #: Fractional-position bins of the decimated pulse table (1/128 sample: micrometres).
 PULSE_BINS = 128
