@@ -21,6 +21,8 @@ from envs.world.anatomy import sample_spine
 from envs.world.morphometry import (
     ANGLES,
     MEASURES,
+    NOT_REALISED,
+    POOLED,
     disc_gaps_mm,
     lamina_overlap_mm,
     measure_spine,
@@ -53,25 +55,33 @@ def geometry_problems(spine) -> list[str]:
     return bad
 
 
-#: measures of the pedicle compared with what the generator drew
-PEDICLE = (*ANGLES, "pedicle_width", "pedicle_height")
+#: measures compared with what the generator drew
+TRACKED = (*ANGLES, "pedicle_width", "pedicle_height", "body_height_anterior", "sp_height",
+           "disc_height")
 
 
-def drawn_pedicle(P: dict) -> dict[str, float]:
-    """The pedicle the generator drew for one level: angles (deg) and width (mm), means
-    of the sides, and height (mm)."""
+def drawn_values(spine, level: str) -> dict[str, float]:
+    """What the generator drew for one level of ``spine``: the pedicle's angles (deg)
+    and width (mm, means of the sides) and height, the joint's facet angle below it (deg,
+    mean of the sides), the anterior body height, the spinous process's height at its
+    tip and the middle height of the disc below (mm)."""
+    P = spine.params["levels"][level]
+    i = LUMBAR.index(level)
     return {"pedicle_transverse": 0.5 * (P["ped_angle_r"] + P["ped_angle_l"]),
             "pedicle_sagittal": float(P["ped_sag"]),
-            "pedicle_width": 0.5 * (P["PW_r"] + P["PW_l"]), "pedicle_height": float(P["PH"])}
+            "facet_angle": float(np.mean(spine.params["facet_angle_deg"][i])),
+            "pedicle_width": 0.5 * (P["PW_r"] + P["PW_l"]), "pedicle_height": float(P["PH"]),
+            "body_height_anterior": float(P["Ha"]), "sp_height": float(P["SPH"]),
+            "disc_height": float(spine.params["disc_mid_mm"][i])}
 
 
-def pedicle_tracking(vals: dict, drawn: dict) -> dict[str, dict[str, float]]:
-    """Per level and pedicle measure: the mean and SD of measured - drawn (deg or mm),
+def draw_tracking(vals: dict, drawn: dict) -> dict[str, dict[str, float]]:
+    """Per level and tracked measure: the mean and SD of measured - drawn (deg or mm),
     their correlation, and how many spines were measured (the measurement can miss a
     wall: NaN)."""
     out = {}
     for lev in LUMBAR:
-        for m in PEDICLE:
+        for m in TRACKED:
             x, d = np.asarray(vals[lev][m], float), np.asarray(drawn[lev][m], float)
             ok = np.isfinite(x)
             err = x[ok] - d[ok]
@@ -95,14 +105,14 @@ def main() -> None:
     depth = []
     lordosis = []
     overlap: dict[str, dict[str, list]] = {}
-    drawn = {lev: {m: [] for m in PEDICLE} for lev in LUMBAR}
+    drawn = {lev: {m: [] for m in TRACKED} for lev in LUMBAR}
     t0 = time.perf_counter()
     for seed in range(a.seeds):
         spine = sample_spine(seed, spacing_m=a.spacing_mm * 1e-3)
         for lev, d in measure_spine(spine).items():
             for m in MEASURES:
                 vals[lev][m].append(d[m])
-            for m, v in drawn_pedicle(spine.params["levels"][lev]).items():
+            for m, v in drawn_values(spine, lev).items():
                 drawn[lev][m].append(v)
         for pair, d in lamina_overlap_mm(spine).items():
             for k, v in d.items():
@@ -116,7 +126,7 @@ def main() -> None:
         if bad:
             problems[seed] = bad
     table = {}
-    n_out_mean = n_out_range = n_out_sd = n_checked = 0
+    n_out_mean = n_out_range = n_out_sd = n_checked = n_samples = 0
     lines = ["| level | measure | published mean | SD | mesh mean +- SD | min - max | "
              "(mean - published) / SD | samples outside mean +- 3 SD |",
              "|---|---|---|---|---|---|---|---|"]
@@ -132,6 +142,7 @@ def main() -> None:
                 z = (mean - ref) / sd
                 out = int(np.sum(~np.isfinite(x) | (np.abs(x - ref) > 3 * sd)))
                 n_checked += 1
+                n_samples += len(x)
                 n_out_sd += abs(z) > 1.0
                 # (a relative error means nothing for angles near 0 deg)
                 n_out_mean += m not in ANGLES and abs(mean - ref) / abs(ref) > 0.15
@@ -146,8 +157,25 @@ def main() -> None:
     shingles = {pair: {k: {"mean": float(np.nanmean(v)), "sd": float(np.nanstd(v)),
                            "min": float(np.nanmin(v)), "max": float(np.nanmax(v))}
                        for k, v in d.items()} for pair, d in overlap.items()}
-    tracking = pedicle_tracking(vals, drawn)
-    lines += ["", "| level | pedicle | measured - drawn (deg or mm), mean +- SD | correlation | "
+    for m, (levels, ref, sd) in POOLED.items():
+        x = np.concatenate([np.asarray(vals[LUMBAR[i]][m], dtype=float) for i in levels])
+        mean = float(np.nanmean(x))
+        z = (mean - ref) / sd
+        n_checked += 1
+        n_samples += len(x)
+        n_out_sd += abs(z) > 1.0
+        n_out_mean += abs(mean - ref) / abs(ref) > 0.15
+        out = int(np.sum(~np.isfinite(x) | (np.abs(x - ref) > 3 * sd)))
+        n_out_range += out
+        span = f"{LUMBAR[levels[0]]}-{LUMBAR[levels[-1]]}"
+        table[f"{span}/{m}"] = {"ref": ref, "sd_ref": sd, "mean": mean,
+                                "sd": float(np.nanstd(x)), "min": float(np.nanmin(x)),
+                                "max": float(np.nanmax(x)), "z": float(z), "outside_3sd": out}
+        lines.append(f"| {span} together | {m} | {ref:.1f} | {sd:.1f} | {mean:.1f} +- "
+                     f"{np.nanstd(x):.1f} | {np.nanmin(x):.1f} - {np.nanmax(x):.1f} | "
+                     f"{z:+.2f} | {out} |")
+    tracking = draw_tracking(vals, drawn)
+    lines += ["", "| level | measure | measured - drawn (deg or mm), mean +- SD | correlation | "
               "spines measured |", "|---|---|---|---|---|"]
     for key, t in tracking.items():
         lev, m = key.split("/")
@@ -166,8 +194,8 @@ def main() -> None:
         "means_more_than_1sd_off": int(n_out_sd),
         "means_off_by_more_than_15pct": int(n_out_mean),
         "laminae_paramedian": shingles,
-        "pedicle_measured_vs_drawn": tracking,
-        "samples_outside_3sd": int(n_out_range),
+        "measured_vs_drawn": tracking,
+        "samples_outside_3sd": int(n_out_range), "samples_checked": int(n_samples),
         "spines_with_geometry_problems": len(problems), "problems": problems,
         "skin_to_lamina_L3_mm": {"mean": float(np.mean(depth)), "min": float(np.min(depth)),
                                  "max": float(np.max(depth))},
@@ -205,12 +233,34 @@ vertical chord through the middle of that width): width L1-L4 8, 9, 10, 12 mm (F
 section 4, typical SD 2 mm), L5 width 16.1 and height 12.9 mm (CT, n = 196); L1-L4
 heights are not in our sources (not checked).
 
+Measured with the neighbours: the facet angle of the joint below each level, from the
+mid-sagittal plane, as on axial CT (the line along the joint space in the axial section
+through the joint's middle): 26-34 deg at T12-L2 (the L1-2 joint: 30, SD 4), 40-56 deg at
+L3-L5 (the L3-4 and L4-5 joints: 48, SD 8); L2-3 and L5-S1 are not named there (not
+checked). The middle height of the disc below each level (along the line through the
+body centres): L1-2 10, L2-3 11.6, L3-4 12.5, L4-5 13.8, L5-S1 13 mm, SD 2 (the CT
+table's typical SD). The anterior body height at L5, 30.3 mm (CT, n = 196). The spinous
+process's height near its tip, 24 mm over L2-L5 together (87 patients), SD 2: the mean
+of the four levels is checked.
+
 Modelled without a per-level published mean in our sources (Bogduk, Clinical anatomy of
 the lumbar spine and sacrum, 2005, describes each): the lamina inclination (25 +- 4 deg,
 lower edge behind the upper), the concave posterior wall of the body (1-3 mm), the
 club-shaped spinous tip, mamillary and accessory processes, and the curvature of the
 facet joints (cylinders of 15-30 mm radius at L3-4 and L4-5, 25-50 mm at L5-S1, flat
 above). The overlap of the laminae that results is measured below (no reference)."""
+
+
+def not_realised_lines(table: dict) -> list[str]:
+    """Markdown lines naming the measures the generator does not realise yet
+    (``envs.world.morphometry.NOT_REALISED``) and their levels more than 1 SD off."""
+    out = []
+    for m, why in NOT_REALISED.items():
+        off = [f"{k.split('/')[0]} {row['z']:+.2f}" for k, row in table.items()
+               if k.endswith(f"/{m}") and abs(row.get("z", 0.0)) > 1.0]
+        out += [f"**Not realised: {m}** ({', '.join(off) or 'none'} SD from the published "
+                f"mean): {why}.", ""]
+    return out
 
 
 def write_doc(path: Path, figures: dict, lines: list[str], a) -> None:
@@ -230,9 +280,10 @@ def write_doc(path: Path, figures: dict, lines: list[str], a) -> None:
         f"of {figures['measures_checked']}** (level x measure with a published mean); means "
         f"off by more than 15 %: {figures['means_off_by_more_than_15pct']}; samples outside "
         f"the published mean +- 3 SD: {figures['samples_outside_3sd']} of "
-        f"{figures['measures_checked'] * a.seeds}; spines with geometry problems (not "
+        f"{figures['samples_checked']}; spines with geometry problems (not "
         "watertight, not one component, bones intersecting, non-positive disc gap): "
         f"{figures['spines_with_geometry_problems']}.", "",
+        *not_realised_lines(figures["morphometry"]),
         f"Skin to lamina at L3: {sk['mean']:.1f} mm mean ({sk['min']:.1f}-{sk['max']:.1f}). "
         f"Lordosis L1-S1: {ld['mean']:.1f} +- {ld['sd']:.1f} deg "
         f"({ld['min']:.1f}-{ld['max']:.1f}).", ""]

@@ -10,6 +10,7 @@ from envs.core.labels import LUMBAR
 from envs.world.anatomy import main, sample_spine
 from envs.world.morphometry import (
     MEASURES,
+    NOT_REALISED,
     check_against_reference,
     disc_gaps_mm,
     lamina_overlap_mm,
@@ -98,6 +99,8 @@ def test_morphometry_in_published_range(spine0):
         assert check_against_reference(v) == []
     for i, lev in enumerate(LUMBAR):
         for m in MEASURES:
+            if m in NOT_REALISED:  # named and counted by benchmarks/report_anatomy.py
+                continue
             mean = np.mean([v[lev][m] for v in values])
             ref, sd = reference(m, i)
             # a mean of 3 spines: its own SD is 0.58 of the population's, hence 1.5 SD
@@ -106,7 +109,7 @@ def test_morphometry_in_published_range(spine0):
                 assert abs(mean - ref) <= max(0.15 * ref, 1.5 * sd), (lev, m, mean, ref)
 
 
-def test_pedicle_measured_on_the_mesh_follows_the_draw():
+def test_measured_on_the_mesh_follows_the_draw():
     """The pedicle angles and isthmus measured on 0.5 mm meshes (the medial wall, the
     lower border, the chords across, envs.world.morphometry) against what the generator
     drew: every level of two spines within 4 deg (transverse) and 5 deg (sagittal; the
@@ -127,6 +130,14 @@ def test_pedicle_measured_on_the_mesh_follows_the_draw():
             assert abs(values[lev]["pedicle_width"] - width) < 1.0, (seed, lev, width)
             tall = 2.5 if lev == "L5" else 1.0
             assert abs(values[lev]["pedicle_height"] - P["PH"]) < tall, (seed, lev, P["PH"])
+            # and the rest measured against the draw: the anterior body height, the
+            # spinous process's end, the facet joint below (L5-S1 follows the draw less
+            # closely: benchmarks/report_anatomy.py)
+            assert abs(values[lev]["body_height_anterior"] - P["Ha"]) < 1.0, (seed, lev)
+            assert abs(values[lev]["sp_height"] - P["SPH"]) < 2.5, (seed, lev, P["SPH"])
+            if lev != "L5":
+                facet = float(np.mean(spine.params["facet_angle_deg"][LUMBAR.index(lev)]))
+                assert abs(values[lev]["facet_angle"] - facet) < 5.0, (seed, lev, facet)
 
 
 def test_laminae_overlap_like_shingles(spine0):

@@ -31,6 +31,19 @@ inside the body or the canal and the first surface crossing is used. Millimetres
   measured at right angles to the pedicle's axis; chords that run into the transverse
   process are longer), the widest of the three sections (the one nearest the pedicle's
   middle); the height is the shortest vertical chord through the middle of that width.
+- ``body_height_anterior``: the body's height 2 mm behind its anterior wall.
+- ``sp_height``: the cranio-caudal height of the spinous process's club-shaped end,
+  across the process's axis within 12 mm of its tip.
+
+Measured on a vertebra with its neighbours (:func:`measure_spine`):
+
+- ``facet_angle`` (degrees, mean of both sides): of the joint with the level below
+  (L5: the sacrum), from the mid-sagittal plane, as on axial CT: the line along the
+  joint space in the axial section through the joint's middle. The joint space is where
+  the two bones face each other (vertices within ``FACET_SPACE_MM`` of the other bone,
+  their normals opposite within 18 deg); the line is fitted to the mid-points across
+  it.
+- ``disc_height``: of the disc below the level (:func:`disc_gaps_mm`).
 """
 
 from __future__ import annotations
@@ -38,12 +51,15 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from scipy.spatial import cKDTree
+
 from envs.core.labels import LUMBAR
 from envs.world.soft_tissue import estimate_frames
 
 MEASURES = ("body_width", "body_depth", "body_height", "interpedicular", "canal_depth",
             "tp_span", "sp_length", "canal_area", "pedicle_transverse", "pedicle_sagittal",
-            "pedicle_width", "pedicle_height")
+            "pedicle_width", "pedicle_height", "body_height_anterior", "sp_height",
+            "facet_angle", "disc_height")
 #: A medial-wall stretch steeper than this (deg) is the body's corner, not a pedicle: the
 #: steepest published lumbar pedicles (L5, Zindrick et al. 1987) converge by under 45.
 MAX_PEDICLE_DEG = 60.0
@@ -53,7 +69,12 @@ MAX_PEDICLE_MM = 25.0
 #: the chords across a pedicle start this far inside its medial wall (mm)
 ISTHMUS_INSET_MM = 0.3
 #: Measures in degrees (the others are mm or mm^2).
-ANGLES = ("pedicle_transverse", "pedicle_sagittal")
+ANGLES = ("pedicle_transverse", "pedicle_sagittal", "facet_angle")
+#: Two bones face each other across a facet joint where their surfaces lie within this
+#: (mm) with opposite normals (the joint space is 1-2 mm on CT).
+FACET_SPACE_MM = 2.5
+#: half thickness (mm) of the axial section through a joint's middle
+FACET_SECTION_MM = 1.0
 
 #: FACTS.md section 4: per-level means L1..L5 (mm) and a typical SD (mm), or one SD per
 #: level.
@@ -79,6 +100,39 @@ REFERENCE: dict[str, tuple[tuple[float, ...], float | tuple[float, ...]]] = {
     # the heights of L1-L4 are not in our sources (NaN: not checked).
     "pedicle_width": ((8.0, 9.0, 10.0, 12.0, 16.1), 2.0),
     "pedicle_height": ((float("nan"),) * 4 + (12.9,), 2.0),
+    # FACTS.md section 4: L5 anterior body height 30.3 (CT, n = 196); L1-L4 not in our
+    # sources. SD 2 as the posterior height's.
+    "body_height_anterior": ((float("nan"),) * 4 + (30.3,), 2.0),
+    # FACTS.md section 4 gives the spinous process's height only over L2-L5 together
+    # (24 mm, 87 patients): see POOLED.
+    "sp_height": ((float("nan"),) * 5, 2.0),
+    # FACTS.md section 4: facets 26-34 deg from the mid-sagittal plane at T12-L2 (read
+    # as the joints T12-L1 and L1-2: 30, SD 4, half the range), 40-56 deg at L3-L5 (the
+    # joints L3-4 and L4-5: 48, SD 8); L2-3 and L5-S1 are not named (not checked).
+    "facet_angle": ((30.0, float("nan"), 48.0, 48.0, float("nan")), (4.0, 4.0, 8.0, 8.0, 8.0)),
+    # FACTS.md section 4: mid-disc heights L1-2 10, L2-3 11.6, L3-4 12.5, L4-5 13.8,
+    # L5-S1 13 mm (the disc below each level); SD 2 (not in our sources: the typical SD
+    # of the CT table).
+    "disc_height": ((10.0, 11.6, 12.5, 13.8, 13.0), 2.0),
+}
+
+
+#: Measures whose published means the generator does not realise yet, with the reason;
+#: :mod:`benchmarks.report_anatomy` counts them like the others and names them.
+NOT_REALISED: dict[str, str] = {
+    "disc_height": (
+        "the bodies are placed rim to rim at the drawn middle height, so the middle of a "
+        "disc, between two concave endplates, measures 2.1-2.4 mm taller than drawn; "
+        "placing them 2.4 mm closer realises the published heights but closes the "
+        "paramedian interlaminar windows (a vertical gap of 2.2-3.3 mm on average, "
+        "negative in some spines, against 4-5 mm), and our sources give no arch heights "
+        "to shorten the laminae and articular processes by"),
+}
+#: References published for several levels together: measure -> (level indices, mean,
+#: SD); the mean over those levels is checked. FACTS.md section 4: spinous process
+#: height 24 mm over L2-L5 (87 patients); SD 2 (the typical 2-4 mm of the CT table).
+POOLED: dict[str, tuple[tuple[int, ...], float, float]] = {
+    "sp_height": ((1, 2, 3, 4), 24.0, 2.0),
 }
 
 
@@ -155,8 +209,10 @@ def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[st
     zc2 = z_post + 0.5
     back = _ray(mesh, fr, np.c_[np.zeros_like(ys), ys, np.full_like(ys, zc2)], [0, 0, 1])
     back[back > 35] = np.nan
+    za = -dd[1] + 2.0  # 2 mm behind the anterior wall
+    ha = _first_hits(mesh, fr.pts([[0, 0, za]] * 2), fr.dirs([[0, 1, 0], [0, -1, 0]])) * 1e3
     out = {"body_width": float(w.sum()), "body_depth": float(dd.sum()),
-           "body_height": float(hh.sum()),
+           "body_height": float(hh.sum()), "body_height_anterior": float(ha.sum()),
            "interpedicular": float(np.nanmin(ipw)) if np.any(np.isfinite(ipw)) else np.nan}
     out["canal_area"] = _canal_area(mesh, fr, ys, ipw, z_post)
     v = fr.local(np.asarray(mesh.vertices))
@@ -180,12 +236,27 @@ def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[st
         cp = np.array([0.0, y_c, zc2 + float(np.interp(y_c, yf[lo_i:hi_i + 1],
                                                         fb[lo_i:hi_i + 1]))])
         sel = (np.abs(v[:, 0]) < 6.0) & (v[:, 2] > cp[2])
-        out["sp_length"] = float(np.linalg.norm(v[sel] - cp, axis=1).max()) if sel.any() \
-            else np.nan
+        out["sp_length"] = out["sp_height"] = np.nan
+        if sel.any():
+            r = np.linalg.norm(v[sel] - cp, axis=1)
+            out["sp_length"] = float(r.max())
+            out["sp_height"] = _tip_height(v[sel], v[sel][np.argmax(r)] - cp, r.max())
     else:
         out["canal_depth"] = np.nan
-        out["sp_length"] = np.nan
+        out["sp_length"] = out["sp_height"] = np.nan
     return out
+
+
+def _tip_height(v: np.ndarray, axis: np.ndarray, length: float) -> float:
+    """Height (mm) of the spinous process's end: the extent, across the process's
+    ``axis`` (local mm, from the back of the canal to the tip, ``length`` long) in the
+    sagittal plane, of the process's points ``v`` (local mm) within 12 mm of the tip."""
+    d = axis / np.linalg.norm(axis)
+    up = np.array([0.0, d[2], -d[1]])
+    along = v @ d
+    end = v[along > along.max() - 12.0]
+    across = end @ up
+    return float(across.max() - across.min()) if length > 12.0 else float("nan")
 
 
 def continuous_run(values: np.ndarray, start: int, max_jump: float) -> tuple[int, int]:
@@ -334,23 +405,77 @@ def _finite_stat(stat, values: np.ndarray) -> float:
 
 def measure_spine(spine) -> dict[str, dict[str, float]]:
     """Morphometry of every lumbar level of ``spine`` (units as in
-    :func:`measure_vertebra`): level -> measure -> value."""
+    :func:`measure_vertebra`, plus the facet angle and disc height, which need the
+    neighbours): level -> measure -> value."""
+    frames = spine_frames(spine)
+    out = {n: measure_vertebra(spine.meshes[n], frames[n])
+           for n in LUMBAR if n in spine.meshes}
+    gaps = disc_gaps_mm(spine, frames)
+    facets = facet_angles(spine, frames)
+    for n, v in out.items():
+        below = next((f"{n}-{b}" for b in (*LUMBAR, "S") if f"{n}-{b}" in gaps), None)
+        v["disc_height"] = gaps.get(below, float("nan"))
+        v["facet_angle"] = facets.get(n, float("nan"))
+    return out
+
+
+def spine_frames(spine) -> dict[str, np.ndarray]:
+    """Body frames (4x4, world metres) of ``spine``'s bones: the generator's where it
+    has them, else estimated from the meshes (:func:`envs.world.soft_tissue.estimate_frames`)."""
     frames = spine.params.get("frames")
-    if frames is None:
-        est = estimate_frames(spine.meshes)
-        frames = {}
-        for n, f in est.items():
-            T = np.eye(4)
-            T[:3, :3] = f.R.T
-            T[:3, 3] = f.center
-            frames[n] = T
-    return {n: measure_vertebra(spine.meshes[n], frames[n]) for n in LUMBAR if n in spine.meshes}
+    if frames is not None:
+        return frames
+    out = {}
+    for n, f in estimate_frames(spine.meshes).items():
+        T = np.eye(4)
+        T[:3, :3] = f.R.T
+        T[:3, 3] = f.center
+        out[n] = T
+    return out
 
 
-def disc_gaps_mm(spine) -> dict[str, float]:
+def facet_angles(spine, frames: dict[str, np.ndarray] | None = None) -> dict[str, float]:
+    """Level -> angle (deg, mean of both sides) of the facet joints between it and the
+    bone below, from the mid-sagittal plane (see the module doc), in the mean body frame
+    of the two bones. NaN for a side whose joint space has fewer than 20 vertices."""
+    frames = spine_frames(spine) if frames is None else frames
+    names = [n for n in (*LUMBAR, "S") if n in spine.meshes and n in frames]
+    out = {}
+    for up, lo in zip(names[:-1], names[1:], strict=True):
+        if LUMBAR.index(up) + 1 != (LUMBAR.index(lo) if lo in LUMBAR else len(LUMBAR)):
+            continue  # not neighbours (a level missing)
+        u, _, vt = np.linalg.svd(frames[up][:3, :3] + frames[lo][:3, :3])
+        R = u @ vt
+        C = 0.5 * (frames[up][:3, 3] + frames[lo][:3, 3])
+        mu, ml = spine.meshes[up], spine.meshes[lo]
+        U = (np.asarray(mu.vertices) - C) @ R * 1e3
+        V = (np.asarray(ml.vertices) - C) @ R * 1e3
+        dist, near = cKDTree(V).query(U)
+        facing = np.einsum("ij,ij->i", np.asarray(mu.vertex_normals) @ R,
+                           np.asarray(ml.vertex_normals)[near] @ R) < -np.cos(np.deg2rad(18.0))
+        space = (dist < FACET_SPACE_MM) & facing
+        mid = 0.5 * (U + V[near])
+        sides = []
+        for s in (1, -1):
+            f = space & (s * U[:, 0] > 4.0)
+            if f.sum() < 20:
+                continue
+            section = f & (np.abs(mid[:, 1] - np.median(mid[f, 1])) < FACET_SECTION_MM)
+            xz = mid[section][:, [0, 2]]
+            if len(xz) < 5:
+                continue
+            _, vec = np.linalg.eigh(np.cov((xz - xz.mean(0)).T))
+            line = vec[:, 1]  # the joint line in the axial (x, z) plane
+            sides.append(np.degrees(np.arctan2(abs(line[0]), abs(line[1]))))
+        out[up] = float(np.mean(sides)) if sides else float("nan")
+    return out
+
+
+def disc_gaps_mm(spine, frames: dict[str, np.ndarray] | None = None) -> dict[str, float]:
     """Gap (mm) between facing endplates of consecutive bodies, along the line through
-    the body centres: the mid-disc height. Negative or NaN means the bodies touch."""
-    frames = spine.params["frames"]
+    the body centres: the mid-disc height. Negative or NaN means the bodies touch.
+    ``frames``: body frames (default :func:`spine_frames`)."""
+    frames = spine_frames(spine) if frames is None else frames
     order = [n for n in ("T12", *LUMBAR, "S") if n in spine.meshes and n in frames]
     out = {}
     for up, lo in zip(order[:-1], order[1:], strict=True):
