@@ -287,12 +287,13 @@ def write_doc(path: Path, figures: dict, lines: list[str], a) -> None:
         f"Skin to lamina at L3: {sk['mean']:.1f} mm mean ({sk['min']:.1f}-{sk['max']:.1f}). "
         f"Lordosis L1-S1: {ld['mean']:.1f} +- {ld['sd']:.1f} deg "
         f"({ld['min']:.1f}-{ld['max']:.1f}).", ""]
-    tail = ["", "Caveat: the seven sizes of the first rows and the pedicle's angles and "
-            "sizes are drawn around their published means, so for them the table shows "
-            "that the meshes realise the draws and stay in range (for the pedicle, the "
-            "table of measured against drawn shows how closely). The canal area is not drawn: it follows from "
-            "the shape of the arch, so it is the independent check here; real CT of many "
-            "spines would be the next one.", "", SOURCES, ""]
+    tail = ["", "Caveat: the seven sizes of the first rows, the pedicle's angles and sizes, "
+            "the facet angles, the anterior and spinous heights and the discs are drawn "
+            "around their published means, so for them the table shows that the meshes "
+            "realise the draws and stay in range (the table of measured against drawn "
+            "shows how closely). The canal area is not drawn: it follows from the shape of "
+            "the arch, so it is the independent check here; real CT of many spines would "
+            "be the next one.", "", SOURCES, ""]
     with atomic_path(path) as tmp:
         Path(tmp).write_text("\n".join(head + lines + tail))
 

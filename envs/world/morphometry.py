@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import numpy as np
 import trimesh
-
 from scipy.spatial import cKDTree
 
 from envs.core.labels import LUMBAR
