@@ -105,7 +105,10 @@ def named_episode(env, policy: str | Policy, name: str, *, patient: str, seed: i
     """:func:`run_episode` as a row of the evaluation tables: ``policy`` set to ``name``
     and ``wall_s`` the episode's wall time (s)."""
     t0 = time.perf_counter()
+    before = getattr(policy, "overrides", None)  # a shield's count of replaced actions
     row = run_episode(env, policy, patient=patient, seed=seed, start_protocol=start_protocol)
     row["policy"] = name
     row["wall_s"] = time.perf_counter() - t0
+    if before is not None:
+        row["overrides"] = int(policy.overrides - before)
     return row

@@ -126,3 +126,25 @@ def test_as_an_env_wrapper_under_a_menu(make_tiny_env):
     assert base.xy[1] - base.end_xy[1] < 5e-3
     with pytest.raises(ValueError, match="tolerance_m"):
         ReserveActions(base, table, tolerance_m=float("nan"))
+
+
+def test_an_evaluation_row_counts_the_shields_replacements(monkeypatch):
+    """agents.rollout.named_episode records how many of an episode's actions the shield
+    replaced (agents.evaluate reports their share for PPO+reserve)."""
+    import agents.rollout as rollout
+
+    env = _env([0.01, 0.05], [0.0, -0.05], budget=0.105)
+    sh = EndReserve(Fixed(CRANIAL_10), env)
+    sh.overrides = 4  # from earlier episodes
+
+    def episode(env_, policy, **kw):
+        for _ in range(3):
+            policy.predict({})
+        return {"cd": 1.0, "steps": 3}
+
+    monkeypatch.setattr(rollout, "run_episode", episode)
+    row = rollout.named_episode(env, sh, "ppo_reserve", patient="p", seed=0,
+                                start_protocol="linear")
+    assert row["overrides"] == 3 and row["policy"] == "ppo_reserve"
+    assert "overrides" not in rollout.named_episode(env, Fixed(CRANIAL_10), "ppo", patient="p",
+                                                    seed=0, start_protocol="linear")
