@@ -449,10 +449,13 @@ def facet_angles(spine, frames: dict[str, np.ndarray] | None = None) -> dict[str
         mu, ml = spine.meshes[up], spine.meshes[lo]
         U = (np.asarray(mu.vertices) - C) @ R * 1e3
         V = (np.asarray(ml.vertices) - C) @ R * 1e3
-        dist, near = cKDTree(V).query(U)
+        # (bounded: a nearest-neighbour search without a bound is slow for far points)
+        dist, near = cKDTree(V).query(U, distance_upper_bound=FACET_SPACE_MM)
+        close = np.isfinite(dist)
+        near = np.where(close, near, 0)
         facing = np.einsum("ij,ij->i", np.asarray(mu.vertex_normals) @ R,
                            np.asarray(ml.vertex_normals)[near] @ R) < -np.cos(np.deg2rad(18.0))
-        space = (dist < FACET_SPACE_MM) & facing
+        space = close & facing
         mid = 0.5 * (U + V[near])
         sides = []
         for s in (1, -1):
