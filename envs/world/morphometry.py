@@ -41,8 +41,8 @@ Measured on a vertebra with its neighbours (:func:`measure_spine`):
   (L5: the sacrum), from the mid-sagittal plane, as on axial CT: the line along the
   joint space in the axial section through the joint's middle. The joint space is where
   the two bones face each other (vertices within ``FACET_SPACE_MM`` of the other bone,
-  their normals opposite within 18 deg); the line is fitted to the mid-points across
-  it.
+  their normals opposite within ``FACET_FACING_DEG``); the line is fitted to the
+  mid-points across it.
 - ``disc_height``: of the disc below the level (:func:`disc_gaps_mm`).
 """
 
@@ -72,6 +72,8 @@ ANGLES = ("pedicle_transverse", "pedicle_sagittal", "facet_angle")
 #: Two bones face each other across a facet joint where their surfaces lie within this
 #: (mm) with opposite normals (the joint space is 1-2 mm on CT).
 FACET_SPACE_MM = 2.5
+#: the two surfaces of a joint space face each other: normals opposite within this (deg)
+FACET_FACING_DEG = 18.0
 #: half thickness (mm) of the axial section through a joint's middle
 FACET_SECTION_MM = 1.0
 
@@ -453,8 +455,9 @@ def facet_angles(spine, frames: dict[str, np.ndarray] | None = None) -> dict[str
         dist, near = cKDTree(V).query(U, distance_upper_bound=FACET_SPACE_MM)
         close = np.isfinite(dist)
         near = np.where(close, near, 0)
-        facing = np.einsum("ij,ij->i", np.asarray(mu.vertex_normals) @ R,
-                           np.asarray(ml.vertex_normals)[near] @ R) < -np.cos(np.deg2rad(18.0))
+        cos = np.einsum("ij,ij->i", np.asarray(mu.vertex_normals) @ R,
+                        np.asarray(ml.vertex_normals)[near] @ R)
+        facing = cos < -np.cos(np.deg2rad(FACET_FACING_DEG))
         space = close & facing
         mid = 0.5 * (U + V[near])
         sides = []
