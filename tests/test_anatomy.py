@@ -213,3 +213,65 @@ def test_facet_joint_surface_plane_or_cylinder(radius):
                 expect = FACET_GAP_MM / 2.0
             p = p + np.array([0.0, y, 0.0])
             assert sdf._part(sdf.FACET, p[0], p[1], p[2], row) == pytest.approx(expect, abs=1e-9)
+
+
+def _oblique_prism(width_mm, height_mm, angle_deg, centre_mm, length_mm=30.0, sections=96):
+    """An elliptic cylinder (world metres) of the given width (x) and height (y), its axis
+    in the x-z plane turned ``angle_deg`` from z toward +x: a pedicle of known size."""
+    import trimesh
+
+    m = trimesh.creation.cylinder(radius=1.0, height=length_mm, sections=sections)
+    m.apply_scale([width_mm / 2.0, height_mm / 2.0, 1.0])
+    a = np.deg2rad(angle_deg)
+    R = np.eye(4)
+    R[:3, :3] = [[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]]
+    m.apply_transform(R)
+    m.apply_translation(centre_mm)
+    m.apply_scale(1e-3)
+    return m
+
+
+@pytest.mark.parametrize("width,height,angle", [(8.0, 15.0, 11.0), (15.0, 13.0, 30.0)])
+def test_isthmus_chords_on_a_known_cylinder(width, height, angle):
+    """Brute-force reference for the pedicle's width and height: an elliptic cylinder
+    turned like a pedicle, its medial wall found by rays from the midline as in
+    measure_vertebra; the chords across it give its drawn width (perpendicular to the
+    axis, not the wider axial section) and height."""
+    from envs.world.morphometry import _Frame, _isthmus, _ray
+
+    mesh = _oblique_prism(width, height, angle, [20.0, 0.0, 10.0])
+    fr = _Frame(np.eye(4))
+    zs = np.arange(4.0, 16.0, 0.25)
+    xm = _ray(mesh, fr, np.c_[np.zeros_like(zs), np.zeros_like(zs), zs], [1, 0, 0])
+    slope = np.polyfit(zs, xm, 1)[0]
+    assert np.degrees(np.arctan(slope)) == pytest.approx(angle, abs=0.3)
+    w, h = _isthmus(mesh, fr, 1, 0.0, zs, xm, slope)
+    assert w == pytest.approx(width, abs=0.15)  # the axial section is width / cos wider
+    assert h == pytest.approx(height, abs=0.15)
+
+
+def test_facet_angle_of_a_known_joint_plane():
+    """Brute-force reference for the facet angle: on each side two slabs facing each
+    other across a 1.5 mm planar gap turned ``a`` from the mid-sagittal plane; the joint
+    line of the axial section through its middle gives ``a``."""
+    from types import SimpleNamespace
+
+    import trimesh
+
+    from envs.world.morphometry import facet_angles
+
+    a = 37.0
+    parts = {"L1": [], "L2": []}
+    for s in (1, -1):
+        n = np.array([s * np.cos(np.deg2rad(a)), 0.0, -np.sin(np.deg2rad(a))])  # joint normal
+        t = np.cross([0.0, 1.0, 0.0], n)
+        c = np.array([s * 18.0, 0.0, 30.0])
+        for name, side in (("L1", -1.0), ("L2", 1.0)):
+            T = np.eye(4)
+            T[:3, :3] = np.stack([n, [0.0, 1.0, 0.0], t], axis=1)
+            T[:3, 3] = c + side * n * (0.75 + 3.0)  # faces 0.75 mm either side of the plane
+            box = trimesh.creation.box(extents=[6.0, 12.0, 12.0], transform=T)
+            parts[name].append(box.subdivide_to_size(0.5))  # vertices over the faces
+    meshes = {k: trimesh.util.concatenate(v).apply_scale(1e-3) for k, v in parts.items()}
+    spine = SimpleNamespace(meshes=meshes, params={"frames": {"L1": np.eye(4), "L2": np.eye(4)}})
+    assert facet_angles(spine)["L1"] == pytest.approx(a, abs=1.0)
