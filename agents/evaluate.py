@@ -487,12 +487,11 @@ def _ppo_sections(rows: list[dict], policies, best: str | None, report: dict) ->
                    f"cannot gain more than that.", ""]
     shielded = [r for r in rows if r["policy"] == "ppo_reserve" and "overrides" in r]
     if shielded:
-        share = report["ppo_reserve_overridden_share"] = (
-            sum(r["overrides"] for r in shielded) / max(1, sum(r["steps"] for r in shielded)))
+        replaced, steps = (sum(r[k] for r in shielded) for k in ("overrides", "steps"))
+        share = report["ppo_reserve_overridden_share"] = replaced / max(1, steps)
         md += [f"The reserve replaced {100 * share:.0f} % of the actions of "
-               f"{NAMES['ppo_reserve']} ({sum(r['overrides'] for r in shielded)} of "
-               f"{sum(r['steps'] for r in shielded)} steps): where it does, the policy does "
-               "not choose the move.", ""]
+               f"{NAMES['ppo_reserve']} ({replaced} of {steps} steps): where it does, the "
+               "policy does not choose the move.", ""]
     for pol in learned:
         for ref, title in (("linear_fan", "Linear with a fan first (scripted reference)"),
                            ("planner", "the greedy planner (non-learned adaptive reference)")):

@@ -91,6 +91,31 @@ def draw_tracking(vals: dict, drawn: dict) -> dict[str, dict[str, float]]:
     return out
 
 
+def score_row(x: np.ndarray, ref: float, sd: float) -> dict:
+    """Mean, SD, range and NaN count of the samples ``x``, and where the published mean
+    ``ref`` is known, the z-score of the mean against ``ref`` +- ``sd``, its relative
+    error and how many samples lie outside ``ref`` +- 3 ``sd`` (NaN counts as outside)."""
+    mean = float(np.nanmean(x))
+    row = {"ref": ref, "sd_ref": sd, "mean": mean, "sd": float(np.nanstd(x)),
+           "min": float(np.nanmin(x)), "max": float(np.nanmax(x)),
+           "nan": int(np.sum(~np.isfinite(x)))}
+    if np.isfinite(ref):
+        row.update(z=float((mean - ref) / sd), mean_error=float((mean - ref) / ref),
+                   outside_3sd=int(np.sum(~np.isfinite(x) | (np.abs(x - ref) > 3 * sd))))
+    return row
+
+
+def row_line(label: str, measure: str, row: dict) -> str:
+    """The Markdown table line of :func:`score_row`'s ``row``."""
+    if "z" in row:
+        cells = f"{row['ref']:.1f} | {row['sd_ref']:.1f}", f"{row['z']:+.2f}", \
+            str(row["outside_3sd"])
+    else:
+        cells = "not in our sources | -", "-", "-"
+    return (f"| {label} | {measure} | {cells[0]} | {row['mean']:.1f} +- {row['sd']:.1f} | "
+            f"{row['min']:.1f} - {row['max']:.1f} | {cells[1]} | {cells[2]} |")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=100)
@@ -126,54 +151,36 @@ def main() -> None:
         if bad:
             problems[seed] = bad
     table = {}
-    n_out_mean = n_out_range = n_out_sd = n_checked = n_samples = 0
+    count = dict.fromkeys(("checked", "samples", "out_sd", "out_mean", "out_range"), 0)
     lines = ["| level | measure | published mean | SD | mesh mean +- SD | min - max | "
              "(mean - published) / SD | samples outside mean +- 3 SD |",
              "|---|---|---|---|---|---|---|---|"]
+
+    def check(key: str, label: str, m: str, x: np.ndarray, ref: float, sd: float) -> None:
+        """One row of the table: ``x`` (the samples) against the published ``ref``, ``sd``
+        (``ref`` NaN: not in our sources, not checked)."""
+        row = table[key] = score_row(x, ref, sd)
+        lines.append(row_line(label, m, row))
+        if "z" in row:
+            count["checked"] += 1
+            count["samples"] += len(x)
+            count["out_sd"] += abs(row["z"]) > 1.0
+            # (a relative error means nothing for angles near 0 deg)
+            count["out_mean"] += m not in ANGLES and abs(row["mean_error"]) > 0.15
+            count["out_range"] += row["outside_3sd"]
+
     for i, lev in enumerate(LUMBAR):
         for m in MEASURES:
-            x = np.asarray(vals[lev][m], dtype=float)
-            ref, sd = reference(m, i)
-            mean = float(np.nanmean(x))
-            row = {"ref": ref, "sd_ref": sd, "mean": mean, "sd": float(np.nanstd(x)),
-                   "min": float(np.nanmin(x)), "max": float(np.nanmax(x)),
-                   "nan": int(np.sum(~np.isfinite(x)))}
-            if np.isfinite(ref):
-                z = (mean - ref) / sd
-                out = int(np.sum(~np.isfinite(x) | (np.abs(x - ref) > 3 * sd)))
-                n_checked += 1
-                n_samples += len(x)
-                n_out_sd += abs(z) > 1.0
-                # (a relative error means nothing for angles near 0 deg)
-                n_out_mean += m not in ANGLES and abs(mean - ref) / abs(ref) > 0.15
-                n_out_range += out
-                row.update(z=float(z), mean_error=float((mean - ref) / ref), outside_3sd=out)
-                cells = f"{ref:.1f} | {sd:.1f}", f"{z:+.2f}", str(out)
-            else:
-                cells = "not in our sources | -", "-", "-"
-            table[f"{lev}/{m}"] = row
-            lines.append(f"| {lev} | {m} | {cells[0]} | {mean:.1f} +- {row['sd']:.1f} | "
-                         f"{row['min']:.1f} - {row['max']:.1f} | {cells[1]} | {cells[2]} |")
+            check(f"{lev}/{m}", lev, m, np.asarray(vals[lev][m], dtype=float), *reference(m, i))
+    for m, (levels, ref, sd) in POOLED.items():
+        span = f"{LUMBAR[levels[0]]}-{LUMBAR[levels[-1]]}"
+        x = np.concatenate([np.asarray(vals[LUMBAR[i]][m], dtype=float) for i in levels])
+        check(f"{span}/{m}", f"{span} together", m, x, ref, sd)
+    n_checked, n_samples = count["checked"], count["samples"]
+    n_out_sd, n_out_mean, n_out_range = count["out_sd"], count["out_mean"], count["out_range"]
     shingles = {pair: {k: {"mean": float(np.nanmean(v)), "sd": float(np.nanstd(v)),
                            "min": float(np.nanmin(v)), "max": float(np.nanmax(v))}
                        for k, v in d.items()} for pair, d in overlap.items()}
-    for m, (levels, ref, sd) in POOLED.items():
-        x = np.concatenate([np.asarray(vals[LUMBAR[i]][m], dtype=float) for i in levels])
-        mean = float(np.nanmean(x))
-        z = (mean - ref) / sd
-        n_checked += 1
-        n_samples += len(x)
-        n_out_sd += abs(z) > 1.0
-        n_out_mean += abs(mean - ref) / abs(ref) > 0.15
-        out = int(np.sum(~np.isfinite(x) | (np.abs(x - ref) > 3 * sd)))
-        n_out_range += out
-        span = f"{LUMBAR[levels[0]]}-{LUMBAR[levels[-1]]}"
-        table[f"{span}/{m}"] = {"ref": ref, "sd_ref": sd, "mean": mean,
-                                "sd": float(np.nanstd(x)), "min": float(np.nanmin(x)),
-                                "max": float(np.nanmax(x)), "z": float(z), "outside_3sd": out}
-        lines.append(f"| {span} together | {m} | {ref:.1f} | {sd:.1f} | {mean:.1f} +- "
-                     f"{np.nanstd(x):.1f} | {np.nanmin(x):.1f} - {np.nanmax(x):.1f} | "
-                     f"{z:+.2f} | {out} |")
     tracking = draw_tracking(vals, drawn)
     lines += ["", "| level | measure | measured - drawn (deg or mm), mean +- SD | correlation | "
               "spines measured |", "|---|---|---|---|---|"]

@@ -241,18 +241,20 @@ def measure_vertebra(mesh: trimesh.Trimesh, T_world_body: np.ndarray) -> dict[st
         if sel.any():
             r = np.linalg.norm(v[sel] - cp, axis=1)
             out["sp_length"] = float(r.max())
-            out["sp_height"] = _tip_height(v[sel], v[sel][np.argmax(r)] - cp, r.max())
+            out["sp_height"] = _tip_height(v[sel], v[sel][np.argmax(r)] - cp)
     else:
         out["canal_depth"] = np.nan
         out["sp_length"] = out["sp_height"] = np.nan
     return out
 
 
-def _tip_height(v: np.ndarray, axis: np.ndarray, length: float) -> float:
+def _tip_height(v: np.ndarray, axis: np.ndarray) -> float:
     """Height (mm) of the spinous process's end: the extent, across the process's
-    ``axis`` (local mm, from the back of the canal to the tip, ``length`` long) in the
-    sagittal plane, of the process's points ``v`` (local mm) within 12 mm of the tip."""
-    d = axis / np.linalg.norm(axis)
+    ``axis`` (local mm, from the back of the canal to the tip) in the sagittal plane, of
+    the process's points ``v`` (local mm) within 12 mm of the tip; NaN for a process
+    shorter than that."""
+    length = float(np.linalg.norm(axis))
+    d = axis / length
     up = np.array([0.0, d[2], -d[1]])
     along = v @ d
     end = v[along > along.max() - 12.0]
@@ -411,11 +413,10 @@ def measure_spine(spine) -> dict[str, dict[str, float]]:
     frames = spine_frames(spine)
     out = {n: measure_vertebra(spine.meshes[n], frames[n])
            for n in LUMBAR if n in spine.meshes}
-    gaps = disc_gaps_mm(spine, frames)
+    below = {pair.split("-")[0]: gap for pair, gap in disc_gaps_mm(spine, frames).items()}
     facets = facet_angles(spine, frames)
     for n, v in out.items():
-        below = next((f"{n}-{b}" for b in (*LUMBAR, "S") if f"{n}-{b}" in gaps), None)
-        v["disc_height"] = gaps.get(below, float("nan"))
+        v["disc_height"] = below.get(n, float("nan"))
         v["facet_angle"] = facets.get(n, float("nan"))
     return out
 
@@ -440,11 +441,11 @@ def facet_angles(spine, frames: dict[str, np.ndarray] | None = None) -> dict[str
     bone below, from the mid-sagittal plane (see the module doc), in the mean body frame
     of the two bones. NaN for a side whose joint space has fewer than 20 vertices."""
     frames = spine_frames(spine) if frames is None else frames
-    names = [n for n in (*LUMBAR, "S") if n in spine.meshes and n in frames]
+    order = (*LUMBAR, "S")
     out = {}
-    for up, lo in zip(names[:-1], names[1:], strict=True):
-        if LUMBAR.index(up) + 1 != (LUMBAR.index(lo) if lo in LUMBAR else len(LUMBAR)):
-            continue  # not neighbours (a level missing)
+    for up, lo in zip(order[:-1], order[1:], strict=True):
+        if not all(n in spine.meshes and n in frames for n in (up, lo)):
+            continue
         u, _, vt = np.linalg.svd(frames[up][:3, :3] + frames[lo][:3, :3])
         R = u @ vt
         C = 0.5 * (frames[up][:3, 3] + frames[lo][:3, 3])
