@@ -85,12 +85,16 @@ def _icp(source: np.ndarray, target: np.ndarray, iterations: int = 30,
     With ``keep < 1`` it is trimmed ICP: each iteration fits only the ``keep`` share of
     source points closest to the target, so points of other bones (the neighbour
     context of a crop) do not drag the fit. ``tree`` is a k-d tree of ``target`` when
-    the caller already has one.
+    the caller already has one; a :class:`NearestGrid` of it runs the whole loop
+    compiled (:func:`_icp_grid`: the same steps, equal up to float rounding).
     """
     tree = cKDTree(target) if tree is None else tree
-    T = np.eye(4)
     src = np.asarray(source, dtype=np.float64)
     n_keep = max(3, int(keep * len(src)))
+    if isinstance(tree, NearestGrid):
+        return _icp_grid(np.ascontiguousarray(src), tree.lo, tree.voxel, tree.hi, tree.table,
+                         tree.points, int(iterations), min(n_keep, len(src)))
+    T = np.eye(4)
     prev = np.inf
     for _ in range(iterations):
         moved = src @ T[:3, :3].T + T[:3, 3]
@@ -98,6 +102,75 @@ def _icp(source: np.ndarray, target: np.ndarray, iterations: int = 30,
         sel = np.argpartition(d, n_keep - 1)[:n_keep] if n_keep < len(d) else slice(None)
         T = umeyama(moved[sel], target[nn[sel]], scale=False) @ T
         err = float(np.mean(d[sel]))
+        if prev - err < 1e-7:
+            break
+        prev = err
+    return T
+
+
+@njit(cache=True, nogil=True)
+def _icp_grid(src, lo, voxel, hi, table, points, iterations, n_keep):
+    """:func:`_icp` onto the target ``points`` of a :class:`NearestGrid` (its ``lo``,
+    ``voxel``, ``hi`` and ``table``), compiled: per iteration the moved source, its
+    grid neighbours, the ``n_keep`` nearest (ties by index), their Kabsch fit
+    (:func:`envs.core.geometry.umeyama` without scale) and the stop on a mean distance
+    gain under 1e-7 m. About 20 times faster than the NumPy loop's few hundred small
+    calls per iteration."""
+    n = src.shape[0]
+    T = np.eye(4)
+    moved = np.empty((n, 3))
+    dist = np.empty(n)
+    nn = np.empty(n, dtype=table.dtype)
+    sel = np.empty(n_keep, dtype=np.int64)
+    prev = np.inf
+    for _ in range(iterations):
+        for i in range(n):
+            for a in range(3):
+                moved[i, a] = (src[i, 0] * T[a, 0] + src[i, 1] * T[a, 1] + src[i, 2] * T[a, 2]
+                               + T[a, 3])
+        _grid_query(moved, lo, voxel, hi, table, points, dist, nn)
+        if n_keep < n:
+            cut = np.partition(dist, n_keep - 1)[n_keep - 1]
+            k = 0
+            for i in range(n):
+                if dist[i] < cut:
+                    sel[k] = i
+                    k += 1
+            for i in range(n):
+                if k == n_keep:
+                    break
+                if dist[i] == cut:
+                    sel[k] = i
+                    k += 1
+        else:
+            for i in range(n):
+                sel[i] = i
+        ma, mb, err = np.zeros(3), np.zeros(3), 0.0
+        for k in range(n_keep):
+            i = sel[k]
+            err += dist[i]
+            for a in range(3):
+                ma[a] += moved[i, a]
+                mb[a] += points[nn[i], a]
+        ma /= n_keep
+        mb /= n_keep
+        err /= n_keep
+        H = np.zeros((3, 3))  # (b - mb)^T (a - ma) / n, as umeyama's B.T @ A / n
+        for k in range(n_keep):
+            i = sel[k]
+            for r in range(3):
+                br = points[nn[i], r] - mb[r]
+                for c in range(3):
+                    H[r, c] += br * (moved[i, c] - ma[c])
+        H /= n_keep
+        U, _, Vt = np.linalg.svd(H)
+        D = np.eye(3)
+        D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+        R = U @ D @ Vt
+        step = np.eye(4)
+        step[:3, :3] = R
+        step[:3, 3] = mb - R @ ma
+        T = step @ T
         if prev - err < 1e-7:
             break
         prev = err
