@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from completion import dataset as D
 from completion import metrics as M
-from completion.baselines import MeanShapeTemplate, NearestGrid, partial_as_prediction
+from completion.baselines import MeanShapeTemplate, NearestGrid, _icp, partial_as_prediction
 from completion.dataset import PairDataset, make_pairs
 from completion.model import (
     CompleterConfig,
@@ -262,6 +262,32 @@ def test_nearest_grid_matches_a_kd_tree():
     inside = np.all((q > pts.min(0) - 0.01) & (q < pts.max(0) + 0.01), axis=1)
     # Within the box the voxel answer is off by at most about one voxel diagonal.
     assert np.all(d_grid[inside] - d_true[inside] < 2e-3)
+
+
+class _GridQueries:
+    """A NearestGrid's queries behind another type: :func:`_icp` then runs its NumPy loop."""
+
+    def __init__(self, grid):
+        self.query = grid.query
+
+
+@pytest.mark.parametrize("keep", [1.0, 0.7])
+def test_compiled_icp_equals_the_numpy_loop_on_the_same_grid(keep):
+    rng = np.random.default_rng(3)
+    target = rng.normal(size=(800, 3)) * [0.025, 0.015, 0.008]
+    angle = np.deg2rad(8.0)
+    rot = np.array([[np.cos(angle), -np.sin(angle), 0.0], [np.sin(angle), np.cos(angle), 0.0],
+                    [0.0, 0.0, 1.0]])
+    source = (target[rng.permutation(800)[:300]] - [0.002, -0.003, 0.001]) @ rot.T
+    source[:40] += rng.normal(size=(40, 3)) * 0.01  # outliers for the trimmed fit to drop
+    grid = NearestGrid(target, voxel_m=5e-4, margin_m=0.02)
+    compiled = _icp(source, target, keep=keep, tree=grid)
+    loop = _icp(source, target, keep=keep, tree=_GridQueries(grid))
+    np.testing.assert_allclose(compiled, loop, atol=1e-12)
+    # And it is a fit: the moved source lies on the target (the clean points' residual).
+    moved = source @ compiled[:3, :3].T + compiled[:3, 3]
+    assert np.median(cKDTree(target).query(moved[40:])[0]) < 1e-3
+    np.testing.assert_allclose(compiled[:3, :3] @ rot, np.eye(3), atol=2e-2)
 
 
 @pytest.mark.slow
