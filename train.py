@@ -49,6 +49,10 @@ class TrainConfig:
     start_protocol: str = opt("linear", "whose operator points start each episode")
     actions: str = opt("menu", "'menu': pick one of agents.segments.MENU's segments or stop; "
                                "'box': the env's 5 continuous numbers")
+    reserve: bool = opt(False, "train and validate under the end reserve's shield: an action "
+                               "that would leave too little path to reach the end point's "
+                               "height is replaced by the longest caudal menu move that fits "
+                               "(agents.reserve; evaluate the result as PPO+reserve)")
     path_cost_per_m: float = opt(0.5, "reward cost per metre of probe path")
     protocol_budget: float = opt(1.0, "path budget per episode, as a multiple of the start "
                                       "protocol's planned path (0: the env's fixed budget)")

@@ -53,9 +53,10 @@ from agents.evaluate import POLICY_FILE, TRAIN_SEEDS, VAL_SEED0, make_env
 from agents.features import SweepFeatures
 from agents.ray_cluster import connect
 from agents.ray_vec_env import RayVecEnv
+from agents.reserve import EndReserve, ReserveActions
 from agents.rollout import finite_stats, run_episode
 from agents.run_config import write_config
-from agents.segments import MenuPolicy, SegmentActions
+from agents.segments import MenuPolicy, SegmentActions, menu_actions
 from agents.vec_env import SB3VecEnv
 from envs.core.io import (
     atomic_path,
@@ -73,14 +74,20 @@ EVAL_COLUMNS = ("cd", "emd", "f1", "path_m", "quality", "levels_unseen")
 
 
 def _make_env(seeds: list[int], perception: str, env_kwargs: dict, rank: int,
-              actions: str = "menu", population: str = "typical"):
+              actions: str = "menu", population: str = "typical", reserve: bool = False):
     """Factory of one training env (runs in the worker process); ``actions="menu"``
-    wraps it in :class:`agents.segments.SegmentActions`."""
+    wraps it in :class:`agents.segments.SegmentActions`; ``reserve`` puts the end
+    reserve's shield (:class:`agents.reserve.ReserveActions`, replacements by the menu's
+    caudal moves) between the menu and the env."""
     def thunk():
         torch.set_num_threads(1)
         env = gym.make("RoboUS/LumbarSweep-v1",
                        patients=SyntheticPatients(seeds, population=population),
                        perception=perception, **env_kwargs)
+        if reserve:
+            base = env.unwrapped
+            env = ReserveActions(env, menu_actions(base.max_step_m, base.max_tilt_rad)
+                                 if actions == "menu" else None)
         if actions == "menu":
             env = SegmentActions(env)
         env.reset(seed=rank)
@@ -195,7 +202,7 @@ class HeldOutEval(BaseCallback):
         if self.env is None:
             self.env = make_env(self.source, cfg.eval_perception, self.env_kwargs)
         t0 = time.perf_counter()
-        policy = eval_policy(self.model, self.env, cfg.actions)
+        policy = eval_policy(self.model, self.env, cfg.actions, cfg.reserve)
         rows = [run_episode(self.env, policy, patient=k, seed=cfg.seed,
                             start_protocol=cfg.start_protocol) for k in self.source.keys()]
         # NaN only when no scan saw any level
@@ -257,7 +264,7 @@ class RecordEpisodes(BaseCallback):
             env = RerunRecorder(make_env(self.source, cfg.eval_perception, self.env_kwargs),
                                 path)
             try:
-                run_episode(env, eval_policy(self.model, env, cfg.actions),
+                run_episode(env, eval_policy(self.model, env, cfg.actions, cfg.reserve),
                             patient=self.source.keys()[0], seed=cfg.seed,
                             start_protocol=cfg.start_protocol)
             finally:
@@ -279,12 +286,13 @@ def isolated_rng():
             random.setstate(py_state)
 
 
-def eval_policy(model, env, actions: str):
+def eval_policy(model, env, actions: str, reserve: bool = False):
     """The trained ``model`` as a policy of the sweep env ``env`` (menu indices mapped to
-    env actions when ``actions == "menu"``)."""
-    if actions != "menu":
-        return model
-    return MenuPolicy(model, env.unwrapped.max_step_m, env.unwrapped.max_tilt_rad)
+    env actions when ``actions == "menu"``), under :class:`agents.reserve.EndReserve`
+    (the shield it was trained under) with ``reserve``."""
+    policy = model if actions != "menu" else MenuPolicy(model, env.unwrapped.max_step_m,
+                                                        env.unwrapped.max_tilt_rad)
+    return EndReserve(policy, env) if reserve else policy
 
 
 def _callbacks(cfg, env_kwargs: dict, meta: dict) -> list[BaseCallback]:
@@ -378,7 +386,7 @@ def _run_meta(cfg) -> tuple[dict, dict]:
             "config": config, "env_kwargs": env_kwargs, "start_protocol": cfg.start_protocol,
             "train_seeds": list(train_seeds(cfg)), "perception": cfg.perception,
             "population": cfg.population,
-            "actions": cfg.actions}
+            "actions": cfg.actions, "reserve": cfg.reserve}
     return env_kwargs, meta
 
 
@@ -404,7 +412,7 @@ def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
     """The PPO (resumed from ``cfg.resume`` or new) on its monitored worker envs."""
     seeds = train_seeds(cfg)
     fns = [_make_env(s, cfg.perception, env_kwargs, cfg.seed * 100 + i, cfg.actions,
-                     cfg.population)
+                     cfg.population, cfg.reserve)
            for i, s in enumerate(worker_seeds(cfg.n_envs, seeds,
                                               CACHE_SIZE if len(seeds) <= 16 else None))]
     venv = _vec_env(cfg, fns)

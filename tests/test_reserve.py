@@ -148,3 +148,30 @@ def test_an_evaluation_row_counts_the_shields_replacements(monkeypatch):
     assert row["overrides"] == 3 and row["policy"] == "ppo_reserve"
     assert "overrides" not in rollout.named_episode(env, Fixed(CRANIAL_10), "ppo", patient="p",
                                                     seed=0, start_protocol="linear")
+
+
+def test_training_under_the_reserve_builds_the_shielded_env_and_policy(make_tiny_env,
+                                                                       monkeypatch):
+    """``train.py --reserve``: each training env is the menu over ReserveActions over the
+    env (with the menu's own table), and the validation policy is shielded the same way
+    (EndReserve over the menu policy); without it neither is."""
+    from agents import training
+    from agents.reserve import ReserveActions
+    from agents.segments import MenuPolicy, SegmentActions
+
+    monkeypatch.setattr(training.gym, "make",
+                        lambda *_, **kw: make_tiny_env("oracle", protocol="linear",
+                                                       protocol_budget=1.0))
+    env = training._make_env([2000], "oracle", {}, rank=0, reserve=True)()
+    assert isinstance(env, SegmentActions) and isinstance(env.env, ReserveActions)
+    base = env.unwrapped
+    np.testing.assert_array_equal(env.env.table, menu_actions(base.max_step_m,
+                                                              base.max_tilt_rad))
+    assert not isinstance(training._make_env([2000], "oracle", {}, rank=0)().env,
+                          ReserveActions)
+    model = SimpleNamespace(action_space=env.action_space,
+                            predict=lambda obs, deterministic=True: (0, None))
+    shielded = training.eval_policy(model, env, "menu", reserve=True)
+    assert isinstance(shielded, EndReserve)
+    np.testing.assert_array_equal(shielded.table, env.env.table)
+    assert isinstance(training.eval_policy(model, env, "menu"), MenuPolicy)
