@@ -361,17 +361,25 @@ def ship(cfg, src: Path, meta: dict) -> None:
 
 
 def _resume_actions(cfg):
-    """``cfg`` with the action set of the run it resumes (sidecars before the menu have
-    no "actions": they are the env's box actions)."""
+    """``cfg`` with the action set and the shield of the run it resumes (sidecars before
+    the menu have no "actions": they are the env's box actions; before the shield, no
+    "reserve": trained without it)."""
     if cfg.resume is None:
         return cfg
     if not Path(cfg.resume).is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {cfg.resume}")
     side = Path(cfg.resume).with_suffix(".json")
-    trained = json.loads(side.read_text()).get("actions", "box") if side.is_file() else None
-    if trained is not None and trained != cfg.actions:
+    if not side.is_file():
+        return cfg
+    meta = json.loads(side.read_text())
+    trained, reserve = meta.get("actions", "box"), bool(meta.get("reserve", False))
+    if trained != cfg.actions:
         print(f"resuming a run trained with --actions {trained}; using it")
         cfg = dataclasses.replace(cfg, actions=trained)
+    if reserve != cfg.reserve:
+        print(f"resuming a run trained {'with' if reserve else 'without'} --reserve; "
+              "keeping that")
+        cfg = dataclasses.replace(cfg, reserve=reserve)
     return cfg
 
 

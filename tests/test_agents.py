@@ -206,6 +206,7 @@ def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
                        *common]) == 0
     meta = json.loads(last.with_suffix(".json").read_text())
     assert meta["num_timesteps"] == 16 and meta["actions"] == "menu"
+    assert meta["reserve"] is False
     assert len(list(out.glob("monitor_*.monitor.csv"))) == 2
     assert (out / "best.zip").is_file() and (out / "curve.png").is_file()
     assert len((out / "eval.csv").read_text().splitlines()) >= 3  # header, start, end

@@ -175,3 +175,23 @@ def test_training_under_the_reserve_builds_the_shielded_env_and_policy(make_tiny
     assert isinstance(shielded, EndReserve)
     np.testing.assert_array_equal(shielded.table, env.env.table)
     assert isinstance(training.eval_policy(model, env, "menu"), MenuPolicy)
+
+
+def test_a_resume_keeps_the_shield_of_the_run(tmp_path):
+    """``--resume`` of a run trained under the shield trains on under it (and one trained
+    without it, without), whatever ``--reserve`` says: the sidecar decides."""
+    import json
+
+    from agents.training import _resume_actions
+    from train import parse_config
+
+    ckpt = tmp_path / "last.zip"
+    ckpt.write_bytes(b"")
+    for trained in (True, False):
+        ckpt.with_suffix(".json").write_text(json.dumps({"actions": "menu",
+                                                         "reserve": trained}))
+        for flag in ("--reserve", "--no-reserve"):
+            cfg = parse_config(["--resume", str(ckpt), flag, "--out", str(tmp_path)])
+            assert _resume_actions(cfg).reserve is trained
+    ckpt.with_suffix(".json").write_text(json.dumps({"actions": "menu"}))  # before the shield
+    assert _resume_actions(parse_config(["--resume", str(ckpt), "--reserve"])).reserve is False
