@@ -18,7 +18,7 @@ from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from envs.core.geometry import farthest_points, umeyama
+from envs.core.geometry import farthest_points, kabsch_rotation, umeyama
 
 
 def partial_as_prediction(partial_m: np.ndarray) -> np.ndarray:
@@ -113,9 +113,9 @@ def _icp_grid(src, lo, voxel, hi, table, points, iterations, n_keep):
     """:func:`_icp` onto the target ``points`` of a :class:`NearestGrid` (its ``lo``,
     ``voxel``, ``hi`` and ``table``), compiled: per iteration the moved source, its
     grid neighbours, the ``n_keep`` nearest (ties by index), their Kabsch fit
-    (:func:`envs.core.geometry.umeyama` without scale) and the stop on a mean distance
-    gain under 1e-7 m. About 20 times faster than the NumPy loop's few hundred small
-    calls per iteration."""
+    (:func:`envs.core.geometry.kabsch_rotation`, as ``umeyama`` without scale) and the
+    stop on a mean distance gain under 1e-7 m. About 20 times faster than the NumPy
+    loop's few hundred small calls per iteration."""
     n = src.shape[0]
     T = np.eye(4)
     moved = np.empty((n, 3))
@@ -163,10 +163,7 @@ def _icp_grid(src, lo, voxel, hi, table, points, iterations, n_keep):
                 for c in range(3):
                     H[r, c] += br * (moved[i, c] - ma[c])
         H /= n_keep
-        U, _, Vt = np.linalg.svd(H)
-        D = np.eye(3)
-        D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-        R = U @ D @ Vt
+        R = kabsch_rotation(H)[0]
         step = np.eye(4)
         step[:3, :3] = R
         step[:3, 3] = mb - R @ ma

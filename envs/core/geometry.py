@@ -9,6 +9,7 @@ from __future__ import annotations
 import fpsample
 import numpy as np
 import trimesh
+from numba import njit
 from scipy.spatial import cKDTree
 
 
@@ -58,15 +59,24 @@ def umeyama(a: np.ndarray, b: np.ndarray, scale: bool = True) -> np.ndarray:
     s = 1 when not ``scale``."""
     ma, mb = a.mean(0), b.mean(0)
     A, B = a - ma, b - mb
-    U, S, Vt = np.linalg.svd(B.T @ A / len(a))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
-    R = U @ D @ Vt
+    R, S, D = kabsch_rotation(B.T @ A / len(a))
     s = float(np.trace(np.diag(S) @ D) / (A**2).sum(1).mean()) if scale else 1.0
     T = np.eye(4)
     T[:3, :3] = s * R
     T[:3, 3] = mb - s * R @ ma
     return T
+
+
+@njit(cache=True, nogil=True)
+def kabsch_rotation(H: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(R, S, D)`` of the cross-covariance ``H = B^T A / n`` (3, 3) of two centred
+    clouds: the proper rotation ``R = U D Vt`` that best takes A onto B (Kabsch), the
+    singular values ``S`` of ``H`` and the reflection fix ``D`` (for :func:`umeyama`'s
+    scale). Compiled, so that compiled fits (the template ICP) share it."""
+    U, S, Vt = np.linalg.svd(H)
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt))
+    return U @ D @ Vt, S, D
 
 
 def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
