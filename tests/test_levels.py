@@ -288,6 +288,21 @@ def test_training_sources_combine_and_bad_names_are_named():
     assert parse_args(["--source", "chain+env"]).eval_source == "chain+env"
     with pytest.raises(ValueError, match="--init"):
         parse_args(["--init", "weights/nope.pt"])
+    for bad in ("0", "-1", "nan"):
+        with pytest.raises(ValueError, match="--sacrum-weight"):
+            parse_args(["--sacrum-weight", bad])
+
+
+def test_sacrum_weight_scales_only_the_sacrum_term_of_the_loss():
+    w = train_levels.class_weights(3.0)
+    assert w[train_levels.SACRUM] == 3.0 and float(w.sum()) == len(w) + 2.0
+    logits = torch.randn(40, len(w))
+    target = torch.arange(40) % len(w)
+    per = torch.nn.functional.cross_entropy(logits, target, reduction="none")
+    manual = (per * w[target]).sum() / w[target].sum()  # torch's weighted mean
+    got = torch.nn.functional.cross_entropy(logits, target, weight=w)
+    assert torch.isclose(got, manual)
+    assert torch.equal(train_levels.class_weights(), torch.ones(len(w)))
 
 
 def test_train_levels_end_to_end_then_eval_only_adds_to_the_manifest(tmp_path, monkeypatch):

@@ -98,6 +98,7 @@ class Args:
     eval_source: str = ""  # default: the training sources ("chain" for "mixed")
     env_random_scans: int = 3  # random scans per patient of the "env" source
     cranial_cut: float = 0.0  # chance that a training cloud showing the sacrum is cut at the top
+    sacrum_weight: float = 1.0  # weight of the sacrum class in the cross-entropy (others 1)
     init: str = ""  # weights to start from (fine-tuning), e.g. weights/level_pointnet.pt
     seed: int = 0
     threads: int = 0
@@ -128,6 +129,8 @@ def parse_args(argv: list[str] | None = None) -> Args:
     split_sources(a.eval_source, "--eval-source")
     if not 0.0 <= a.cranial_cut <= 1.0:
         raise ValueError(f"--cranial-cut must be in [0, 1], got {a.cranial_cut}")
+    if not (np.isfinite(a.sacrum_weight) and a.sacrum_weight > 0):
+        raise ValueError(f"--sacrum-weight must be positive, got {a.sacrum_weight}")
     if min(a.steps, a.batch, a.n_points, a.train_patients, a.val_patients,
            a.sweeps_per_pattern) < 1 or a.env_random_scans < 0:
         raise ValueError("--steps, --batch, --n-points, --train-patients, --val-patients and "
@@ -294,6 +297,14 @@ def evaluate_only(a: Args, argv: list[str] | None = None) -> dict:
     return by_source
 
 
+def class_weights(sacrum_weight: float = 1.0) -> torch.Tensor:
+    """(N_CLASSES,) cross-entropy weights: 1 for every class, ``sacrum_weight`` for the
+    sacrum (which the scans show least and the network most often calls L5)."""
+    w = torch.ones(N_CLASSES)
+    w[SACRUM] = float(sacrum_weight)
+    return w
+
+
 def main(argv: list[str] | None = None) -> dict:
     a = parse_args(argv)
     rng = seed_run(a.seed, a.threads)
@@ -312,14 +323,18 @@ def main(argv: list[str] | None = None) -> dict:
     key = {k: str(v) for k, v in asdict(a).items()
            if k in ("steps", "batch", "lr", "n_points", "train_patients", "sweeps_per_pattern",
                     "source", "seed", "init", "env_random_scans", "cranial_cut")}
+    if a.sacrum_weight != 1.0:  # keeps the resume key of runs from before the option
+        key["sacrum_weight"] = str(a.sacrum_weight)
     key["simulator"] = str(SIMULATOR_VERSION)
     key["labels"] = str(LABEL_VERSION)
     state_path = cache_dir("levels") / f"state_{a.source}_{a.seed}.pt"
 
+    weight = class_weights(a.sacrum_weight)
+
     def batch_loss() -> torch.Tensor:
         x, y = batch_tensors(train, rng.integers(0, len(train), a.batch), a.n_points, rng, True,
                              a.cranial_cut)
-        return F.cross_entropy(model(x).reshape(-1, N_CLASSES), y.reshape(-1))
+        return F.cross_entropy(model(x).reshape(-1, N_CLASSES), y.reshape(-1), weight=weight)
 
     step, losses, train_time = run_steps(
         model, opt, batch_loss, steps=a.steps, lr=a.lr, max_minutes=a.max_minutes,
@@ -334,8 +349,8 @@ def main(argv: list[str] | None = None) -> dict:
               "train_time_s": round(train_time, 1), "torch_threads": torch.get_num_threads(),
               "loss_first_20": float(np.mean(losses[:20])) if losses else None,
               "loss_last_20": float(np.mean(losses[-20:])) if losses else None,
-              "held_out": scores, "config": model.config, "init": a.init or None,
-              "init_from": init_from}
+              "sacrum_weight": a.sacrum_weight, "held_out": scores, "config": model.config,
+              "init": a.init or None, "init_from": init_from}
     if len(by_source) > 1:
         report["held_out_by_source"] = by_source
     clf.save(a.out, scores={k: v for k, v in scores.items() if k != "confusion_matrix"})
