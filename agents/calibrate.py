@@ -40,10 +40,10 @@ from completion.uncertainty import (
     point_features,
 )
 from envs.core.io import (
-    atomic_path,
     save_figure,
     update_manifest,
     write_json_atomic,
+    write_npz_atomic,
     write_text_atomic,
 )
 from envs.sweep.env import LumbarSweepEnv
@@ -248,9 +248,8 @@ def main(argv: list[str] | None = None) -> dict:
     args.out.mkdir(parents=True, exist_ok=True)
     report["reliability_bins_test"] = reliability(model, test, args.out / "reliability.png")
     report["wall_s"] = round(time.perf_counter() - t0, 1)
-    with atomic_path(args.out / "records.npz") as tmp, open(tmp, "wb") as f:
-        np.savez_compressed(f, **{f"train_{k}": v for k, v in train.items()},
-                            **{f"test_{k}": v for k, v in test.items()})
+    write_npz_atomic(args.out / "records.npz", **{f"train_{k}": v for k, v in train.items()},
+                     **{f"test_{k}": v for k, v in test.items()})
     write_json_atomic(args.out / "calibration.json", report)
     md = ["# Completion uncertainty: calibration", "", f"Command: `{report['command']}`", "",
           _table(report["train"], report["test"]), f"Wall time {report['wall_s']:.0f} s."]

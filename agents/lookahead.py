@@ -9,15 +9,21 @@ the room to the end point's height and the path left, a shorter straight step fo
 last bit, a stop at that height), and keeps the entry whose finished episode has the
 lowest final mean CD against the true vertebrae (``info["final"]["cd"]``). The env does
 not copy its state, so each try replays the episode from its reset: the same patient and
-reset seed give the same episode (:func:`replay` checks it).
+reset seed give the same episode (the command checks it on every patient).
 
-It reads the true shapes, so it is not a baseline a scanner could run. What it gives is
-a bound: rollout never ends worse than its base rule on a deterministic env (Bertsekas,
-*Rollout, Policy Iteration, and Distributed Reinforcement Learning*, 2020, ch. 2), so
-its CD against Linear+fan's says how much any policy on this menu, at the same budget,
-could gain over the best scripted reference, and its choices are demonstrations for
-imitation. The report (``lookahead.json``, ``lookahead.md``) holds per patient the
-teacher's and the references' CD, path and menu indices.
+It reads the true shapes, so it is not a baseline a scanner could run. It is a
+reference point: a one-step rollout never ends worse than its base rule on a
+deterministic env (Bertsekas, *Rollout, Policy Iteration, and Distributed Reinforcement
+Learning*, 2020, ch. 2), so its CD beside the baselines' says what a policy on this menu,
+at the same budget, gains when it knows the outcome of each next choice. It is not the
+best the menu allows (a deeper search can do better, and the base rule is not
+Linear+fan, so on a patient the teacher can end above Linear+fan), and its choices are
+demonstrations for imitation. The report (``lookahead.json``, ``lookahead.md``) holds per
+patient every scan's CD and path and the teacher's menu indices; the teacher's choices
+are replayed at the next reset seed (another operator error and tracking noise) beside
+the baselines at that seed, to show whether they help as a fixed plan. ``--demos``
+also writes ``demos.npz``: the observation before each of the teacher's decisions, the
+chosen menu index and every entry's finished CD.
 """
 
 from __future__ import annotations
@@ -33,7 +39,7 @@ from agents.planner import GreedyPlanner
 from agents.rollout import finite_stats, run_episode, summarise
 from agents.run_config import opt, parse
 from agents.scripted import FanFirst
-from envs.core.io import write_json_atomic, write_text_atomic
+from envs.core.io import write_json_atomic, write_npz_atomic, write_text_atomic
 from envs.sweep.env import LumbarSweepEnv
 from envs.sweep.menu import MENU, menu_actions
 from envs.world.patients import SyntheticPatients
@@ -164,6 +170,7 @@ class LookaheadConfig:
     perception: str = opt("oracle", "'oracle' (true masks) or 'learned' (U-Net)")
     seed: int = opt(0, "reset seed of every episode")
     out: str = opt("docs/lookahead", "folder of lookahead.json and lookahead.md")
+    demos: bool = opt(False, "also write demos.npz (observations, choices, finished CDs)")
 
 
 def _summary(rows: dict[str, list[dict]]) -> list[str]:
@@ -216,11 +223,14 @@ def main(argv: list[str] | None = None) -> dict:
     table = menu_actions(env.config.max_step_m, env.config.max_tilt_rad, MENU)
     rows: dict[str, list[dict]] = {}
     patients = []
+    demos: dict[str, list] = {"maps": [], "vector": [], "action": [], "tried": [],
+                              "patient": []}
     t0 = time.perf_counter()
     for key in source.keys():
         t1 = time.perf_counter()
         plan = rollout_plan(env, key, args.seed, table)
-        again, _ = replay(env, key, args.seed, plan.actions, table)
+        seen: list = []
+        again, _ = replay(env, key, args.seed, plan.actions, table, observations=seen)
         if again["cd"] != plan.row["cd"]:
             raise RuntimeError(f"{key}: replaying the teacher's actions gave CD "
                                f"{again['cd']} against {plan.row['cd']}: the env is not "
@@ -230,6 +240,12 @@ def main(argv: list[str] | None = None) -> dict:
         # a gain that came from picking the luckiest of the menu's completion draws does
         # not carry over
         decided = plan.actions[:len(plan.tried)]
+        for obs, k, costs in zip(seen, plan.indices, plan.tried, strict=False):
+            demos["maps"].append(obs["maps"])
+            demos["vector"].append(obs["vector"])
+            demos["action"].append(k)
+            demos["tried"].append(costs)
+            demos["patient"].append(key)
         for seed, tag in ((args.seed, ""), (args.seed + 1, SEED_TAG)):
             for name, ref in references(env).items():
                 rows.setdefault(name + tag, []).append(
@@ -255,6 +271,8 @@ def main(argv: list[str] | None = None) -> dict:
             ours, best_of(*(rows[n + tag] for n in names)))
     out = Path(args.out)
     write_json_atomic(out / "lookahead.json", report)
+    if args.demos:
+        write_npz_atomic(out / "demos.npz", **{k: np.asarray(v) for k, v in demos.items()})
     text = [f"# One-step rollout teacher: {args.population}, {args.patients} patients from "
             f"seed {args.patient_seed0}, {args.perception} perception", "",
             f"Budget: Linear's path (`protocol_budget` 1.0). Wall time {report['wall_s']} s.",

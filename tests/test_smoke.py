@@ -13,7 +13,7 @@ import pytest
 
 from benchmarks._common import median_time, write_report
 from envs.core import labels
-from envs.core.io import WeightsError, atomic_path, load_weights, save_weights
+from envs.core.io import WeightsError, atomic_path, load_weights, save_weights, write_npz_atomic
 from envs.world.phantom import Phantom
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -85,6 +85,15 @@ def test_atomic_write_leaves_nothing_on_failure(tmp_path):
         tmp.write_bytes(b"half")
         raise RuntimeError("boom")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_npz_write_round_trips_and_leaves_no_temporary_file(tmp_path):
+    a, names = np.arange(12.0).reshape(3, 4), np.array(["p0", "p1"])
+    write_npz_atomic(tmp_path / "d.npz", a=a, names=names)
+    with np.load(tmp_path / "d.npz") as f:
+        np.testing.assert_array_equal(f["a"], a)
+        assert list(f["names"]) == ["p0", "p1"]
+    assert [p.name for p in tmp_path.iterdir()] == ["d.npz"]
 
 
 def test_weights_errors_name_file_and_command(tmp_path):

@@ -92,6 +92,14 @@ def write_json_atomic(path: Path | str, data: Any) -> None:
     write_text_atomic(path, json.dumps(data, indent=2, default=float) + "\n")
 
 
+def write_npz_atomic(path: Path | str, **arrays: Any) -> None:
+    """Write ``arrays`` as a compressed ``.npz`` through a temporary file and a rename."""
+    import numpy as np
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez_compressed(fh, **arrays)
+
+
 def save_figure(fig: Any, path: Path | str, **savefig_kwargs: Any) -> None:
     """Save a matplotlib figure as PNG through a temporary file and a rename, then
     close it (``savefig_kwargs`` go to ``Figure.savefig``, e.g. ``dpi``)."""

@@ -14,7 +14,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from envs.core.io import DATA_VERSION, atomic_path, read_manifest, save_weights, update_manifest
+from envs.core.io import (
+    DATA_VERSION,
+    read_manifest,
+    save_weights,
+    update_manifest,
+    write_npz_atomic,
+)
 from envs.world.ultrasound import SIMULATOR_VERSION
 
 
@@ -27,9 +33,7 @@ def cached_arrays(path: Path, make: Callable[[], dict[str, np.ndarray]]) -> dict
         except Exception:  # noqa: BLE001 - a broken cache entry is just remade
             path.unlink()
     arrays = make()
-    with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+    write_npz_atomic(path, **arrays)
     return arrays
 
 
