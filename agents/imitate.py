@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -181,8 +182,7 @@ def main(argv: list[str] | None = None) -> dict:
         parser.error(f"the demos have {demos['tried'].shape[1]} menu entries, the policy "
                      f"{n}")
     report = fit(model, demos, cfg)
-    command = "python -m agents.imitate " + " ".join(argv if argv is not None else
-                                                      __import__("sys").argv[1:])
+    command = "python -m agents.imitate " + " ".join(sys.argv[1:] if argv is None else argv)
     report.update(command=command, demos=paths, init=str(cfg.init), tau=cfg.tau,
                   epochs=cfg.epochs, seed=cfg.seed, wall_s=round(time.perf_counter() - t0, 1))
     out = Path(cfg.out)
@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> dict:
             Path(str(tmp) + ".zip").replace(tmp)
     side = {**meta, "command": command, "imitation": {
         k: report[k] for k in ("demos", "decisions", "patients", "kept_epoch",
-                               "kept_held_out_regret", "tau", "epochs", "seed")},
+                               "kept_held_out_regret", "tau", "epochs", "seed", "wall_s")},
         "init_from": {k: meta.get(k) for k in ("command", "num_timesteps", "eval")}}
     write_json_atomic(out / "policy.json", side)
     write_json_atomic(out / "imitate.json", report)
