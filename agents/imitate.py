@@ -41,6 +41,8 @@ from envs.core.io import atomic_path, update_manifest, write_json_atomic
 
 #: Arrays of a demo file (``agents.lookahead --demos``).
 DEMO_KEYS = ("maps", "vector", "action", "tried", "patient")
+#: Sidecar keys that describe the policy trained before the imitation only.
+INIT_ONLY = ("num_timesteps", "eval", "eval_patients", "eval_perception", "train_wall_s")
 #: A finished CD standing for an entry the teacher could not take.
 UNTRIED_CD = 1e6
 
@@ -191,10 +193,12 @@ def main(argv: list[str] | None = None) -> dict:
         model.save(tmp)
         if not tmp.is_file():  # stable-baselines3 appends .zip to a path without it
             Path(str(tmp) + ".zip").replace(tmp)
-    side = {**meta, "command": command, "imitation": {
+    # the init's own validation figures describe the init, so they move to "init_from"
+    kept = {k: v for k, v in meta.items() if k not in INIT_ONLY}
+    side = {**kept, "command": command, "imitation": {
         k: report[k] for k in ("demos", "decisions", "patients", "kept_epoch",
                                "kept_held_out_regret", "tau", "epochs", "seed", "wall_s")},
-        "init_from": {k: meta.get(k) for k in ("command", "num_timesteps", "eval")}}
+        "init_from": {k: meta.get(k) for k in ("command", *INIT_ONLY)}}
     write_json_atomic(out / "policy.json", side)
     write_json_atomic(out / "imitate.json", report)
     if cfg.ship:

@@ -123,7 +123,8 @@ def rollout_plan(env, patient: str, seed: int = 0, table: np.ndarray | None = No
                  start_protocol: str = "linear") -> Plan:
     """The one-step rollout teacher on ``patient`` (module docstring). A fan is tried
     only where the plan has not fanned the same way already (:func:`fan_key`: the same
-    frames again would only draw new completion samples, not show more bone). Ties go to
+    fan again shows no new bone, only a slightly different partial cloud, and without
+    the rule the teacher fanned in place 44 times on one patient for that). Ties go to
     the lower menu index. Costs about (steps x entries x steps) env steps."""
     u = env.unwrapped
     if table is None:
