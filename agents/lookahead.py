@@ -28,6 +28,7 @@ chosen menu index and every entry's finished CD.
 
 from __future__ import annotations
 
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -263,7 +264,9 @@ def main(argv: list[str] | None = None) -> dict:
               + f"; teacher's menu {plan.indices}, {plan.episodes} episodes, "
               f"{time.perf_counter() - t1:.0f} s", flush=True)
     names = list(references(env))
-    report = {"config": vars(args), "env_kwargs": EVAL_ENV_KWARGS, "patients": patients,
+    command = "python -m agents.lookahead " + " ".join(sys.argv[1:] if argv is None else argv)
+    report = {"command": command, "config": vars(args), "env_kwargs": EVAL_ENV_KWARGS,
+              "patients": patients,
               "wall_s": round(time.perf_counter() - t0, 1), "gains": {}}
     for tag in ("", SEED_TAG):
         ours = rows[TEACHER + tag]
@@ -276,6 +279,7 @@ def main(argv: list[str] | None = None) -> dict:
         write_npz_atomic(out / "demos.npz", **{k: np.asarray(v) for k, v in demos.items()})
     text = [f"# One-step rollout teacher: {args.population}, {args.patients} patients from "
             f"seed {args.patient_seed0}, {args.perception} perception", "",
+            f"Command: `{command}`", "",
             f"Budget: Linear's path (`protocol_budget` 1.0). Wall time {report['wall_s']} s.",
             "", *_summary(rows), "",
             "| comparison | mean CD lower by | median ratio | lower on | higher on |",
