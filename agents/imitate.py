@@ -24,7 +24,6 @@ it in the manifest.
 from __future__ import annotations
 
 import json
-import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -37,7 +36,8 @@ from stable_baselines3 import PPO
 
 from agents.evaluate import POLICY_FILE, policy_meta
 from agents.run_config import opt, parse
-from envs.core.io import atomic_path, update_manifest, write_json_atomic
+from agents.training import save_policy, ship
+from envs.core.io import write_json_atomic
 
 #: Arrays of a demo file (``agents.lookahead --demos``).
 DEMO_KEYS = ("maps", "vector", "action", "tried", "patient")
@@ -189,25 +189,17 @@ def main(argv: list[str] | None = None) -> dict:
                   epochs=cfg.epochs, seed=cfg.seed, wall_s=round(time.perf_counter() - t0, 1))
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    with atomic_path(out / "policy.zip") as tmp:
-        model.save(tmp)
-        if not tmp.is_file():  # stable-baselines3 appends .zip to a path without it
-            Path(str(tmp) + ".zip").replace(tmp)
     # the init's own validation figures describe the init, so they move to "init_from"
     kept = {k: v for k, v in meta.items() if k not in INIT_ONLY}
     side = {**kept, "command": command, "imitation": {
         k: report[k] for k in ("demos", "decisions", "patients", "kept_epoch",
                                "kept_held_out_regret", "tau", "epochs", "seed", "wall_s")},
         "init_from": {k: meta.get(k) for k in ("command", *INIT_ONLY)}}
-    write_json_atomic(out / "policy.json", side)
+    save_policy(model, out / "policy.zip", side)
     write_json_atomic(out / "imitate.json", report)
     if cfg.ship:
-        with atomic_path(POLICY_FILE) as tmp:
-            shutil.copyfile(out / "policy.zip", tmp)
-        write_json_atomic(POLICY_FILE.with_suffix(".json"), side)
-        update_manifest("ppo_sweep", {"file": POLICY_FILE.name, **side,
-                                      "imitation": {**side["imitation"],
-                                                    "history": report["history"]}})
+        ship(cfg, out / "policy.zip", {**side, "imitation": {**side["imitation"],
+                                                              "history": report["history"]}})
     print(json.dumps({k: report[k] for k in ("decisions", "patients", "kept_epoch",
                                              "kept_held_out_regret", "wall_s")}))
     return report

@@ -37,6 +37,7 @@ from typing import Any
 import numpy as np
 
 from agents.planner import GreedyPlanner
+from agents.reserve import caudal_step_m
 from agents.rollout import finite_stats, run_episode, summarise
 from agents.run_config import opt, parse
 from agents.scripted import FanFirst
@@ -64,10 +65,7 @@ def linear_on(env, table: np.ndarray, tolerance_m: float = 1e-3) -> np.ndarray:
     room = min(float(u.xy[1] - u.end_xy[1]), float(u.budget_m - u.path_m))
     if room < tolerance_m:
         return table[-1].copy()
-    moves = [-float(r[1]) * cfg.max_step_m for r in table[:-1]
-             if r[0] == 0 and r[1] < 0 and r[4] == 0]
-    fits = [m for m in moves if m <= room + 1e-9]
-    step = max(fits) if fits else min(room, cfg.max_step_m)
+    step = caudal_step_m(room, cfg, table)
     out = table[-1].copy()
     out[:] = (0.0, -step / cfg.max_step_m, -1.0, -1.0, 0.0)
     return out

@@ -39,17 +39,23 @@ def reserved_action(env, action, table=None, tolerance_m: float = 1e-3
     room = min(max(0.0, y - y_end), left)
     if room < 1e-3:  # at the end's height, or no path left: nothing to reserve for
         return a, False
-    step = min(room, cfg.max_step_m)
-    if table is not None:
-        fits = [-float(r[1]) * cfg.max_step_m for r in np.asarray(table, dtype=np.float32)
-                if r[3] <= cfg.stop_threshold and r[4] == 0 and r[1] < 0 and r[0] == 0
-                and -float(r[1]) * cfg.max_step_m <= room + 1e-9]
-        if fits:
-            step = max(fits)
+    step = caudal_step_m(room, cfg, table)
     out = a.copy()
     out[0], out[1] = 0.0, -step / cfg.max_step_m
     out[3], out[4] = -1.0, 0.0
     return out, True
+
+
+def caudal_step_m(room_m: float, cfg, table=None) -> float:
+    """The caudal move (m) that fills at most ``room_m``: the longest plain caudal move
+    (no fan, no stop, straight down world y) of ``table`` (a menu's (K, 5) env actions)
+    no longer than ``room_m``, else ``min(room_m, cfg.max_step_m)``. ``cfg``: the env's
+    ``SweepConfig``."""
+    fits = [] if table is None else [
+        -float(r[1]) * cfg.max_step_m for r in np.asarray(table, dtype=np.float32)
+        if r[3] <= cfg.stop_threshold and r[4] == 0 and r[1] < 0 and r[0] == 0
+        and -float(r[1]) * cfg.max_step_m <= room_m + 1e-9]
+    return max(fits) if fits else min(room_m, cfg.max_step_m)
 
 
 class EndReserve:

@@ -137,7 +137,7 @@ def train_seeds(cfg) -> tuple[int, ...]:
     return tuple(range(TRAIN_SEEDS[0], TRAIN_SEEDS[0] + n))
 
 
-def _atomic_save(model, path: Path, meta: dict) -> None:
+def save_policy(model, path: Path, meta: dict) -> None:
     """``model.save`` and its JSON sidecar, each through a temporary file and a rename."""
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         model.save(f)
@@ -163,7 +163,7 @@ class Checkpoint(BaseCallback):
     def _on_step(self) -> bool:
         if self.num_timesteps - self.last >= self.cfg.checkpoint_every:
             self.last = self.num_timesteps
-            _atomic_save(self.model, self.cfg.out / "checkpoints" / "last.zip",
+            save_policy(self.model, self.cfg.out / "checkpoints" / "last.zip",
                          {**self.meta, "num_timesteps": int(self.num_timesteps)})
         return True
 
@@ -213,7 +213,7 @@ class HeldOutEval(BaseCallback):
         self._append_csv(score)
         if score["quality"] > self.best:
             self.best = score["quality"]
-            _atomic_save(self.model, cfg.out / "best.zip",
+            save_policy(self.model, cfg.out / "best.zip",
                          {**self.meta, "num_timesteps": int(self.num_timesteps),
                           "eval": score, "eval_patients": self.source.keys(),
                           "eval_perception": cfg.eval_perception})
@@ -458,7 +458,7 @@ def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> tuple[HeldOut
         steps = int(model.num_timesteps) - start_step
         speed = {"start_step": start_step, "env_steps": steps, "learn_s": round(learn_s, 1),
                  "env_steps_per_s": round(steps / learn_s, 2) if steps else None}
-        _atomic_save(model, cfg.out / "checkpoints" / "last.zip",
+        save_policy(model, cfg.out / "checkpoints" / "last.zip",
                      {**meta, "num_timesteps": int(model.num_timesteps)})
         if held_out.last != model.num_timesteps:
             held_out.model = model

@@ -65,7 +65,7 @@ class ToyScan:
 
 
 def _at(y, budget=1.0, path=0.0, end=0.0):
-    cfg = SimpleNamespace(max_step_m=STEP)
+    cfg = SimpleNamespace(max_step_m=STEP, stop_threshold=0.0)
     env = SimpleNamespace(xy=np.array([0.0, y]), end_xy=np.array([0.0, end]), budget_m=budget,
                           path_m=path, config=cfg)
     env.unwrapped = env
