@@ -35,12 +35,11 @@ import torch
 from stable_baselines3 import PPO
 
 from agents.evaluate import POLICY_FILE, policy_meta
+from agents.lookahead import DEMO_KEYS
 from agents.run_config import opt, parse
 from agents.training import save_policy, ship
 from envs.core.io import write_json_atomic
 
-#: Arrays of a demo file (``agents.lookahead --demos``).
-DEMO_KEYS = ("maps", "vector", "action", "tried", "patient")
 #: Sidecar keys that describe the policy trained before the imitation only.
 INIT_ONLY = ("num_timesteps", "eval", "eval_patients", "eval_perception", "train_wall_s")
 #: A finished CD standing for an entry the teacher could not take.

@@ -30,7 +30,8 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -46,6 +47,8 @@ from envs.sweep.env import LumbarSweepEnv
 from envs.sweep.menu import MENU, menu_actions
 from envs.world.patients import SyntheticPatients
 
+#: Arrays of a demo file (``--demos``; read by :mod:`agents.imitate`).
+DEMO_KEYS = ("maps", "vector", "action", "tried", "patient")
 #: Row names of the teacher and of the runs at the next reset seed.
 TEACHER, SEED_TAG = "teacher", ", seed + 1"
 #: Fans closer than this (world y, m) with the same tilt sign count as the same fan.
@@ -105,12 +108,17 @@ def _index(table: np.ndarray, action: np.ndarray) -> int:
 @dataclass
 class Plan:
     """One patient's teacher episode: its row, its actions, their menu indices (-1 for a
-    base-rule step outside the menu), and per decision every entry's finished CD."""
+    base-rule step outside the menu), per decision every entry's finished CD and the
+    observation before it; with a followed policy, its pick at each decision and the
+    decisions where the teacher's choice replaced it (a repeated fan)."""
     row: dict[str, Any]
     actions: list[np.ndarray]
     indices: list[int]
     tried: list[list[float]]
     episodes: int
+    observations: list[Any]
+    picks: list[int] = field(default_factory=list)
+    overridden: list[int] = field(default_factory=list)
 
 
 def fan_key(y_m: float, tilt: float, bin_m: float = FAN_BIN_M) -> tuple[int, int]:
@@ -119,20 +127,44 @@ def fan_key(y_m: float, tilt: float, bin_m: float = FAN_BIN_M) -> tuple[int, int
 
 
 def rollout_plan(env, patient: str, seed: int = 0, table: np.ndarray | None = None,
-                 start_protocol: str = "linear") -> Plan:
+                 start_protocol: str = "linear",
+                 follow: Callable[[Any], int] | None = None) -> Plan:
     """The one-step rollout teacher on ``patient`` (module docstring). A fan is tried
     only where the plan has not fanned the same way already (:func:`fan_key`: the same
     fan again shows no new bone, only a slightly different partial cloud, and without
     the rule the teacher fanned in place 44 times on one patient for that). Ties go to
-    the lower menu index. Costs about (steps x entries x steps) env steps."""
+    the lower menu index. Costs about (steps x entries x steps) env steps.
+
+    ``follow``, if given, maps the observation before a decision to the menu index that
+    is taken instead of the teacher's best (every entry is still tried and scored): the
+    episode is then ``follow``'s own, labelled by the teacher at every state it reaches
+    (DAgger, Ross et al., AISTATS 2011), except where ``follow`` picks a fan the teacher
+    skips as a repeat: there the teacher's best is taken (a policy that fans in place
+    again sees the same state again, and a deterministic one loops to the step budget,
+    at a replay per entry per step)."""
     u = env.unwrapped
     if table is None:
         table = menu_actions(u.config.max_step_m, u.config.max_tilt_rad, MENU)
     prefix: list[np.ndarray] = []
     tried: list[list[float]] = []
+    observations: list[Any] = []
+    picks: list[int] = []
+    overridden: list[int] = []
     fans: set[tuple[int, int]] = set()
     y = None  # the probe's world y (m) before the next decision; known after one replay
     episodes = 0
+
+    def attempt(k: int) -> tuple[float, tuple]:
+        nonlocal y, episodes
+        ys: list[float] = []
+        seen: list[Any] = []
+        row, taken = replay(env, patient, seed, [*prefix, table[k]], table, start_protocol,
+                            observations=seen, heights=ys)
+        y = ys[len(prefix)]
+        episodes += 1
+        cd = row["cd"]
+        return (float(cd) if np.isfinite(cd) else float("inf")), (row, taken, ys, seen)
+
     while True:
         costs, results = [], []
         for k in range(len(table)):
@@ -140,17 +172,20 @@ def rollout_plan(env, patient: str, seed: int = 0, table: np.ndarray | None = No
                 costs.append(float("inf"))
                 results.append(None)
                 continue
-            ys: list[float] = []
-            row, taken = replay(env, patient, seed, [*prefix, table[k]], table, start_protocol,
-                                heights=ys)
-            y = ys[len(prefix)]
-            episodes += 1
-            cd = row["cd"]
-            costs.append(float(cd) if np.isfinite(cd) else float("inf"))
-            results.append((row, taken, ys))
-        k = int(np.argmin(costs))
+            cost, result = attempt(k)
+            costs.append(cost)
+            results.append(result)
         tried.append(costs)
-        row, taken, ys = results[k]
+        obs = next(r for r in results if r is not None)[3][len(prefix)]
+        observations.append(obs)
+        k = int(np.argmin(costs)) if follow is None else int(follow(obs))
+        if not 0 <= k < len(table):
+            raise ValueError(f"follow picked menu index {k}; the menu has {len(table)}")
+        picks.append(k)
+        if results[k] is None:  # a repeated fan the teacher skipped: its best instead
+            overridden.append(len(prefix))
+            k = int(np.argmin(costs))
+        row, taken, ys, _ = results[k]
         if table[k][4] != 0:
             fans.add(fan_key(ys[len(prefix)], table[k][4]))
         prefix.append(table[k].copy())
@@ -158,7 +193,25 @@ def rollout_plan(env, patient: str, seed: int = 0, table: np.ndarray | None = No
             break
         y = ys[len(prefix)]
     indices = [_index(table, a) for a in taken]
-    return Plan(row=row, actions=taken, indices=indices, tried=tried, episodes=episodes)
+    return Plan(row=row, actions=taken, indices=indices, tried=tried, episodes=episodes,
+                observations=observations, picks=picks, overridden=overridden)
+
+
+def add_demos(demos: dict[str, list], plan: Plan, patient: str) -> None:
+    """Append ``plan``'s decisions to ``demos`` (the lists of :data:`DEMO_KEYS`): the
+    observation before each, the teacher's best menu index and every entry's finished
+    CD (inf: not tried)."""
+    for obs, costs in zip(plan.observations, plan.tried, strict=True):
+        demos["maps"].append(obs["maps"])
+        demos["vector"].append(obs["vector"])
+        demos["action"].append(int(np.argmin(costs)))
+        demos["tried"].append(costs)
+        demos["patient"].append(patient)
+
+
+def write_demos(path: Path, demos: dict[str, list]) -> None:
+    """Write the lists of :func:`add_demos` to ``path`` (.npz, atomically)."""
+    write_npz_atomic(path, **{k: np.asarray(demos[k]) for k in DEMO_KEYS})
 
 
 @dataclass
@@ -223,14 +276,12 @@ def main(argv: list[str] | None = None) -> dict:
     table = menu_actions(env.config.max_step_m, env.config.max_tilt_rad, MENU)
     rows: dict[str, list[dict]] = {}
     patients = []
-    demos: dict[str, list] = {"maps": [], "vector": [], "action": [], "tried": [],
-                              "patient": []}
+    demos: dict[str, list] = {k: [] for k in DEMO_KEYS}
     t0 = time.perf_counter()
     for key in source.keys():
         t1 = time.perf_counter()
         plan = rollout_plan(env, key, args.seed, table)
-        seen: list = []
-        again, _ = replay(env, key, args.seed, plan.actions, table, observations=seen)
+        again, _ = replay(env, key, args.seed, plan.actions, table)
         if again["cd"] != plan.row["cd"]:
             raise RuntimeError(f"{key}: replaying the teacher's actions gave CD "
                                f"{again['cd']} against {plan.row['cd']}: the env is not "
@@ -240,12 +291,7 @@ def main(argv: list[str] | None = None) -> dict:
         # a gain that came from picking the luckiest of the menu's completion draws does
         # not carry over
         decided = plan.actions[:len(plan.tried)]
-        for obs, k, costs in zip(seen, plan.indices, plan.tried, strict=False):
-            demos["maps"].append(obs["maps"])
-            demos["vector"].append(obs["vector"])
-            demos["action"].append(k)
-            demos["tried"].append(costs)
-            demos["patient"].append(key)
+        add_demos(demos, plan, key)
         for seed, tag in ((args.seed, ""), (args.seed + 1, SEED_TAG)):
             for name, ref in references(env).items():
                 rows.setdefault(name + tag, []).append(
@@ -274,7 +320,7 @@ def main(argv: list[str] | None = None) -> dict:
     out = Path(args.out)
     write_json_atomic(out / "lookahead.json", report)
     if args.demos:
-        write_npz_atomic(out / "demos.npz", **{k: np.asarray(v) for k, v in demos.items()})
+        write_demos(out / "demos.npz", demos)
     text = [f"# One-step rollout teacher: {args.population}, {args.patients} patients from "
             f"seed {args.patient_seed0}, {args.perception} perception", "",
             f"Command: `{command}`", "",

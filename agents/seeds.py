@@ -173,11 +173,12 @@ def main(argv: list[str] | None = None) -> dict:
         return int(key.rsplit("-", 1)[1])
 
     keys = sorted({r["patient"] for r in base_rows}, key=by_seed)
-    source = SyntheticPatients([EVAL_SEED0 + i for i in range(cfg.get("patients", 50))],
+    seed0 = int(cfg.get("patient_seed0", EVAL_SEED0))
+    source = SyntheticPatients([seed0 + i for i in range(cfg.get("patients", 50))],
                                population=cfg.get("population", "typical"))
     if sorted(source.keys(), key=by_seed) != keys:
         ap.error(f"the patients of {args.baselines} are not the evaluation patients "
-                 f"{EVAL_SEED0}.. of its config")
+                 f"{seed0}.. of its config")
     keys = keys[:args.patients]
     perception = cfg.get("perception", "learned")
     policy_rows, files, stages = {}, {}, None

@@ -319,6 +319,22 @@ def test_seeds_compare_reads_an_evaluation_table_and_pools_the_gains(tmp_path):
         seeds.read_rows(tmp_path / "missing.csv")
 
 
+def test_seeds_take_the_baseline_runs_first_patient_seed(tmp_path, capsys):
+    from agents import seeds
+
+    run = tmp_path / "val"
+    rows = [{"patient": f"varied-{280000 + i}", "policy": "linear", "cd": 5.0, "end_reason": "stop"}
+            for i in (0, 1)]
+    ev.write_csv(rows, run / "agents.csv")
+    (run / "config.toml").write_text('patients = 2\npatient_seed0 = 280001\n'
+                                     'population = "varied"\n')
+    with pytest.raises(SystemExit):  # 280000-280001 in the table, 280001-280002 configured
+        seeds.main(["--policies", str(ev.POLICY_FILE), "--baselines", str(run),
+                    "--out", str(tmp_path / "out")])
+    assert "evaluation patients 280001.." in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
 def test_seeds_read_a_runs_validation_curve(tmp_path):
     from agents import seeds
 

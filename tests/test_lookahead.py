@@ -1,12 +1,27 @@
 """The rollout teacher (agents.lookahead) on a small deterministic scan whose best plan is
-known, and its base rule on hand-set positions."""
+known, its base rule on hand-set positions, and the teacher labelling a followed
+policy's states (agents.dagger)."""
 
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from agents.lookahead import best_of, fan_key, gain_of, linear_on, replay, rollout_plan
+from agents import dagger
+from agents.dagger import pick_regret, portable, summary
+from agents.lookahead import (
+    DEMO_KEYS,
+    Plan,
+    add_demos,
+    best_of,
+    fan_key,
+    gain_of,
+    linear_on,
+    replay,
+    rollout_plan,
+)
+from envs.core.io import write_json_atomic
 from envs.core.labels import LUMBAR
 from envs.sweep.menu import MENU, menu_actions
 
@@ -118,3 +133,60 @@ def test_gain_and_best_reference_are_per_patient():
     assert (g["lower_on"], g["higher_on"]) == (1, 1)
     with pytest.raises(ValueError):
         best_of(b, c[:1])
+
+
+def test_following_a_policy_takes_its_picks_and_keeps_the_teachers_labels():
+    env = ToyScan()
+    plan = rollout_plan(env, "toy", 0, TABLE, follow=lambda obs: 0)  # always 40 mm down
+    assert plan.indices == plan.picks == [0, 0, 0]  # 0.1 m: 40 + 40 + the last 20 mm
+    assert plan.overridden == []
+    assert [o["t"] for o in plan.observations] == [0, 1, 2]
+    assert int(np.argmin(plan.tried[0])) == 5  # the teacher would have fanned first
+    assert plan.row["cd"] == replay(env, "toy", 0, [TABLE[0]] * 3, TABLE)[0]["cd"]
+    demos = {k: [] for k in DEMO_KEYS}
+    add_demos(demos, Plan(row=plan.row, actions=plan.actions, indices=plan.indices,
+                          tried=plan.tried, episodes=plan.episodes,
+                          observations=[{"maps": o["t"], "vector": -o["t"]}
+                                        for o in plan.observations]), "toy")
+    assert demos["action"] == [int(np.argmin(c)) for c in plan.tried] and demos["action"][0] == 5
+    assert demos["maps"] == [0, 1, 2] and demos["patient"] == ["toy"] * 3
+    regret = pick_regret(plan.tried, plan.indices)
+    assert regret[0] == pytest.approx(plan.tried[0][0] - plan.tried[0][5]) and regret[0] > 0
+
+
+def test_a_followed_repeated_fan_is_replaced_by_the_teachers_best_and_a_bad_pick_named():
+    env = ToyScan()
+    plan = rollout_plan(env, "toy", 0, TABLE, follow=lambda obs: 6)  # fan in place, always
+    assert set(plan.picks) == {6} and len(plan.picks) == len(plan.tried) > 2
+    # replaced exactly where the teacher skipped the fan as a repeat (the next fan in place,
+    # after the teacher's move, is a new place)
+    assert plan.indices[0] == 6 and plan.tried[1][6] == np.inf
+    assert plan.overridden == [t for t, c in enumerate(plan.tried) if c[6] == np.inf]
+    for t in plan.overridden:
+        assert plan.indices[t] == int(np.argmin(plan.tried[t])) != 6
+    assert np.isnan(pick_regret(plan.tried, plan.picks)[1])
+    assert replay(env, "toy", 0, plan.actions, TABLE)[0]["cd"] == plan.row["cd"]
+    with pytest.raises(ValueError, match="menu index 9"):
+        rollout_plan(env, "toy", 0, TABLE, follow=lambda obs: 9)
+
+
+def test_dagger_command_names_bad_input(tmp_path, capsys):
+    for argv, match in ((["--perception", "sonar"], "'sonar'"),
+                        (["--patients", "0"], "got 0"),
+                        (["--policy", str(tmp_path / "none.zip")], "no PPO checkpoint")):
+        with pytest.raises(SystemExit):
+            dagger.main([*argv, "--out", str(tmp_path / "out")])
+        assert match in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_dagger_summary_is_json_and_counts_only_scored_picks(tmp_path):
+    patients = [{"cd": 6.0, "picks": [5, 0], "best_next": [5.0, 5.5], "regret": [0.0, 1.0]},
+                {"cd": 8.0, "picks": [6, 6], "best_next": [7.0, 7.0], "regret": [2.0, np.nan]}]
+    s = summary(patients, [5, 1, 0, 0])
+    assert s == {"decisions": 4, "mean_policy_cd": 7.0, "mean_best_first": 6.0,
+                 "mean_regret": 1.0, "agreement": 0.25}
+    write_json_atomic(tmp_path / "d.json", {**s, "config": portable({"out": Path("x")})})
+    assert '"out": "x"' in (tmp_path / "d.json").read_text()
+    with pytest.raises(ValueError, match="3 picks"):
+        summary(patients[:1] + [{**patients[1], "picks": [6]}], [5, 1, 0, 0])
