@@ -37,16 +37,16 @@ from agents.lookahead import (
     DEMO_KEYS,
     EVAL_ENV_KWARGS,
     add_demos,
+    check_scan_args,
     replay,
     rollout_plan,
+    scan_env,
     write_demos,
 )
 from agents.rollout import run_episode
 from agents.run_config import opt, parse
 from agents.segments import MenuPolicy
 from envs.core.io import write_json_atomic
-from envs.sweep.env import LumbarSweepEnv
-from envs.world.patients import SyntheticPatients
 
 
 @dataclass
@@ -93,11 +93,7 @@ def summary(patients: list[dict], best: list[int]) -> dict[str, Any]:
 
 def main(argv: list[str] | None = None) -> dict:
     args, parser = parse(DaggerConfig, argv, __doc__.split("\n\n")[0])
-    if args.perception not in ("learned", "oracle"):
-        parser.error(f"--perception must be 'learned' or 'oracle', got {args.perception!r}")
-    if args.patients < 1 or args.patient_seed0 < 0:
-        parser.error(f"--patients must be >= 1 and --patient-seed0 >= 0, got "
-                     f"{args.patients} and {args.patient_seed0}")
+    check_scan_args(args, parser)
     try:
         policy, meta = load_policy(args.policy)
     except FileNotFoundError as exc:
@@ -105,11 +101,7 @@ def main(argv: list[str] | None = None) -> dict:
     if not isinstance(policy, MenuPolicy):
         parser.error(f"--policy: {args.policy} is not a menu policy (sidecar 'actions' is "
                      f"{meta.get('actions')!r}); the teacher labels menu entries")
-    import torch
-    torch.set_num_threads(1)
-    source = SyntheticPatients([args.patient_seed0 + i for i in range(args.patients)],
-                               population=args.population)
-    env = LumbarSweepEnv(patients=source, perception=args.perception, **EVAL_ENV_KWARGS)
+    source, env = scan_env(args)
     table = policy.table
     if len(table) != int(policy.model.action_space.n):
         parser.error(f"the policy has {policy.model.action_space.n} actions, its menu "

@@ -261,18 +261,32 @@ def gain_of(rows: list[dict], ref: list[dict]) -> dict[str, float]:
             "lower_on": int(np.sum(a < b)), "higher_on": int(np.sum(a > b))}
 
 
-def main(argv: list[str] | None = None) -> dict:
-    args, parser = parse(LookaheadConfig, argv, __doc__.split("\n\n")[0])
+def check_scan_args(args, parser) -> None:
+    """Exit through ``parser`` naming a bad ``--perception``, ``--patients`` or
+    ``--patient-seed0`` (the settings :func:`scan_env` reads)."""
     if args.perception not in ("learned", "oracle"):
         parser.error(f"--perception must be 'learned' or 'oracle', got {args.perception!r}")
     if args.patients < 1 or args.patient_seed0 < 0:
         parser.error(f"--patients must be >= 1 and --patient-seed0 >= 0, got "
                      f"{args.patients} and {args.patient_seed0}")
+
+
+def scan_env(args) -> tuple[SyntheticPatients, LumbarSweepEnv]:
+    """``(source, env)``: ``args.patients`` patients of ``args.population`` from seed
+    ``args.patient_seed0`` and the evaluation's env on them (:data:`EVAL_ENV_KWARGS`,
+    ``args.perception``), torch on one thread."""
     import torch
     torch.set_num_threads(1)
     source = SyntheticPatients([args.patient_seed0 + i for i in range(args.patients)],
                                population=args.population)
-    env = LumbarSweepEnv(patients=source, perception=args.perception, **EVAL_ENV_KWARGS)
+    return source, LumbarSweepEnv(patients=source, perception=args.perception,
+                                  **EVAL_ENV_KWARGS)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args, parser = parse(LookaheadConfig, argv, __doc__.split("\n\n")[0])
+    check_scan_args(args, parser)
+    source, env = scan_env(args)
     table = menu_actions(env.config.max_step_m, env.config.max_tilt_rad, MENU)
     rows: dict[str, list[dict]] = {}
     patients = []
