@@ -70,11 +70,6 @@ def pick_regret(tried: list[list[float]], picks: list[int]) -> list[float]:
     return out
 
 
-def portable(config: dict[str, Any]) -> dict[str, Any]:
-    """``config`` with its paths as strings (for JSON)."""
-    return {k: str(v) if isinstance(v, Path) else v for k, v in config.items()}
-
-
 def summary(patients: list[dict], best: list[int]) -> dict[str, Any]:
     """The round's figures from the per-patient records of :func:`main` and the
     teacher's best entry at each decision (in the same order): decisions, the mean CD of
@@ -103,9 +98,6 @@ def main(argv: list[str] | None = None) -> dict:
                      f"{meta.get('actions')!r}); the teacher labels menu entries")
     source, env = scan_env(args)
     table = policy.table
-    if len(table) != int(policy.model.action_space.n):
-        parser.error(f"the policy has {policy.model.action_space.n} actions, its menu "
-                     f"{len(table)} entries")
 
     def follow(obs) -> int:
         return int(policy.model.predict(obs, deterministic=True)[0])
@@ -138,7 +130,7 @@ def main(argv: list[str] | None = None) -> dict:
         write_demos(out / "demos.npz", demos)  # after every patient: a killed run keeps them
     command = "python -m agents.dagger " + " ".join(sys.argv[1:] if argv is None else argv)
     report = summary(patients, demos["action"])
-    report.update(command=command, config=portable(vars(args)), env_kwargs=EVAL_ENV_KWARGS,
+    report.update(command=command, config=vars(args), env_kwargs=EVAL_ENV_KWARGS,
                   policy_sidecar_command=meta.get("command"),
                   wall_s=round(time.perf_counter() - t0, 1), patients=patients)
     write_json_atomic(out / "dagger.json", report)

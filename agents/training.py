@@ -164,7 +164,7 @@ class Checkpoint(BaseCallback):
         if self.num_timesteps - self.last >= self.cfg.checkpoint_every:
             self.last = self.num_timesteps
             save_policy(self.model, self.cfg.out / "checkpoints" / "last.zip",
-                         {**self.meta, "num_timesteps": int(self.num_timesteps)})
+                        {**self.meta, "num_timesteps": int(self.num_timesteps)})
         return True
 
 
@@ -214,9 +214,9 @@ class HeldOutEval(BaseCallback):
         if score["quality"] > self.best:
             self.best = score["quality"]
             save_policy(self.model, cfg.out / "best.zip",
-                         {**self.meta, "num_timesteps": int(self.num_timesteps),
-                          "eval": score, "eval_patients": self.source.keys(),
-                          "eval_perception": cfg.eval_perception})
+                        {**self.meta, "num_timesteps": int(self.num_timesteps),
+                         "eval": score, "eval_patients": self.source.keys(),
+                         "eval_perception": cfg.eval_perception})
         if cfg.verbose:
             print(f"eval @ {self.num_timesteps}: Q {score['quality']:.3f} CD {score['cd']:.2f} "
                   f"F1 {score['f1']:.3f} "
@@ -459,7 +459,7 @@ def _learn(cfg, model: PPO, venv, env_kwargs: dict, meta: dict) -> tuple[HeldOut
         speed = {"start_step": start_step, "env_steps": steps, "learn_s": round(learn_s, 1),
                  "env_steps_per_s": round(steps / learn_s, 2) if steps else None}
         save_policy(model, cfg.out / "checkpoints" / "last.zip",
-                     {**meta, "num_timesteps": int(model.num_timesteps)})
+                    {**meta, "num_timesteps": int(model.num_timesteps)})
         if held_out.last != model.num_timesteps:
             held_out.model = model
             held_out.num_timesteps = model.num_timesteps

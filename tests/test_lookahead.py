@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from agents import dagger
-from agents.dagger import pick_regret, portable, summary
+from agents.dagger import pick_regret, summary
 from agents.lookahead import (
     DEMO_KEYS,
     Plan,
@@ -186,7 +186,7 @@ def test_dagger_summary_is_json_and_counts_only_scored_picks(tmp_path):
     s = summary(patients, [5, 1, 0, 0])
     assert s == {"decisions": 4, "mean_policy_cd": 7.0, "mean_best_first": 6.0,
                  "mean_regret": 1.0, "agreement": 0.25}
-    write_json_atomic(tmp_path / "d.json", {**s, "config": portable({"out": Path("x")})})
+    write_json_atomic(tmp_path / "d.json", {**s, "config": {"out": Path("x")}})
     assert '"out": "x"' in (tmp_path / "d.json").read_text()
     with pytest.raises(ValueError, match="3 picks"):
         summary(patients[:1] + [{**patients[1], "picks": [6]}], [5, 1, 0, 0])

@@ -13,7 +13,7 @@ import tempfile
 from collections.abc import Callable
 from contextlib import contextmanager
 from datetime import datetime, timezone
-from pathlib import Path
+from pathlib import Path, PurePath
 from typing import Any
 
 WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
@@ -87,9 +87,16 @@ def write_text_atomic(path: Path | str, text: str) -> None:
         tmp.write_text(text)
 
 
+def _json_default(value: Any) -> Any:
+    """JSON for what ``json`` cannot write: a path as its text, anything else (numpy
+    scalars) as a float."""
+    return str(value) if isinstance(value, PurePath) else float(value)
+
+
 def write_json_atomic(path: Path | str, data: Any) -> None:
-    """Write ``data`` as indented JSON through a temporary file and a rename."""
-    write_text_atomic(path, json.dumps(data, indent=2, default=float) + "\n")
+    """Write ``data`` as indented JSON through a temporary file and a rename (paths as
+    text, numpy scalars as floats)."""
+    write_text_atomic(path, json.dumps(data, indent=2, default=_json_default) + "\n")
 
 
 def write_npz_atomic(path: Path | str, **arrays: Any) -> None:
