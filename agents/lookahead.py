@@ -6,7 +6,9 @@ At every step :func:`rollout_plan` tries each entry of the menu
 (:data:`envs.sweep.menu.MENU` and the stop), finishes the episode from there with the
 base rule :func:`linear_on` (the longest plain caudal move of the menu that fits both
 the room to the end point's height and the path left, a shorter straight step for the
-last bit, a stop at that height), and keeps the entry whose finished episode has the
+last bit, a stop at that height; with ``--base fan`` the first of those moves fans
+cranially first where the episode has not fanned cranially yet, so that from the start
+the base rule is Linear+fan), and keeps the entry whose finished episode has the
 lowest final mean CD against the true vertebrae (``info["final"]["cd"]``). The env does
 not copy its state, so each try replays the episode from its reset: the same patient and
 reset seed give the same episode (the command checks it on every patient).
@@ -55,6 +57,8 @@ TEACHER, SEED_TAG = "teacher", ", seed + 1"
 FAN_BIN_M = 0.01
 #: The env settings of the evaluation (the shipped policy's): Linear's path as budget.
 EVAL_ENV_KWARGS = {"protocol": "linear", "path_cost_per_m": 0.5, "protocol_budget": 1.0}
+#: The teacher's base rules (:func:`base_action`).
+BASES = ("linear", "fan")
 
 
 def linear_on(env, table: np.ndarray, tolerance_m: float = 1e-3) -> np.ndarray:
@@ -74,21 +78,36 @@ def linear_on(env, table: np.ndarray, tolerance_m: float = 1e-3) -> np.ndarray:
     return out
 
 
+def base_action(env, table: np.ndarray, taken: list[np.ndarray], base: str = "linear"
+                ) -> np.ndarray:
+    """The base rule's next (5,) action after the actions ``taken`` so far:
+    :func:`linear_on`; with ``base`` "fan", a move of it fans cranially first (the
+    tilt of Linear+fan, :class:`agents.scripted.FanFirst`) where no action of ``taken``
+    fanned cranially."""
+    if base not in BASES:
+        raise ValueError(f"base must be one of {BASES}, got {base!r}")
+    action = linear_on(env, table)
+    if base == "fan" and action[3] < 0 and not any(a[4] > 0 for a in taken):
+        action[4] = 1.0
+    return action
+
+
 def replay(env, patient: str, seed: int, prefix: list[np.ndarray], table: np.ndarray,
            start_protocol: str = "linear", observations: list | None = None,
-           heights: list | None = None) -> tuple[dict[str, Any], list[np.ndarray]]:
+           heights: list | None = None, base: str = "linear"
+           ) -> tuple[dict[str, Any], list[np.ndarray]]:
     """Reset ``env`` on ``patient`` with ``seed``, take the (5,) actions of ``prefix``,
-    then :func:`linear_on` until the episode ends. Returns ``(row, actions taken)``:
-    the :func:`agents.rollout.summarise` row and every action, the prefix's first (fewer
-    than ``prefix`` when the episode ended inside it). ``observations``, if a list, gets
-    the observation before each action, ``heights``, if a list, the probe's world y (m)
-    before each action."""
+    then :func:`base_action` (rule ``base``) until the episode ends. Returns ``(row,
+    actions taken)``: the :func:`agents.rollout.summarise` row and every action, the
+    prefix's first (fewer than ``prefix`` when the episode ended inside it).
+    ``observations``, if a list, gets the observation before each action, ``heights``,
+    if a list, the probe's world y (m) before each action."""
     obs, info = env.reset(seed=seed, options={"patient": patient, "protocol": start_protocol})
     taken: list[np.ndarray] = []
     done = False
     while not done:
         t = len(taken)
-        action = prefix[t] if t < len(prefix) else linear_on(env, table)
+        action = prefix[t] if t < len(prefix) else base_action(env, table, taken, base)
         if observations is not None:
             observations.append(obs)
         if heights is not None:
@@ -128,7 +147,7 @@ def fan_key(y_m: float, tilt: float, bin_m: float = FAN_BIN_M) -> tuple[int, int
 
 def rollout_plan(env, patient: str, seed: int = 0, table: np.ndarray | None = None,
                  start_protocol: str = "linear",
-                 follow: Callable[[Any], int] | None = None) -> Plan:
+                 follow: Callable[[Any], int] | None = None, base: str = "linear") -> Plan:
     """The one-step rollout teacher on ``patient`` (module docstring). A fan is tried
     only where the plan has not fanned the same way already (:func:`fan_key`: the same
     fan again shows no new bone, only a slightly different partial cloud, and without
@@ -159,7 +178,7 @@ def rollout_plan(env, patient: str, seed: int = 0, table: np.ndarray | None = No
         ys: list[float] = []
         seen: list[Any] = []
         row, taken = replay(env, patient, seed, [*prefix, table[k]], table, start_protocol,
-                            observations=seen, heights=ys)
+                            observations=seen, heights=ys, base=base)
         y = ys[len(prefix)]
         episodes += 1
         cd = row["cd"]
@@ -224,6 +243,9 @@ class LookaheadConfig:
     seed: int = opt(0, "reset seed of every episode")
     out: str = opt("docs/lookahead", "folder of lookahead.json and lookahead.md")
     demos: bool = opt(False, "also write demos.npz (observations, choices, finished CDs)")
+    base: str = opt("linear", "the base rule that finishes each try: 'linear' (caudal "
+                              "moves) or 'fan' (Linear+fan: the first move fans cranially "
+                              "where the episode has not)")
 
 
 def _summary(rows: dict[str, list[dict]]) -> list[str]:
@@ -286,6 +308,8 @@ def scan_env(args) -> tuple[SyntheticPatients, LumbarSweepEnv]:
 def main(argv: list[str] | None = None) -> dict:
     args, parser = parse(LookaheadConfig, argv, __doc__.split("\n\n")[0])
     check_scan_args(args, parser)
+    if args.base not in BASES:
+        parser.error(f"--base must be one of {BASES}, got {args.base!r}")
     source, env = scan_env(args)
     table = menu_actions(env.config.max_step_m, env.config.max_tilt_rad, MENU)
     rows: dict[str, list[dict]] = {}
@@ -294,7 +318,7 @@ def main(argv: list[str] | None = None) -> dict:
     t0 = time.perf_counter()
     for key in source.keys():
         t1 = time.perf_counter()
-        plan = rollout_plan(env, key, args.seed, table)
+        plan = rollout_plan(env, key, args.seed, table, base=args.base)
         again, _ = replay(env, key, args.seed, plan.actions, table)
         if again["cd"] != plan.row["cd"]:
             raise RuntimeError(f"{key}: replaying the teacher's actions gave CD "
@@ -312,7 +336,7 @@ def main(argv: list[str] | None = None) -> dict:
                     run_episode(env, ref, patient=key, seed=seed, start_protocol="linear"))
         rows.setdefault(TEACHER, []).append(plan.row)
         rows.setdefault(TEACHER + SEED_TAG, []).append(
-            replay(env, key, args.seed + 1, decided, table)[0])
+            replay(env, key, args.seed + 1, decided, table, base=args.base)[0])
         patients.append({"patient": key, "indices": plan.indices, "tried": plan.tried,
                          "episodes": plan.episodes, "cd": {n: rows[n][-1]["cd"] for n in rows},
                          "path_m": {n: rows[n][-1]["path_m"] for n in rows},
@@ -336,7 +360,8 @@ def main(argv: list[str] | None = None) -> dict:
     if args.demos:
         write_demos(out / "demos.npz", demos)
     text = [f"# One-step rollout teacher: {args.population}, {args.patients} patients from "
-            f"seed {args.patient_seed0}, {args.perception} perception", "",
+            f"seed {args.patient_seed0}, {args.perception} perception, base rule "
+            f"{args.base}", "",
             f"Command: `{command}`", "",
             f"Budget: Linear's path (`protocol_budget` 1.0). Wall time {report['wall_s']} s.",
             "", *_summary(rows), "",

@@ -14,6 +14,7 @@ from agents.lookahead import (
     DEMO_KEYS,
     Plan,
     add_demos,
+    base_action,
     best_of,
     fan_key,
     gain_of,
@@ -105,6 +106,26 @@ def test_replay_is_the_prefix_then_the_base_rule_and_repeats_itself():
     assert [float(a[1]) for a in taken[1:]] == pytest.approx([-1.0, -1.0, -0.25, -0.175])
     assert row["cd"] == pytest.approx(9.0 + 100 * 0.003)  # one caudal fan, 3 mm short
     assert replay(env, "toy", 0, [TABLE[6]], TABLE)[0]["cd"] == row["cd"]
+
+
+def test_the_fan_base_rule_fans_cranially_once_then_is_linear_and_names_a_bad_rule():
+    env = _at(0.10)
+    first = base_action(env, TABLE, [], "fan")
+    np.testing.assert_array_equal(first[:4], linear_on(env, TABLE)[:4])
+    assert first[4] == 1.0  # Linear+fan's tilt on the first move
+    assert base_action(env, TABLE, [TABLE[6]], "fan")[4] == 1.0  # a caudal fan is not it
+    assert base_action(env, TABLE, [TABLE[5]], "fan")[4] == 0.0  # fanned cranially already
+    assert base_action(env, TABLE, [], "linear")[4] == 0.0
+    np.testing.assert_array_equal(base_action(_at(0.0005), TABLE, [], "fan"), TABLE[-1])
+    with pytest.raises(ValueError, match="'spiral'"):
+        base_action(env, TABLE, [], "spiral")
+    # on the toy scan, the fan base's plain replay is the cranial fan first: CD 3 lower,
+    # less the 3 mm of path the fan's face slides (the end is then 3 mm short)
+    toy = ToyScan()
+    fan_row, taken = replay(toy, "toy", 0, [], TABLE, base="fan")
+    assert taken[0][4] == 1.0 and all(a[4] == 0 for a in taken[1:])
+    assert fan_row["cd"] == pytest.approx(replay(toy, "toy", 0, [], TABLE)[0]["cd"] - 3.0
+                                           + 100 * FAN_PATH)
 
 
 def test_rollout_finds_the_best_plan_and_never_repeats_a_fan_in_place():
