@@ -69,6 +69,9 @@ class TrainConfig:
     torch_threads: int = opt(1, "torch threads of the learner process")
     out: Path = opt(Path("runs/ppo"), "run folder: checkpoints, TensorBoard logs, curve, table")
     resume: Path | None = opt(None, "checkpoint (.zip) to resume from; the step count continues")
+    init: Path | None = opt(None, "policy (.zip) whose weights start a new run, e.g. a clone "
+                                  "of agents.imitate: this run's settings and a fresh "
+                                  "optimiser, the step count from 0 (not with --resume)")
     final_eval: bool = opt(True, "after training, evaluate protocols and policy (eval_table.md)")
     ship: bool = opt(False, "copy the best policy to weights/ppo_sweep.zip (+ manifest)")
     progress_bar: bool = opt(True, "show stable-baselines3's progress bar")
@@ -94,6 +97,11 @@ def parse_config(argv: list[str] | None = None) -> TrainConfig:
         parser.error(f"--start-protocol must be one of {PROTOCOLS}, got {cfg.start_protocol!r}")
     if cfg.resume is not None and not cfg.resume.is_file():
         parser.error(f"--resume: no checkpoint at {cfg.resume}")
+    if cfg.init is not None and not cfg.init.is_file():
+        parser.error(f"--init: no policy at {cfg.init}")
+    if cfg.init is not None and cfg.resume is not None:
+        parser.error("--init starts a new run from a policy's weights, --resume continues a "
+                     "run: give one of them")
     if cfg.record_every < 0:
         parser.error(f"--record-every must be >= 0, got {cfg.record_every}")
     if cfg.record_every > 0 and importlib.util.find_spec("rerun") is None:

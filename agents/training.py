@@ -416,6 +416,18 @@ def _new_model(cfg, venv) -> PPO:
     return model
 
 
+def init_policy(model: PPO, path: Path) -> None:
+    """Copy the policy weights (features, actor, critic) of the PPO saved at ``path``
+    into ``model``, which keeps its own settings and optimiser. ValueError naming both
+    spaces where the saved policy's observation or action space is not ``model``'s."""
+    src = PPO.load(path, device="cpu")
+    for name in ("observation_space", "action_space"):
+        if getattr(src, name) != getattr(model, name):
+            raise ValueError(f"--init {path}: its {name.replace('_', ' ')} "
+                             f"{getattr(src, name)} is not this run's {getattr(model, name)}")
+    model.policy.load_state_dict(src.policy.state_dict())
+
+
 def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
     """The PPO (resumed from ``cfg.resume`` or new) on its monitored worker envs."""
     seeds = train_seeds(cfg)
@@ -437,6 +449,9 @@ def _model_and_env(cfg, env_kwargs: dict) -> tuple[PPO, VecMonitor]:
         model.set_env(venv)
     else:
         model = _new_model(cfg, venv)
+        if cfg.init is not None:
+            init_policy(model, cfg.init)
+            print(f"policy weights from {cfg.init}")
     return model, venv
 
 

@@ -13,6 +13,7 @@ import pytest
 import torch
 from gymnasium import spaces
 from scipy.stats import wilcoxon
+from stable_baselines3 import PPO
 
 import train
 from agents import evaluate as ev
@@ -27,7 +28,7 @@ from agents.segments import (
     menu_actions,
     menu_for,
 )
-from agents.training import train_seeds, worker_seeds
+from agents.training import init_policy, train_seeds, worker_seeds
 from envs.core.labels import LUMBAR
 from envs.sweep.maps import CHANNELS
 from envs.sweep.observation import VECTOR_FIELDS, final_figures
@@ -190,9 +191,22 @@ def test_worker_seeds_are_disjoint_and_fit_the_cache():
         train_seeds(SimpleNamespace(train_patients=0))
 
 
+def test_init_policy_names_a_policy_of_other_spaces(tmp_path):
+    saved = tmp_path / "cartpole.zip"
+    PPO("MlpPolicy", "CartPole-v1", n_steps=8, batch_size=8, device="cpu").save(saved)
+    same = PPO("MlpPolicy", "CartPole-v1", n_steps=8, batch_size=8, device="cpu", seed=1)
+    init_policy(same, saved)
+    src = PPO.load(saved, device="cpu").policy.state_dict()
+    assert all(torch.equal(v, same.policy.state_dict()[k]) for k, v in src.items())
+    other = PPO("MlpPolicy", "Pendulum-v1", n_steps=8, batch_size=8, device="cpu")
+    with pytest.raises(ValueError, match="observation space"):
+        init_policy(other, saved)
+
+
 @pytest.mark.slow
 def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
-    """A short oracle run, then a resume from its last checkpoint to twice the steps."""
+    """A short oracle run, a resume from its last checkpoint to twice the steps, and a
+    new run from its weights (--init)."""
     out = tmp_path / "run"
     common = ["--n-envs", "1", "--n-steps", "8", "--batch-size", "8", "--n-epochs", "1",
               "--eval-every", "100", "--eval-patients", "1", "--eval-perception", "oracle",
@@ -214,6 +228,20 @@ def test_train_then_resume_continues_the_step_count(tmp_path, one_torch_thread):
     rows = list(csv.DictReader((out / "throughput.csv").open()))
     assert [(int(r["start_step"]), int(r["env_steps"])) for r in rows] == [(0, 8), (8, 8)]
     assert all(float(r["env_steps_per_s"]) > 0 for r in rows)
+    # --init: a new run (its own step count) that starts from the checkpoint's weights;
+    # at a learning rate of 1e-12 its policy stays the checkpoint's
+    other = tmp_path / "init"
+    assert train.main(["--total-timesteps", "8", "--init", str(last), "--learning-rate",
+                       "1e-12", *common[:-1], str(other)]) == 0
+    again = other / "checkpoints" / "last.zip"
+    meta = json.loads(again.with_suffix(".json").read_text())
+    assert meta["num_timesteps"] == 8 and meta["config"]["init"] == str(last)
+    a, b = (PPO.load(f, device="cpu").policy.state_dict() for f in (last, again))
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+    with pytest.raises(SystemExit):
+        train.main(["--init", str(last), "--resume", str(last), *common])
+    with pytest.raises(SystemExit):
+        train.main(["--init", str(tmp_path / "none.zip"), *common])
 
 
 @pytest.mark.slow
