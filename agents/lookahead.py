@@ -7,8 +7,9 @@ At every step :func:`rollout_plan` tries each entry of the menu
 base rule :func:`linear_on` (the longest plain caudal move of the menu that fits both
 the room to the end point's height and the path left, a shorter straight step for the
 last bit, a stop at that height; with ``--base fan`` the first of those moves fans
-cranially first where the episode has not fanned cranially yet, so that from the start
-the base rule is Linear+fan), and keeps the entry whose finished episode has the
+cranially first where the episode has not fanned cranially yet: Linear+fan's rule, though
+on the menu's 40 mm steps straight down world y rather than Linear's equal segments
+towards the end point), and keeps the entry whose finished episode has the
 lowest final mean CD against the true vertebrae (``info["final"]["cd"]``). The env does
 not copy its state, so each try replays the episode from its reset: the same patient and
 reset seed give the same episode (the command checks it on every patient).
@@ -244,8 +245,8 @@ class LookaheadConfig:
     out: str = opt("docs/lookahead", "folder of lookahead.json and lookahead.md")
     demos: bool = opt(False, "also write demos.npz (observations, choices, finished CDs)")
     base: str = opt("linear", "the base rule that finishes each try: 'linear' (caudal "
-                              "moves) or 'fan' (Linear+fan: the first move fans cranially "
-                              "where the episode has not)")
+                              "moves) or 'fan' (Linear+fan's rule: the first move fans "
+                              "cranially where the episode has not)")
 
 
 def _summary(rows: dict[str, list[dict]]) -> list[str]:
