@@ -8,7 +8,10 @@ Figures per network (``unet``: a batch of 16 frames of the env's 128 x 128 probe
 posterior draws, the env's setting, ICP excluded): ``torch_ms`` and ``openvino_ms``
 (median call), ``speedup`` (their ratio, same run) and ``max_abs_diff`` between the
 two backends' outputs (U-Net: probability; PointNet: class probability; completion:
-metres). The shipped weights are used where present, else fresh seeded networks (the
+metres). Where the CPU computes bfloat16 natively, the U-Net and the PointNet also run
+through OpenVINO in bfloat16: ``openvino_bf16_ms``, ``bf16_speedup`` (over OpenVINO in
+float32) and ``bf16_max_abs_diff`` (from float32); the completion network always runs
+float32. The shipped weights are used where present, else fresh seeded networks (the
 cost does not depend on the weights); ``fresh`` lists those.
 """
 
@@ -23,7 +26,7 @@ import torch  # noqa: E402
 
 from benchmarks._common import median_time, parse_args, pretrained_or_fresh, write_report  # noqa: E402
 from completion.model import ShapeCompleter  # noqa: E402
-from envs.core.inference import openvino_available  # noqa: E402
+from envs.core.inference import PRECISION_ENV, native_bf16, openvino_available  # noqa: E402
 from envs.world.us_probe import env_probe  # noqa: E402
 from perception.levels import LevelClassifier  # noqa: E402
 from perception.segmentation import BoneSegmenter  # noqa: E402
@@ -38,15 +41,24 @@ def _load(cls, fresh: list[str], **kw):
     return net
 
 
+def _max_diff(a: list, b: list) -> float:
+    return max(float(np.abs(np.asarray(x) - np.asarray(y)).max())
+               for x, y in zip(a, b, strict=True))
+
+
 def _compare(name: str, calls: dict, repeats: int) -> dict:
-    """Median ms per backend of ``calls[backend]()`` and the largest output difference."""
+    """Median ms per backend of ``calls[backend]()`` and the largest output difference;
+    with a ``"bf16"`` call (OpenVINO in bfloat16) also its time and difference."""
     outs = {be: fn() for be, fn in calls.items()}
     ms = {be: 1e3 * median_time(fn, repeats=repeats, warmup=1) for be, fn in calls.items()}
-    diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
-               for a, b in zip(outs["torch"], outs["openvino"], strict=True))
     row = {"torch_ms": ms["torch"], "openvino_ms": ms["openvino"],
-           "speedup": ms["torch"] / ms["openvino"], "max_abs_diff": diff}
-    print(name, {k: (f"{v:.1e}" if k == "max_abs_diff" else round(v, 2)) for k, v in row.items()})
+           "speedup": ms["torch"] / ms["openvino"],
+           "max_abs_diff": _max_diff(outs["torch"], outs["openvino"])}
+    if "bf16" in calls:
+        row.update(openvino_bf16_ms=ms["bf16"], bf16_speedup=ms["openvino"] / ms["bf16"],
+                   bf16_max_abs_diff=_max_diff(outs["openvino"], outs["bf16"]))
+    print(name, {k: (f"{v:.1e}" if k.endswith("max_abs_diff") else round(v, 2))
+                 for k, v in row.items()})
     return row
 
 
@@ -55,18 +67,37 @@ def main() -> int:
     if not openvino_available():
         raise SystemExit("openvino is not installed: nothing to compare")
     torch.set_num_threads(1)
+    bf16 = native_bf16()
     rng = np.random.default_rng(0)
     fresh: list[str] = []
     figures: dict = {}
     h, w = env_probe().image_shape
     frames = (rng.random((16, h, w)) ** 3 * 255).astype(np.uint8)
-    segs = {be: _load(BoneSegmenter, fresh, device="cpu", backend=be) for be in BACKENDS}
+    segs = {be: _load(BoneSegmenter, fresh, device="cpu", backend=be, precision="f32")
+            for be in BACKENDS}
+    if bf16:
+        segs["bf16"] = _load(BoneSegmenter, fresh, device="cpu", backend="openvino",
+                             precision="bf16")
     figures["unet"] = _compare("unet", {be: (lambda s=s: list(s.predict_proba(frames)))
                                         for be, s in segs.items()}, args.repeats)
     cloud = rng.normal(0.0, [0.03, 0.1, 0.02], (4096, 3))
     lcs = {be: _load(LevelClassifier, fresh, device="cpu", backend=be) for be in BACKENDS}
-    figures["pointnet"] = _compare("pointnet", {be: (lambda c=c: [c.predict_proba(cloud)])
-                                                for be, c in lcs.items()}, args.repeats)
+
+    def classify(c: LevelClassifier, precision: str) -> list:
+        before = os.environ.get(PRECISION_ENV)
+        os.environ[PRECISION_ENV] = precision  # the PointNet follows ROBOUS_PRECISION
+        try:
+            return [c.predict_proba(cloud)]
+        finally:
+            if before is None:
+                os.environ.pop(PRECISION_ENV)
+            else:
+                os.environ[PRECISION_ENV] = before
+
+    calls = {be: (lambda c=c: classify(c, "f32")) for be, c in lcs.items()}
+    if bf16:
+        calls["bf16"] = lambda: classify(lcs["openvino"], "bf16")
+    figures["pointnet"] = _compare("pointnet", calls, args.repeats)
     completer = _load(ShapeCompleter, fresh)
     levels = ["L1", "L2", "L3"]
     partials = [rng.normal(0.0, [0.02, 0.015, 0.01], (2048, 3)) + [0.0, 0.035 * i, 0.0]
@@ -90,6 +121,7 @@ def main() -> int:
         figures[f"completion_b{k}"] = outs
     completer.backend = None
     figures["fresh"] = sorted(set(fresh))
+    figures["native_bf16"] = bf16
     print("wrote", write_report("inference", figures, args.out))
     return 0
 

@@ -313,8 +313,11 @@ class ShapeCompleter(nn.Module):
             c = self.config
             example = (torch.zeros(2, c.n_in, 3), torch.zeros(2, c.n_levels),  # sizes of
                        torch.zeros(2, c.n_coarse, 3), torch.zeros(4, c.z_dim))  # 1 specialise
+            # Always float32: in bfloat16 completed points move by up to 3.9 mm
+            # (python -m benchmarks.bench_inference with ROBOUS_PRECISION=bf16).
             self._graph = CompiledNet(_Inference(self), example,
-                                      dynamic=[(0,), (0,), (0,), (0,)], backend=self.backend)
+                                      dynamic=[(0,), (0,), (0,), (0,)], backend=self.backend,
+                                      precision="f32")
             self._graph_key = key
         onehot = nn.functional.one_hot(idx.long(), self.config.n_levels).float()
         fine, coarse = self._graph(x, onehot, tpl, eps.to(dev))

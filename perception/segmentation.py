@@ -53,11 +53,16 @@ class BoneSegmenter:
         device: torch device (CUDA when present, else CPU, when None).
         backend: inference backend, ``"auto"``, ``"openvino"`` or ``"torch"``
             (:class:`envs.core.inference.CompiledNet`; None: its default).
+        precision: arithmetic of the OpenVINO backend: ``"f32"`` or ``"bf16"`` (taken
+            only where the CPU computes bfloat16 natively, else float32); None:
+            ``ROBOUS_PRECISION``'s, else ``"f32"``. bf16 is 1.5x faster on one core with
+            the bone probability within ~0.02, but the scan's scores do not stay the same
+            to printing precision (docs/results.md, 2026-12-25).
     """
 
     def __init__(self, model: UNet | None = None, threshold: float = 0.5, batch_size: int = 16,
-                 device: str | torch.device | None = None, backend: str | None = None
-                 ) -> None:
+                 device: str | torch.device | None = None, backend: str | None = None,
+                 precision: str | None = None) -> None:
         if not 0.0 < threshold < 1.0:
             raise ValueError(f"threshold must be in (0, 1), got {threshold}")
         if batch_size < 1:
@@ -69,7 +74,8 @@ class BoneSegmenter:
         fused = self.model.fused().to(self.device).to(memory_format=torch.channels_last)
         self._net = CompiledNet(
             fused, (torch.zeros(2, 1, 64, 64),), dynamic=[(0, 2, 3)], backend=backend,
-            torch_forward=lambda x: fused(x.contiguous(memory_format=torch.channels_last)))
+            torch_forward=lambda x: fused(x.contiguous(memory_format=torch.channels_last)),
+            precision=precision)
         self.threshold = float(threshold)
         self.batch_size = int(batch_size)
 

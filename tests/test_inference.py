@@ -173,7 +173,8 @@ def test_thread_counts_share_one_conversion_and_a_copied_completer_runs(tiny_com
         model = compiled._model
         torch.set_num_threads(2)
         compiled(x)
-        assert compiled._model is model and set(compiled._requests) == {1, 2}
+        assert compiled._model is model and set(compiled._requests) == {(1, "f32"),
+                                                                          (2, "f32")}
     finally:
         torch.set_num_threads(before)
     np.testing.assert_allclose(outs[1], outs[0], atol=1e-6)
@@ -241,3 +242,39 @@ def test_a_kept_conversion_is_reused_only_for_the_same_weights():
     assert twin._model is inference._CONVERTED[twin._conversion_key()][0]
     assert np.abs(moved - want).max() > 1e-3
     assert a._conversion_key() != twin._conversion_key()
+
+
+def test_precision_choice_and_bad_settings(monkeypatch):
+    net = _mlp()
+    with pytest.raises(ValueError, match="precision.*'fp64'"):
+        CompiledNet(net, (torch.zeros(2, 6),), [(0,)], precision="fp64")
+    assert CompiledNet(net, (torch.zeros(2, 6),), [(0,)], backend="torch",
+                       precision="bf16").precision == "f32"  # torch: always float32
+    monkeypatch.setattr(inference, "native_bf16", lambda: True)
+    ov = dict(backend="openvino") if inference.openvino_available() else dict(backend="torch")
+    default = CompiledNet(net, (torch.zeros(2, 6),), [(0,)], **ov)
+    fixed = CompiledNet(net, (torch.zeros(2, 6),), [(0,)], precision="f32", **ov)
+    assert default.precision == fixed.precision == "f32"
+    monkeypatch.setenv(inference.PRECISION_ENV, "bf16")
+    want = "bf16" if ov["backend"] == "openvino" else "f32"
+    assert default.precision == want and fixed.precision == "f32"  # an explicit one stays
+    monkeypatch.setattr(inference, "native_bf16", lambda: False)
+    assert default.precision == "f32"  # bf16 only where the CPU computes it natively
+    monkeypatch.setenv(inference.PRECISION_ENV, "half")
+    with pytest.raises(ValueError, match="ROBOUS_PRECISION.*'half'"):
+        _ = default.precision
+
+
+@needs_openvino
+@pytest.mark.skipif(not inference.native_bf16(), reason="this CPU has no native bfloat16")
+def test_bf16_unet_is_close_to_float32_but_not_the_same():
+    """bfloat16 is really used where asked for (the outputs differ from float32), and stays
+    within its rounding: the probabilities of a B-mode-like batch within 0.05."""
+    torch.manual_seed(0)
+    unet = UNet(base=4, levels=2)
+    rng = np.random.default_rng(0)
+    frames = (rng.random((6, 48, 64)) ** 3 * 255).astype(np.uint8)
+    probs = {p: BoneSegmenter(unet, device="cpu", backend="openvino", precision=p)
+             .predict_proba(frames) for p in ("f32", "bf16")}
+    diff = np.abs(probs["bf16"] - probs["f32"])
+    assert 0.0 < diff.max() < 0.05

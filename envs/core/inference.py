@@ -20,6 +20,16 @@ shapes and scores to printing precision (docs/results.md, 2026-12-24).
   else torch. The environment variable ``ROBOUS_INFERENCE`` (``auto``, ``openvino``
   or ``torch``) sets the default, e.g. ``ROBOUS_INFERENCE=torch`` for an eager A/B.
 
+Precision: float32 by default. ``precision="bf16"`` (or ``ROBOUS_PRECISION=bf16`` for
+the networks that do not fix their own: the U-Net and the level PointNet) computes in
+bfloat16 where the CPU does so natively (AVX512_BF16 or AMX), else stays float32. On one
+core of this project's benchmark CPU it runs the U-Net's 16 frames 1.5x faster and the
+PointNet 1.2x, with the bone probability within 0.02 and the PointNet's class
+probability within 0.05; but through the learned chain per-patient Chamfer distances
+move by up to 7 mm (a level's points drawn or labelled differently), so it is a speed
+knob for training, not the evaluation's setting (docs/results.md, 2026-12-25). The
+completion network always runs float32 (bfloat16 moves its points by up to 3.9 mm).
+
 Calls from several threads are serialised (one OpenVINO request per net); a pickled
 net leaves its compiled model behind and compiles again where it is loaded. A process
 forked after OpenVINO started runs torch (see ``_FORKED_AFTER_START``). OpenVINO's
@@ -48,8 +58,14 @@ os.environ.setdefault("OPENVINO_TELEMETRY_OPTOUT", "1")
 BACKENDS = ("auto", "openvino", "torch")
 #: Environment variable that sets the default backend.
 BACKEND_ENV = "ROBOUS_INFERENCE"
+#: Arithmetic precisions of the OpenVINO backend.
+PRECISIONS = ("f32", "bf16")
+#: Environment variable that sets the precision of every network that does not fix its
+#: own (the U-Net and the level PointNet; the completion network stays float32).
+PRECISION_ENV = "ROBOUS_PRECISION"
 
 _CORE = None
+_NATIVE_BF16: bool | None = None
 #: Conversions kept per process (least recently used dropped first), keyed by
 #: :meth:`CompiledNet._conversion_key`.
 CONVERTED_KEPT = 16
@@ -76,6 +92,26 @@ def default_backend() -> str:
     if value not in BACKENDS:
         raise ValueError(f"{BACKEND_ENV} must be one of {BACKENDS}, got {value!r}")
     return value
+
+
+def precision_default() -> str | None:
+    """The precision named by ``ROBOUS_PRECISION`` (None when unset)."""
+    value = os.environ.get(PRECISION_ENV, "").strip().lower()
+    if not value:
+        return None
+    if value not in PRECISIONS:
+        raise ValueError(f"{PRECISION_ENV} must be one of {PRECISIONS}, got {value!r}")
+    return value
+
+
+def native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512_BF16 or AMX), as OpenVINO
+    reports it; elsewhere bf16 would be emulated, slower than float32."""
+    global _NATIVE_BF16
+    if _NATIVE_BF16 is None:
+        _NATIVE_BF16 = openvino_available() and "BF16" in _core().get_property(
+            "CPU", "OPTIMIZATION_CAPABILITIES")
+    return _NATIVE_BF16
 
 
 def openvino_available() -> bool:
@@ -114,12 +150,20 @@ class CompiledNet:
         backend: ``"auto"``, ``"openvino"`` or ``"torch"``; None: :func:`default_backend`.
         torch_forward: what the torch backend calls instead of ``module`` (e.g. a copy
             in channels-last layout); None: ``module``.
+        precision: arithmetic of the OpenVINO backend: ``"f32"``, or ``"bf16"``
+            (bfloat16 inputs and weights of the convolutions and matrix products, float32
+            accumulation: about 3 significant digits) where the CPU computes it natively
+            (:func:`native_bf16`), else float32. None: ``ROBOUS_PRECISION``'s, else
+            ``"f32"``. :attr:`precision` is the one in effect.
     """
 
     def __init__(self, module: nn.Module, example: Sequence[torch.Tensor],
                  dynamic: Sequence[Sequence[int]], backend: str | None = None,
-                 torch_forward: Callable | None = None) -> None:
+                 torch_forward: Callable | None = None,
+                 precision: str | None = None) -> None:
         backend = default_backend() if backend is None else backend
+        if precision is not None and precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         if len(dynamic) != len(example):
@@ -132,13 +176,15 @@ class CompiledNet:
         if backend == "auto":
             backend = "openvino" if on_cpu and openvino_available() else "torch"
         self.backend = backend
+        self._precision = precision
         self.module = module
         self._torch_forward = module if torch_forward is None else torch_forward
         self._example = tuple(t.detach().cpu() for t in example)
         self._dynamic = tuple(tuple(int(a) for a in axes) for axes in dynamic)
         self._model = None  # the converted model (OpenVINO), of weights _model_for
         self._model_for: tuple | None = None
-        self._requests: dict[int, object] = {}  # torch threads -> infer request of it
+        # (torch threads, precision) -> infer request compiled for them
+        self._requests: dict[tuple[int, str], object] = {}
         self._lock = threading.Lock()
 
     def __call__(self, *inputs: np.ndarray) -> list[np.ndarray]:
@@ -158,6 +204,15 @@ class CompiledNet:
             return [np.array(request.get_output_tensor(i).data)
                     for i in range(len(request.model_outputs))]
 
+    @property
+    def precision(self) -> str:
+        """The arithmetic in effect: ``"f32"`` for the torch backend and where bf16 is not
+        native, else the one asked for (or ``ROBOUS_PRECISION``'s)."""
+        wanted = self._precision or precision_default() or "f32"
+        if self.backend == "torch" or wanted == "f32" or not native_bf16():
+            return "f32"
+        return wanted
+
     def _run_torch(self, inputs) -> list[np.ndarray]:
         device = next(self.module.parameters()).device
         with torch.inference_mode():
@@ -169,18 +224,18 @@ class CompiledNet:
             return [o.float().cpu().numpy() for o in outs]
 
     def _request(self):
-        """The infer request of the model compiled for torch's present thread count (one
-        per count used); the module is converted, and all compiled, again when its
-        weights changed."""
+        """The infer request of the model compiled for torch's present thread count and
+        :attr:`precision` (one per pair used); the module is converted, and all compiled,
+        again when its weights changed."""
         version = _weights_version(self.module)
         if self._model is None or self._model_for != version:
             self._model, self._model_for, self._requests = self._convert(), version, {}
-        threads = max(1, torch.get_num_threads())
-        if threads not in self._requests:
-            self._requests[threads] = _core().compile_model(self._model, "CPU", {
-                "INFERENCE_NUM_THREADS": threads, "INFERENCE_PRECISION_HINT": "f32",
+        key = (max(1, torch.get_num_threads()), self.precision)
+        if key not in self._requests:
+            self._requests[key] = _core().compile_model(self._model, "CPU", {
+                "INFERENCE_NUM_THREADS": key[0], "INFERENCE_PRECISION_HINT": key[1],
                 "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1}).create_infer_request()
-        return self._requests[threads]
+        return self._requests[key]
 
     def _convert(self):
         """The module as an OpenVINO model, from its ``torch.export`` program; the same
