@@ -11,6 +11,7 @@ All clouds are (N, 3) world metres.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 import trimesh
@@ -27,6 +28,10 @@ def partial_as_prediction(partial_m: np.ndarray) -> np.ndarray:
     if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) == 0:
         raise ValueError(f"partial_m must be a non-empty (N, 3) array, got {pts.shape}")
     return pts.copy()
+
+
+#: Share of the partial's points the template fit's trimmed ICP fits (the nearest ones).
+TRIM_KEEP = 0.7
 
 
 class NearestGrid:
@@ -223,24 +228,44 @@ class MeanShapeTemplate:
 
     def fit_to(self, partial_m: np.ndarray, level: str, iterations: int = 40,
                cell_m: float = 0.003, max_points: int | None = None,
-               grid: bool = False) -> np.ndarray:
+               grid: bool = False, starts_m: Sequence[float] = (0.0,)) -> np.ndarray:
         """(n, 3) world metres: the level's template fitted to ``partial_m`` by ICP.
 
         The partial is matched to the template's view from the back (the highest point
-        of each ``cell_m`` x-y cell, what a probe on the skin sees first), starting with
-        both centroids together; the transform then moves the whole template.
+        of each ``cell_m`` x-y cell, what a probe on the skin sees first); the transform
+        then moves the whole template. Each ICP starts with both centroids together,
+        moved along world y (cranial) by one offset of ``starts_m`` (metres), and the fit
+        kept is the one whose trimmed mean distance (the share the trimmed ICP fits) is
+        least, the earlier start on a tie. A partial's centroid is not its vertebra's: a
+        sweep that covers one end of it, or a crop's neighbour context, moves it along
+        the spine, and one ICP from there can stop a quarter of a level off (a 5-10x
+        larger Chamfer distance; docs/results.md, 2026-12-25, late night).
         The fast path of the network: ``max_points`` fits an evenly strided subset of
         about that many points, ``grid`` finds neighbours by a :class:`NearestGrid`.
         """
         if level not in self.templates:
             raise ValueError(f"no template for level {level!r}; have {sorted(self.templates)}")
+        starts = np.asarray(starts_m, dtype=np.float64).reshape(-1)
+        if len(starts) == 0 or not np.all(np.isfinite(starts)):
+            raise ValueError(f"starts_m must be one or more finite offsets (m), got {starts_m}")
         partial = partial_as_prediction(partial_m)
         if max_points is not None and len(partial) > max_points:
             partial = partial[:: int(np.ceil(len(partial) / max_points))]
         seen, index = self._visible(level, cell_m, grid)
-        shift = partial.mean(0) - seen.mean(0)
-        # partial -> visible template (shifted), i.e. (partial - shift) -> visible template
-        T = _icp(partial - shift, seen, iterations, keep=0.7, tree=index)
-        T[:3, 3] -= T[:3, :3] @ shift  # x -> R (x - shift) + t
+        n_keep = max(3, int(TRIM_KEEP * len(partial)))
+        best_err, T = np.inf, None
+        for dy in starts:
+            shift = partial.mean(0) - seen.mean(0) + np.array([0.0, dy, 0.0])
+            # partial -> visible template (shifted), i.e. (partial - shift) -> visible
+            Ts = _icp(partial - shift, seen, iterations, keep=TRIM_KEEP, tree=index)
+            if len(starts) > 1:
+                d, _ = index.query((partial - shift) @ Ts[:3, :3].T + Ts[:3, 3])
+                err = float(np.partition(d, n_keep - 1)[:n_keep].mean()) \
+                    if n_keep < len(d) else float(d.mean())
+                if not err < best_err:
+                    continue
+                best_err = err
+            Ts[:3, 3] -= Ts[:3, :3] @ shift  # x -> R (x - shift) + t
+            T = Ts
         Tinv = np.linalg.inv(T)
         return self.templates[level] @ Tinv[:3, :3].T + Tinv[:3, 3]

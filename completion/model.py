@@ -53,6 +53,9 @@ class CompleterConfig:
     n_template: int = 4096  #: points kept per level's mean shape (ICP target, metres)
     icp_points: int = 1024  #: partial points the template is fitted to
     icp_iterations: int = 30
+    #: offsets (mm, world y: cranial) of the template fit's ICP starts, the best fit kept
+    #: (:meth:`completion.baselines.MeanShapeTemplate.fit_to`); chosen on training patients
+    icp_starts_mm: tuple[float, ...] = (0.0, -8.0, 8.0)
     n_merge_input: int = 512  #: observed points merged with the coarse ones
     up: int = 2  #: offsets per merged point: n_out = up * (n_coarse + n_merge_input)
     feat: int = 256  #: global feature width
@@ -60,6 +63,13 @@ class CompleterConfig:
     z_dim: int = 128  #: latent size
     n_levels: int = len(LEVELS)
     max_offset: float = 0.08  #: largest refinement offset (units, ~8 mm)
+
+    def __post_init__(self) -> None:
+        starts = tuple(float(v) for v in self.icp_starts_mm)  # a checkpoint may hold a list
+        if not starts or not all(np.isfinite(v) for v in starts):
+            raise ValueError(f"icp_starts_mm must be one or more finite offsets (mm), got "
+                             f"{self.icp_starts_mm}")
+        object.__setattr__(self, "icp_starts_mm", starts)
 
     @property
     def n_out(self) -> int:
@@ -245,13 +255,15 @@ class ShapeCompleter(nn.Module):
     def fit_template(self, partial_m: np.ndarray, level: str) -> np.ndarray:
         """(n_coarse, 3) world metres: ``level``'s mean shape fitted to the partial by
         trimmed rigid ICP (:meth:`MeanShapeTemplate.fit_to`, fast path: a strided
-        subset of ``icp_points`` partial points, neighbours by a voxel table)."""
+        subset of ``icp_points`` partial points, neighbours by a voxel table), the best of
+        the starts ``icp_starts_mm``."""
         c = self.config
         if self._fitter is None:
             self._fitter = MeanShapeTemplate({lv: self.templates[i].double().cpu().numpy()
                                               for i, lv in enumerate(LEVELS)})
         fitted = self._fitter.fit_to(partial_m, level, iterations=c.icp_iterations,
-                                     max_points=c.icp_points, grid=True)
+                                     max_points=c.icp_points, grid=True,
+                                     starts_m=tuple(1e-3 * v for v in c.icp_starts_mm))
         return fitted[: c.n_coarse]
 
     def fit_templates_units(self, partial: np.ndarray, level_idx: np.ndarray,

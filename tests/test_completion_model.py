@@ -168,6 +168,40 @@ def test_template_baseline_beats_misplaced_template():
         tpl.fit_to(partial, "L1")
 
 
+def test_template_fit_from_several_starts_finds_a_partial_covering_one_end():
+    """Half a vertebra with its cranial neighbour's nearest part as context: the partial's
+    centroid sits cranially of the vertebra's, and one ICP from there often stops off.
+    Starting also 8 mm either way along the spine and keeping the lowest trimmed
+    residual finds the vertebra on every toy back, never worse than the one start."""
+    spines = [toy_spine(s) for s in (1000, 1001, 1002)]
+    tpl = MeanShapeTemplate.fit({"L3": [sample_complete(s.meshes["L3"], 1024, seed=0)
+                                        for s in spines]})
+    one, several = [], []
+    for seed in range(5, 12):
+        test = toy_spine(seed)
+        truth = sample_complete(test.meshes["L3"], 1024, seed=1)
+        parts = raycast_partials(test.meshes, ["L2", "L3"], np.random.default_rng(0))
+        own, ctx = parts["L3"], parts["L2"]
+        partial = np.vstack([own[own[:, 1] > np.median(own[:, 1])],
+                             ctx[ctx[:, 1] < np.quantile(ctx[:, 1], 0.3)]])
+        one.append(M.chamfer_mm(tpl.fit_to(partial, "L3"), truth))
+        several.append(M.chamfer_mm(tpl.fit_to(partial, "L3", starts_m=(0.0, -8e-3, 8e-3)),
+                                    truth))
+        # One start is the plain fit, to the bit.
+        np.testing.assert_array_equal(tpl.fit_to(partial, "L3", starts_m=(0.0,)),
+                                      tpl.fit_to(partial, "L3"))
+    one, several = np.array(one), np.array(several)
+    assert np.all(several < 2.0) and np.all(several <= one + 0.05)
+    assert one.max() > 4.0 and one.mean() - several.mean() > 1.0
+    with pytest.raises(ValueError, match="starts_m"):
+        tpl.fit_to(partial, "L3", starts_m=())
+    with pytest.raises(ValueError, match="starts_m"):
+        tpl.fit_to(partial, "L3", starts_m=(0.0, float("nan")))
+    assert CompleterConfig(icp_starts_mm=[0, 8]).icp_starts_mm == (0.0, 8.0)
+    with pytest.raises(ValueError, match="icp_starts_mm"):
+        CompleterConfig(icp_starts_mm=[])
+
+
 def test_finetune_and_evaluate_rows(tmp_path, monkeypatch, one_torch_thread):
     spine = toy_spine(7)
     pairs = make_pairs(spine.meshes, spine.landmarks, np.random.default_rng(0), views=1,
