@@ -198,6 +198,19 @@ def test_template_fit_from_several_starts_finds_a_partial_covering_one_end():
     with pytest.raises(ValueError, match="starts_m"):
         tpl.fit_to(partial, "L3", starts_m=(0.0, float("nan")))
     assert CompleterConfig(icp_starts_mm=[0, 8]).icp_starts_mm == (0.0, 8.0)
+    # The network's template fit uses the config's starts (0, -8, 8 mm by default).
+    torch.manual_seed(0)
+    model = ShapeCompleter(SMALL).eval()
+    model.set_templates(_toy_templates().templates)
+    assert SMALL.icp_starts_mm == (0.0, -8.0, 8.0)
+    got = model.fit_template(partial, "L3")  # builds the fitter
+    want = model._fitter.fit_to(partial, "L3", iterations=SMALL.icp_iterations,
+                                max_points=SMALL.icp_points, grid=True,
+                                starts_m=(0.0, -8e-3, 8e-3))[: SMALL.n_coarse]
+    np.testing.assert_array_equal(got, want)
+    one_start = model._fitter.fit_to(partial, "L3", iterations=SMALL.icp_iterations,
+                                     max_points=SMALL.icp_points, grid=True)[: SMALL.n_coarse]
+    assert np.abs(one_start - got).max() > 1e-3  # on this partial the starts matter
     with pytest.raises(ValueError, match="icp_starts_mm"):
         CompleterConfig(icp_starts_mm=[])
 
