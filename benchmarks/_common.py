@@ -17,7 +17,8 @@ import os
 import platform
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -61,6 +62,21 @@ def pretrained_or_fresh(cls, **kw) -> tuple[Any, bool]:
     except WeightsError:
         torch.manual_seed(0)
         return (cls(**kw) if kw else cls().eval()), True
+
+
+@contextmanager
+def env_var(name: str, value: str) -> Iterator[None]:
+    """The environment variable ``name`` set to ``value`` inside the block, restored (or
+    removed again) after it."""
+    before = os.environ.get(name)
+    os.environ[name] = value
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = before
 
 
 def median_time(fn: Callable[[], Any], repeats: int = 5, warmup: int = 1) -> float:

@@ -24,7 +24,13 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, before NumPy loads it
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from benchmarks._common import median_time, parse_args, pretrained_or_fresh, write_report  # noqa: E402
+from benchmarks._common import (  # noqa: E402
+    env_var,
+    median_time,
+    parse_args,
+    pretrained_or_fresh,
+    write_report,
+)
 from completion.model import ShapeCompleter  # noqa: E402
 from envs.core.inference import PRECISION_ENV, native_bf16, openvino_available  # noqa: E402
 from envs.world.us_probe import env_probe  # noqa: E402
@@ -84,15 +90,8 @@ def main() -> int:
     lcs = {be: _load(LevelClassifier, fresh, device="cpu", backend=be) for be in BACKENDS}
 
     def classify(c: LevelClassifier, precision: str) -> list:
-        before = os.environ.get(PRECISION_ENV)
-        os.environ[PRECISION_ENV] = precision  # the PointNet follows ROBOUS_PRECISION
-        try:
+        with env_var(PRECISION_ENV, precision):  # the PointNet follows ROBOUS_PRECISION
             return [c.predict_proba(cloud)]
-        finally:
-            if before is None:
-                os.environ.pop(PRECISION_ENV)
-            else:
-                os.environ[PRECISION_ENV] = before
 
     calls = {be: (lambda c=c: classify(c, "f32")) for be, c in lcs.items()}
     if bf16:

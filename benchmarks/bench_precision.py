@@ -22,12 +22,10 @@ import statistics  # noqa: E402
 
 import torch  # noqa: E402
 
-from benchmarks._common import parse_args, write_report  # noqa: E402
+from benchmarks._common import env_var, parse_args, write_report  # noqa: E402
 from benchmarks.bench_env import bench_mode  # noqa: E402
-from envs.core.inference import PRECISION_ENV, native_bf16  # noqa: E402
+from envs.core.inference import PRECISION_ENV, PRECISIONS, native_bf16  # noqa: E402
 from envs.world.patients import SyntheticPatients  # noqa: E402
-
-PRECISIONS = ("f32", "bf16")
 
 
 def main() -> int:
@@ -37,19 +35,12 @@ def main() -> int:
     torch.set_num_threads(1)
     source = SyntheticPatients([0], spacing_m=1e-3, mesh_spacing_m=1e-3)
     runs: dict[str, list[dict]] = {p: [] for p in PRECISIONS}
-    before = os.environ.get(PRECISION_ENV)
-    try:
-        for rnd in range(args.repeats):
-            for precision in PRECISIONS:
-                os.environ[PRECISION_ENV] = precision
+    for rnd in range(args.repeats):
+        for precision in PRECISIONS:
+            with env_var(PRECISION_ENV, precision):
                 runs[precision].append(bench_mode("learned", source, 2))
-                print(rnd, precision, f"{runs[precision][-1]['steps_per_s']:.2f} steps/s",
-                      flush=True)
-    finally:
-        if before is None:
-            os.environ.pop(PRECISION_ENV, None)
-        else:
-            os.environ[PRECISION_ENV] = before
+            print(rnd, precision, f"{runs[precision][-1]['steps_per_s']:.2f} steps/s",
+                  flush=True)
     figures: dict = {"native_bf16": native_bf16(), "rounds": args.repeats}
     for precision, rs in runs.items():
         figures[precision] = {

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks._common import median_time, write_report
+from benchmarks._common import env_var, median_time, write_report
 from envs.core import labels
 from envs.core.io import WeightsError, atomic_path, load_weights, save_weights, write_npz_atomic
 from envs.world.phantom import Phantom
@@ -107,3 +108,15 @@ def test_weights_errors_name_file_and_command(tmp_path):
     good = tmp_path / "good.pt"
     save_weights({"w": [1, 2]}, good)
     assert load_weights(good, "cmd") == {"w": [1, 2]}
+
+
+def test_env_var_sets_and_restores(monkeypatch):
+    monkeypatch.delenv("ROBOUS_TEST_VAR", raising=False)
+    with env_var("ROBOUS_TEST_VAR", "a"):
+        assert os.environ["ROBOUS_TEST_VAR"] == "a"
+    assert "ROBOUS_TEST_VAR" not in os.environ
+    monkeypatch.setenv("ROBOUS_TEST_VAR", "before")
+    with pytest.raises(RuntimeError), env_var("ROBOUS_TEST_VAR", "b"):
+        assert os.environ["ROBOUS_TEST_VAR"] == "b"
+        raise RuntimeError("the block fails")
+    assert os.environ["ROBOUS_TEST_VAR"] == "before"
