@@ -360,3 +360,27 @@ def test_constant_columns_folded_into_a_bias_give_the_same_layer():
     x, const = torch.randn(2, 6, 50), torch.randn(2, 4, 1)
     want = mlp(torch.cat([x, const.expand(-1, -1, 50)], dim=1))
     torch.testing.assert_close(_mlp1d_const(mlp, x, const), want, atol=1e-6, rtol=1e-5)
+
+
+def test_shipped_network_improves_on_its_own_fitted_template_on_an_unseen_spine():
+    """The shipped weights (weights/completion.pt) on the ray-cast partials of one held-out
+    spine: the network's completion must beat the mean shape it deforms, placed by the
+    same three-start fit (held out over 10 spines: CD 4.68 against 7.68). A corrupt,
+    stale or mis-templated checkpoint fails this."""
+    net = ShapeCompleter.pretrained()
+    ds = PairDataset(D.TEST_SEEDS[:1], views=1, progress=False)
+    fitter = MeanShapeTemplate({lv: net.templates[i].double().numpy()
+                                for i, lv in enumerate(D.LEVELS)})
+    starts = tuple(1e-3 * v for v in net.config.icp_starts_mm)
+    cd_net, cd_tpl = [], []
+    for i in range(len(ds)):
+        partial, truth = ds.world(i, "partial"), ds.world(i, "complete")
+        level = D.LEVELS[int(ds.data["level"][i])]
+        norm = M.Normalization(ds.data["center_m"][i], float(ds.data["scale_per_m"][i]))
+        completed = net.complete(partial, level)
+        placed = fitter.fit_to(partial, level, starts_m=starts)
+        cd_net.append(M.level_metrics(completed, truth, norm, emd=False)["cd"])
+        cd_tpl.append(M.level_metrics(placed, truth, norm, emd=False)["cd"])
+    assert len(cd_net) == 5
+    assert np.mean(cd_net) < 0.85 * np.mean(cd_tpl), (cd_net, cd_tpl)
+    assert np.median(cd_net) < 8.0, cd_net
