@@ -278,3 +278,23 @@ def test_bf16_unet_is_close_to_float32_but_not_the_same():
              .predict_proba(frames) for p in ("f32", "bf16")}
     diff = np.abs(probs["bf16"] - probs["f32"])
     assert 0.0 < diff.max() < 0.05
+
+
+@needs_openvino
+def test_compiled_models_do_not_pin_their_threads_to_cores():
+    """OpenVINO pins inference threads by default, and each single-threaded process
+    then runs on the first core of its mask: a vector env's workers (or pytest-xdist's)
+    all share one core. Every model CompiledNet compiles has pinning off, whatever the
+    thread count."""
+    net = CompiledNet(_mlp(), (torch.zeros(2, 6),), [(0,)], backend="openvino")
+    x = np.zeros((3, 6), np.float32)
+    for threads in (1, 2):
+        before = torch.get_num_threads()
+        torch.set_num_threads(threads)
+        try:
+            net(x)
+            compiled = net._request().get_compiled_model()
+        finally:
+            torch.set_num_threads(before)
+        assert compiled.get_property("ENABLE_CPU_PINNING") is False
+        assert compiled.get_property("INFERENCE_NUM_THREADS") == threads

@@ -232,9 +232,14 @@ class CompiledNet:
             self._model, self._model_for, self._requests = self._convert(), version, {}
         key = (max(1, torch.get_num_threads()), self.precision)
         if key not in self._requests:
+            # No CPU pinning: OpenVINO's default pins each process's inference threads to
+            # the first cores of its mask, so two single-threaded processes (a vector env's
+            # workers, pytest-xdist, parallel evaluations) share one core. Two processes
+            # running the U-Net took 108 ms per call each pinned, 54 ms unpinned (alone 54).
             self._requests[key] = _core().compile_model(self._model, "CPU", {
                 "INFERENCE_NUM_THREADS": key[0], "INFERENCE_PRECISION_HINT": key[1],
-                "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1}).create_infer_request()
+                "PERFORMANCE_HINT": "LATENCY", "NUM_STREAMS": 1,
+                "ENABLE_CPU_PINNING": False}).create_infer_request()
         return self._requests[key]
 
     def _convert(self):
