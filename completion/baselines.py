@@ -257,9 +257,10 @@ class MeanShapeTemplate:
         for dy in starts:
             shift = partial.mean(0) - seen.mean(0) + np.array([0.0, dy, 0.0])
             # partial -> visible template (shifted), i.e. (partial - shift) -> visible
-            Ts = _icp(partial - shift, seen, iterations, keep=TRIM_KEEP, tree=index)
+            moved = partial - shift
+            Ts = _icp(moved, seen, iterations, keep=TRIM_KEEP, tree=index)
             if len(starts) > 1:
-                d, _ = index.query((partial - shift) @ Ts[:3, :3].T + Ts[:3, 3])
+                d, _ = index.query(moved @ Ts[:3, :3].T + Ts[:3, 3])
                 err = float(np.partition(d, n_keep - 1)[:n_keep].mean()) \
                     if n_keep < len(d) else float(d.mean())
                 if not err < best_err:
