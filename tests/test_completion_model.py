@@ -364,21 +364,19 @@ def test_constant_columns_folded_into_a_bias_give_the_same_layer():
 
 def test_shipped_network_improves_on_its_own_fitted_template_on_an_unseen_spine():
     """The shipped weights (weights/completion.pt) on the ray-cast partials of one held-out
-    spine: the network's completion must beat the mean shape it deforms, placed by the
-    same three-start fit (held out over 10 spines: CD 4.68 against 7.68). A corrupt,
-    stale or mis-templated checkpoint fails this."""
+    spine: the network's completion must beat the template it deforms
+    (:meth:`ShapeCompleter.fit_template` of its resampled input; held out over 10 spines
+    the network scores CD 4.68 against 7.68 for the full mean shape). A corrupt, stale or
+    mis-templated checkpoint fails this."""
     net = ShapeCompleter.pretrained()
     ds = PairDataset(D.TEST_SEEDS[:1], views=1, progress=False)
-    fitter = MeanShapeTemplate({lv: net.templates[i].double().numpy()
-                                for i, lv in enumerate(D.LEVELS)})
-    starts = tuple(1e-3 * v for v in net.config.icp_starts_mm)
     cd_net, cd_tpl = [], []
     for i in range(len(ds)):
         partial, truth = ds.world(i, "partial"), ds.world(i, "complete")
         level = D.LEVELS[int(ds.data["level"][i])]
         norm = M.Normalization(ds.data["center_m"][i], float(ds.data["scale_per_m"][i]))
         completed = net.complete(partial, level)
-        placed = fitter.fit_to(partial, level, starts_m=starts)
+        placed = net.fit_template(resample(partial, net.n_in), level)
         cd_net.append(M.level_metrics(completed, truth, norm, emd=False)["cd"])
         cd_tpl.append(M.level_metrics(placed, truth, norm, emd=False)["cd"])
     assert len(cd_net) == 5
